@@ -1,0 +1,294 @@
+//! Experiment files: conditions × teachers × seeds, in TOML.
+//!
+//! A mistaken file is refused before anything runs, with the line and the reason: syntax and
+//! shape errors come from the TOML parser with its position; semantic errors (an empty range,
+//! a duplicate condition, a plugin that refuses its parameters) carry the line of the table
+//! or key they are about. `docs/experiments.md` describes the format.
+
+use crate::spec::{Pacing, Params, PluginSpec, SessionProtocol};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::ops::Range;
+use toml::Spanned;
+
+/// Why an experiment file was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("line {line}: {reason}")]
+pub struct ExperimentError {
+    pub line: usize,
+    pub reason: String,
+}
+
+/// One condition: a name and the feedback strategy it runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Condition {
+    pub name: String,
+    pub strategy: PluginSpec,
+    /// The line of the condition's table, for errors found later (an unknown strategy).
+    pub line: usize,
+}
+
+/// A parsed experiment: every run it implies is `conditions × teachers × replicates`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Experiment {
+    pub name: String,
+    pub seed: u64,
+    /// Teachers per condition; every condition meets the same teachers.
+    pub teachers: u32,
+    /// Sessions per teacher and condition, each with its own seed.
+    pub replicates: u32,
+    /// The condition the others are compared against.
+    pub baseline: String,
+    pub environment: PluginSpec,
+    pub learner: PluginSpec,
+    pub teacher_model: String,
+    /// Ranges of the teacher model's parameters that override the default population.
+    pub population: BTreeMap<String, (f64, f64)>,
+    pub protocol: SessionProtocol,
+    pub conditions: Vec<Condition>,
+    /// Lines of the plugins' `name` (or `model`) keys, for errors found when the plugins
+    /// check their parameters (1 when the file leaves the section out).
+    pub lines: Lines,
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Lines {
+    pub environment: usize,
+    pub learner: usize,
+    pub teacher: usize,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPlugin {
+    name: Spanned<String>,
+    #[serde(default)]
+    params: BTreeMap<String, f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTeacher {
+    #[serde(default = "oracle")]
+    model: Spanned<String>,
+    #[serde(default)]
+    population: BTreeMap<String, Spanned<(f64, f64)>>,
+}
+
+fn oracle() -> Spanned<String> {
+    Spanned::new(0..0, "oracle".into())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSession {
+    max_training_actions: Option<Spanned<u32>>,
+    max_test_actions: Option<Spanned<u32>>,
+    /// Real-time pacing: milliseconds to wait after each action. Absent: lockstep.
+    wait_ms: Option<Spanned<u32>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawCondition {
+    name: Spanned<String>,
+    strategy: String,
+    #[serde(default)]
+    params: BTreeMap<String, f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Raw {
+    name: Spanned<String>,
+    seed: u64,
+    teachers: Spanned<u32>,
+    #[serde(default = "one")]
+    replicates: Spanned<u32>,
+    baseline: Option<Spanned<String>>,
+    environment: RawPlugin,
+    learner: Option<RawPlugin>,
+    teacher: Option<RawTeacher>,
+    session: Option<RawSession>,
+    condition: Spanned<Vec<Spanned<RawCondition>>>,
+}
+
+fn one() -> Spanned<u32> {
+    Spanned::new(0..0, 1)
+}
+
+/// The 1-based line of a byte offset.
+fn line_of(text: &str, span: Range<usize>) -> usize {
+    text[..span.start.min(text.len())].bytes().filter(|b| *b == b'\n').count() + 1
+}
+
+impl Experiment {
+    pub fn parse(text: &str) -> Result<Experiment, ExperimentError> {
+        let raw: Raw = toml::from_str(text).map_err(|e| ExperimentError {
+            line: e.span().map_or(1, |s| line_of(text, s)),
+            reason: e.message().trim().to_owned(),
+        })?;
+        let err = |span: Range<usize>, reason: String| ExperimentError { line: line_of(text, span), reason };
+
+        let name = raw.name.get_ref().clone();
+        if crate::ids::RunId::new(name.clone()).is_err() || name.len() > 32 {
+            return Err(err(raw.name.span(), format!("name {name:?} must be 1 to 32 characters of A-Z, a-z, 0-9, '_', '.', '-'")));
+        }
+        if *raw.teachers.get_ref() == 0 {
+            return Err(err(raw.teachers.span(), "teachers must be at least 1".into()));
+        }
+        if *raw.replicates.get_ref() == 0 {
+            return Err(err(raw.replicates.span(), "replicates must be at least 1".into()));
+        }
+        let mut conditions = Vec::new();
+        for c in raw.condition.get_ref() {
+            let cname = c.get_ref().name.get_ref().clone();
+            if crate::ids::RunId::new(cname.clone()).is_err() || cname.len() > 16 {
+                return Err(err(c.get_ref().name.span(), format!("condition name {cname:?} must be 1 to 16 characters of A-Z, a-z, 0-9, '_', '.', '-'")));
+            }
+            if conditions.iter().any(|k: &Condition| k.name == cname) {
+                return Err(err(c.get_ref().name.span(), format!("condition {cname:?} appears twice")));
+            }
+            conditions.push(Condition {
+                name: cname,
+                strategy: PluginSpec { name: c.get_ref().strategy.clone(), params: Params(c.get_ref().params.clone()) },
+                line: line_of(text, c.span()),
+            });
+        }
+        if conditions.is_empty() {
+            return Err(err(raw.condition.span(), "an experiment needs at least one [[condition]]".into()));
+        }
+        let baseline = match &raw.baseline {
+            Some(b) => {
+                if !conditions.iter().any(|c| &c.name == b.get_ref()) {
+                    return Err(err(b.span(), format!("baseline {:?} is not one of the conditions", b.get_ref())));
+                }
+                b.get_ref().clone()
+            }
+            None => conditions[0].name.clone(),
+        };
+        let plugin = |p: &RawPlugin| PluginSpec { name: p.name.get_ref().clone(), params: Params(p.params.clone()) };
+        let mut protocol = SessionProtocol::default();
+        if let Some(s) = &raw.session {
+            for (field, value) in [(&mut protocol.max_training_actions, &s.max_training_actions), (&mut protocol.max_test_actions, &s.max_test_actions)] {
+                if let Some(v) = value {
+                    if *v.get_ref() == 0 {
+                        return Err(err(v.span(), "must be at least 1".into()));
+                    }
+                    *field = *v.get_ref();
+                }
+            }
+            if let Some(w) = &s.wait_ms {
+                if *w.get_ref() > 60_000 {
+                    return Err(err(w.span(), "wait_ms must be at most 60000".into()));
+                }
+                protocol.pacing = Pacing::RealTime { wait_ms: *w.get_ref() };
+            }
+        }
+        let mut population = BTreeMap::new();
+        if let Some(t) = &raw.teacher {
+            for (k, v) in &t.population {
+                let (lo, hi) = *v.get_ref();
+                if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                    return Err(err(v.span(), format!("population range {k} = [{lo}, {hi}] must be [low, high] with low <= high")));
+                }
+                population.insert(k.clone(), (lo, hi));
+            }
+        }
+        Ok(Experiment {
+            name,
+            seed: raw.seed,
+            teachers: *raw.teachers.get_ref(),
+            replicates: *raw.replicates.get_ref(),
+            baseline,
+            environment: plugin(&raw.environment),
+            learner: raw.learner.as_ref().map(plugin).unwrap_or_else(|| PluginSpec::named("q-learning")),
+            teacher_model: raw.teacher.as_ref().map_or_else(|| "oracle".into(), |t| t.model.get_ref().clone()),
+            population,
+            protocol,
+            conditions,
+            lines: Lines {
+                environment: line_of(text, raw.environment.name.span()),
+                learner: raw.learner.as_ref().map_or(1, |l| line_of(text, l.name.span())),
+                teacher: raw.teacher.as_ref().map_or(1, |t| line_of(text, t.model.span())),
+            },
+        })
+    }
+
+    /// The run id of one session: `{experiment}.{condition}.t{teacher}.r{replicate}`.
+    pub fn run_id(&self, condition: &str, teacher: u32, replicate: u32) -> crate::ids::RunId {
+        crate::ids::RunId::new(format!("{}.{}.t{:03}.r{}", self.name, condition, teacher, replicate))
+            .expect("names are checked at parse time")
+    }
+
+    /// The seed of one session: the same for every condition, so conditions differ only in
+    /// their strategy.
+    pub fn run_seed(&self, teacher: u32, replicate: u32) -> u64 {
+        crate::seed::derive(self.seed, &format!("run-{teacher}-{replicate}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+name = "t1"
+seed = 7
+teachers = 3
+baseline = "base"
+
+[environment]
+name = "kitchen"
+
+[teacher.population]
+positive_bias = [0.4, 0.6]
+
+[session]
+max_training_actions = 500
+
+[[condition]]
+name = "base"
+strategy = "symmetric"
+
+[[condition]]
+name = "undo"
+strategy = "undo"
+params = { threshold = -0.25 }
+"#;
+
+    #[test]
+    fn parses_a_good_file() {
+        let e = Experiment::parse(GOOD).unwrap();
+        assert_eq!(e.conditions.len(), 2);
+        assert_eq!(e.conditions[1].strategy.params.0["threshold"], -0.25);
+        assert_eq!(e.protocol.max_training_actions, 500);
+        assert_eq!(e.population["positive_bias"], (0.4, 0.6));
+        assert_eq!(e.conditions[1].line, 20);
+        assert_eq!(e.run_id("undo", 2, 0).as_str(), "t1.undo.t002.r0");
+    }
+
+    fn error(text: &str) -> ExperimentError {
+        Experiment::parse(text).unwrap_err()
+    }
+
+    #[test]
+    fn mistakes_are_refused_with_their_line() {
+        let e = error(&GOOD.replace("teachers = 3", "teachers = \"three\""));
+        assert_eq!(e.line, 4, "{e}");
+        let e = error(&GOOD.replace("max_training_actions", "max_trainig_actions"));
+        assert_eq!(e.line, 14, "{e}");
+        assert!(e.reason.contains("max_trainig_actions"), "{e}");
+        let e = error(&GOOD.replace("[0.4, 0.6]", "[0.6, 0.4]"));
+        assert_eq!(e.line, 11, "{e}");
+        let e = error(&GOOD.replace("baseline = \"base\"", "baseline = \"nope\""));
+        assert_eq!(e.line, 5, "{e}");
+        let e = error(&GOOD.replace("name = \"undo\"", "name = \"base\""));
+        assert_eq!(e.line, 21, "{e}");
+        assert!(e.reason.contains("twice"), "{e}");
+        let e = error(&GOOD.replace("teachers = 3", "teachers = 0"));
+        assert_eq!(e.line, 4, "{e}");
+        let e = error("name = \"x\"\nseed = 1\nteachers = 1\n[environment]\nname = \"kitchen\"\n");
+        assert!(e.reason.contains("condition"), "{e}");
+    }
+}

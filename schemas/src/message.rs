@@ -1,0 +1,223 @@
+//! The messages services exchange, one type per kind of message.
+//!
+//! Every message carries its run id and the publisher's sequence number for that run, so a
+//! receiver can tell which run it belongs to and the recorder can prove a run gap-free.
+//! A session is a chain: the environment publishes an [`Observation`]; in lockstep the teacher
+//! answers every training observation with one [`Feedback`] (perhaps an explicit silence); the
+//! learner answers with a [`Decision`]; the environment steps and publishes the next
+//! observation, until one says the session is [`SessionStatus::Finished`].
+
+use crate::ids::{ActionId, ObjectId, RunId, StateIndex};
+use crate::spec::{PluginSpec, RunSpec};
+use serde::{Deserialize, Serialize};
+
+/// Which part of the study's session an observation or a step belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Phase {
+    /// The teacher gives feedback and the learner learns.
+    Training,
+    /// One episode on the greedy policy: no feedback, no learning. Its result is the score.
+    Test,
+}
+
+/// How an action ended, from the environment's point of view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Outcome {
+    /// The episode goes on.
+    Continue,
+    /// The task is done (the cake is in the oven): the episode ends as a success.
+    Goal,
+    /// A disaster: the episode ends as a failure and the world is reset.
+    Disaster,
+    /// The episode was cut short by a step limit (not a terminal state: learners bootstrap).
+    Truncated,
+}
+
+impl Outcome {
+    /// Whether the episode ended in a terminal state (Gymnasium's `terminated`).
+    pub fn terminated(self) -> bool {
+        matches!(self, Outcome::Goal | Outcome::Disaster)
+    }
+    /// Whether the episode ended, for whatever reason.
+    pub fn ends_episode(self) -> bool {
+        self != Outcome::Continue
+    }
+}
+
+/// Who chose an action: the reason is recorded with every step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum ChosenBy {
+    /// The learner's own softmax over Q.
+    Policy,
+    /// The strategy's UNDO of the last action (Algorithm 1, line 3).
+    Undo,
+    /// A softmax restricted to the actions on the object the teacher pointed at.
+    Guidance,
+    /// The greedy policy of the test episode.
+    Greedy,
+}
+
+impl ChosenBy {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ChosenBy::Policy => "policy",
+            ChosenBy::Undo => "undo",
+            ChosenBy::Guidance => "guidance",
+            ChosenBy::Greedy => "greedy",
+        }
+    }
+}
+
+/// An action available in the current state, with the objects it involves
+/// (bit `i` set for object `i`), so that guidance about an object can be followed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AvailableAction {
+    pub id: ActionId,
+    pub objects: u32,
+}
+
+impl AvailableAction {
+    pub fn involves(&self, o: ObjectId) -> bool {
+        o.0 < 32 && self.objects & (1 << o.0) != 0
+    }
+}
+
+/// The step that led to an observation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Transition {
+    /// The phase in which the action was taken.
+    pub phase: Phase,
+    pub from: StateIndex,
+    pub action: ActionId,
+    /// The state the action led to. After a terminal outcome this is the terminal state,
+    /// while the observation's `state` is the reset world.
+    pub to: StateIndex,
+    /// The reward the environment itself gives (goal, disaster, step cost).
+    pub env_reward: f64,
+    pub outcome: Outcome,
+}
+
+/// Whether the session goes on.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum SessionStatus {
+    Running,
+    /// The test episode is over: its success and its number of actions are the score.
+    Finished { test_success: bool, test_actions: u32 },
+}
+
+/// The environment's view of the world before decision `step`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    pub run: RunId,
+    pub seq: u64,
+    /// The index of the decision this observation asks for; the transition inside it is the
+    /// result of decision `step - 1`.
+    pub step: u64,
+    /// The phase of the next decision.
+    pub phase: Phase,
+    /// Episodes are numbered from 0 across the whole session (training, then the test).
+    pub episode: u32,
+    pub state: StateIndex,
+    pub actions: Vec<AvailableAction>,
+    /// The action that would undo the last one, when the last action is reversible and its
+    /// reverse is available here (the environment owns the undo table).
+    pub undo: Option<ActionId>,
+    pub transition: Option<Transition>,
+    pub status: SessionStatus,
+}
+
+impl Observation {
+    /// Whether a lockstep teacher answers this observation (and the learner waits for it):
+    /// every training observation of a running session, and no other.
+    pub fn expects_feedback(&self) -> bool {
+        self.phase == Phase::Training && self.status == SessionStatus::Running
+    }
+}
+
+/// Where a feedback message came from: recorded, and used by the learner to know whether
+/// it must wait for a lockstep answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum FeedbackSource {
+    /// A simulated teacher model answering in lockstep.
+    Simulated,
+    /// A person, through the web gateway or another client.
+    Human,
+}
+
+/// A teacher's message: a reward about the past, guidance about the future, or both, or an
+/// explicit silence (both absent), and possibly the end of training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Feedback {
+    pub run: RunId,
+    pub seq: u64,
+    /// The observation this answers: in lockstep, exactly the observation of decision `step`,
+    /// so its reward is about decision `step - 1`. From a person it is the last observation the
+    /// client had seen, a hint the credit-assignment rule may use.
+    pub step: u64,
+    /// A reward in [-1, 1]; `None` with no guidance is an explicit silence.
+    pub reward: Option<f64>,
+    /// An object the teacher points at: the next action should involve it.
+    pub guidance: Option<ObjectId>,
+    /// The teacher ends training: the test episode follows.
+    pub end_training: bool,
+    pub source: FeedbackSource,
+    /// Wall-clock time of sending, microseconds since the Unix epoch (0 when not known).
+    pub sent_at_us: u64,
+}
+
+impl Feedback {
+    pub fn is_silence(&self) -> bool {
+        self.reward.is_none() && self.guidance.is_none() && !self.end_training
+    }
+}
+
+/// The learner's answer to an observation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Decision {
+    pub run: RunId,
+    pub seq: u64,
+    /// The observation this answers.
+    pub step: u64,
+    pub command: Command,
+    /// The feedback strategy active when the decision was taken.
+    pub strategy: String,
+    /// The total reward the learner credited to decision `step - 1` (environment reward plus
+    /// teacher reward, clamped to [-1, 1]), or `None` when it learned nothing from it.
+    pub credited: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum Command {
+    /// Take this action.
+    Act { action: ActionId, chosen_by: ChosenBy },
+    /// The teacher ended training: start the test episode.
+    EndTraining,
+}
+
+/// A message on a run's control key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Control {
+    /// Start a run: every service takes its part of the spec.
+    Start(RunSpec),
+    /// Replace the run's feedback strategy at the next step boundary, keeping the value function.
+    SetStrategy { strategy: PluginSpec },
+}
+
+/// A control message, addressed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControlMsg {
+    pub run: RunId,
+    pub seq: u64,
+    pub control: Control,
+}
+
+/// The learner reports a strategy change, with the decision at which it took effect.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StrategyChanged {
+    pub run: RunId,
+    pub seq: u64,
+    /// The first decision taken under the new strategy.
+    pub step: u64,
+    pub from: String,
+    pub to: PluginSpec,
+}

@@ -1,0 +1,156 @@
+//! The environment service's core: one run's world and the study's session protocol,
+//! as a state machine from [`Decision`]s to [`Observation`]s.
+//!
+//! It owns episodes and phases: an episode that ends in the goal or a disaster resets the
+//! world; training ends when the learner relays the teacher's end or at the protocol's cap;
+//! the test episode that follows ends the session, and its result is the score.
+
+use crate::model::{Environment, Simulator};
+use crate::registry::make_model;
+use crate::EnvError;
+use tutelage_schemas::seed::derive;
+use tutelage_schemas::{
+    Command, Decision, Observation, Outcome, Phase, RunId, RunSpec, SessionProtocol, SessionStatus, Transition,
+};
+
+pub struct EnvironmentCore {
+    run: RunId,
+    sim: Simulator,
+    protocol: SessionProtocol,
+    /// Seeds each episode's reset (the kitchen ignores it; stochastic worlds would not).
+    seed: u64,
+    seq: u64,
+    /// The decision the next [`Decision`] must answer.
+    step: u64,
+    phase: Phase,
+    episode: u32,
+    training_actions: u32,
+    test_actions: u32,
+    status: SessionStatus,
+}
+
+impl EnvironmentCore {
+    pub fn new(spec: &RunSpec) -> Result<Self, EnvError> {
+        let model = make_model(&spec.environment)?;
+        Ok(EnvironmentCore {
+            run: spec.run.clone(),
+            sim: Simulator::new(model, None),
+            protocol: spec.protocol.clone(),
+            seed: derive(spec.seed, "environment"),
+            seq: 0,
+            step: 0,
+            phase: Phase::Training,
+            episode: 0,
+            training_actions: 0,
+            test_actions: 0,
+            status: SessionStatus::Running,
+        })
+    }
+
+    pub fn model(&self) -> &dyn crate::Model {
+        &*self.sim.model
+    }
+
+    /// The first observation of the session.
+    pub fn start(&mut self) -> Observation {
+        self.sim.reset(derive(self.seed, "episode-0"));
+        self.observe(None, None)
+    }
+
+    pub fn status(&self) -> SessionStatus {
+        self.status
+    }
+
+    /// Applies the learner's decision and returns the next observation.
+    pub fn on_decision(&mut self, d: &Decision) -> Result<Observation, EnvError> {
+        if matches!(self.status, SessionStatus::Finished { .. }) {
+            return Err(EnvError::Finished);
+        }
+        if d.step != self.step {
+            return Err(EnvError::OutOfOrder { expected: self.step, got: d.step });
+        }
+        match d.command {
+            Command::EndTraining => {
+                if self.phase == Phase::Training {
+                    self.begin_test();
+                }
+                self.step += 1;
+                Ok(self.observe(None, None))
+            }
+            Command::Act { action, .. } => {
+                let from = self.sim.state();
+                let st = self.sim.step(action)?;
+                let transition = Transition {
+                    phase: self.phase,
+                    from,
+                    action,
+                    to: st.state,
+                    env_reward: st.reward,
+                    outcome: st.outcome,
+                };
+                let ended = st.outcome.ends_episode();
+                let mut undo = None;
+                match self.phase {
+                    Phase::Training => {
+                        self.training_actions += 1;
+                        if self.training_actions >= self.protocol.max_training_actions {
+                            self.begin_test();
+                        } else if ended {
+                            self.new_episode();
+                        } else {
+                            undo = self.undo_of(action);
+                        }
+                    }
+                    Phase::Test => {
+                        self.test_actions += 1;
+                        if st.outcome == Outcome::Goal || st.outcome == Outcome::Disaster
+                            || self.test_actions >= self.protocol.max_test_actions
+                        {
+                            self.status = SessionStatus::Finished {
+                                test_success: st.outcome == Outcome::Goal,
+                                test_actions: self.test_actions,
+                            };
+                        } else if ended {
+                            self.new_episode();
+                        } else {
+                            undo = self.undo_of(action);
+                        }
+                    }
+                }
+                self.step += 1;
+                Ok(self.observe(Some(transition), undo))
+            }
+        }
+    }
+
+    fn undo_of(&self, a: tutelage_schemas::ActionId) -> Option<tutelage_schemas::ActionId> {
+        let u = self.sim.model.undo(a)?;
+        self.sim.model.available(self.sim.state()).contains(&u).then_some(u)
+    }
+
+    fn new_episode(&mut self) {
+        self.episode += 1;
+        self.sim.reset(derive(self.seed, &format!("episode-{}", self.episode)));
+    }
+
+    fn begin_test(&mut self) {
+        self.phase = Phase::Test;
+        self.new_episode();
+    }
+
+    fn observe(&mut self, transition: Option<Transition>, undo: Option<tutelage_schemas::ActionId>) -> Observation {
+        self.seq += 1;
+        Observation {
+            run: self.run.clone(),
+            seq: self.seq,
+            step: self.step,
+            phase: self.phase,
+            episode: self.episode,
+            state: self.sim.state(),
+            actions: self.sim.available_actions(),
+            undo,
+            transition,
+            status: self.status,
+        }
+    }
+}

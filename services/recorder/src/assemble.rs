@@ -1,0 +1,194 @@
+//! From messages to rows, independent of arrival order.
+//!
+//! A step row is decision `k`: the state it was taken in (observation `k`), the action and
+//! who chose it (decision `k`), where it led (the transition in observation `k + 1`), the
+//! teacher's reward for it (lockstep feedback answering observation `k + 1`) and the reward the
+//! learner credited (decision `k + 1`). Each message fills its part of a row, so rows come out
+//! the same whether messages arrive in order (in memory) or interleaved (over the bus).
+
+use std::collections::BTreeMap;
+use tutelage_schemas::{
+    ActionId, ChosenBy, Command, Decision, Feedback, FeedbackSource, ObjectId, Observation, Outcome, Phase, SessionStatus,
+    StateIndex, StrategyChanged,
+};
+
+/// One decision of a session.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRow {
+    pub step: u64,
+    pub phase: Phase,
+    pub episode: u32,
+    pub state: StateIndex,
+    /// `None` for the decision that ended training.
+    pub action: Option<ActionId>,
+    pub chosen_by: Option<ChosenBy>,
+    pub strategy: String,
+    pub next_state: Option<StateIndex>,
+    pub outcome: Option<Outcome>,
+    pub env_reward: Option<f64>,
+    /// The lockstep teacher's reward for this action (`None`: silence or not asked).
+    pub teacher_reward: Option<f64>,
+    /// The total reward the learner credited to this action.
+    pub credited: Option<f64>,
+}
+
+/// One feedback message, as received.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeedbackRow {
+    pub seq: u64,
+    /// The observation the message answered.
+    pub step: u64,
+    pub reward: Option<f64>,
+    pub guidance: Option<ObjectId>,
+    pub end_training: bool,
+    pub source: FeedbackSource,
+    pub sent_at_us: u64,
+    /// The decision its reward was credited to (lockstep: the one before `step`).
+    pub credited_step: Option<u64>,
+}
+
+#[derive(Debug, Default)]
+struct Partial {
+    phase: Option<Phase>,
+    episode: u32,
+    state: Option<StateIndex>,
+    command: Option<Command>,
+    strategy: String,
+    next_state: Option<StateIndex>,
+    outcome: Option<Outcome>,
+    env_reward: Option<f64>,
+    teacher_reward: Option<f64>,
+    credited: Option<f64>,
+}
+
+/// Sequence numbers seen from one publisher, to prove a run gap-free.
+#[derive(Debug, Default, Clone)]
+pub struct SeqTracker {
+    seen: Vec<u64>,
+}
+
+impl SeqTracker {
+    pub fn see(&mut self, seq: u64) {
+        self.seen.push(seq);
+    }
+    /// The sequence numbers missing below the highest one seen (they start at 1).
+    pub fn gaps(&self) -> Vec<u64> {
+        let mut s = self.seen.clone();
+        s.sort_unstable();
+        s.dedup();
+        let max = s.last().copied().unwrap_or(0);
+        (1..=max).filter(|n| s.binary_search(n).is_err()).collect()
+    }
+    pub fn count(&self) -> usize {
+        self.seen.len()
+    }
+}
+
+/// The record of one run under construction.
+#[derive(Debug, Default)]
+pub struct RunRecord {
+    rows: BTreeMap<u64, Partial>,
+    pub feedback: Vec<FeedbackRow>,
+    pub strategy_changes: Vec<StrategyChanged>,
+    pub finished: Option<(bool, u32)>,
+    /// The step of the observation that finished the session.
+    final_step: Option<u64>,
+    pub environment_seq: SeqTracker,
+    pub learner_seq: SeqTracker,
+    pub teacher_seq: SeqTracker,
+}
+
+impl RunRecord {
+    pub fn observation(&mut self, o: &Observation) {
+        self.environment_seq.see(o.seq);
+        let row = self.rows.entry(o.step).or_default();
+        row.phase = Some(o.phase);
+        row.episode = o.episode;
+        row.state = Some(o.state);
+        if let Some(t) = o.transition {
+            let prev = self.rows.entry(o.step.wrapping_sub(1)).or_default();
+            prev.next_state = Some(t.to);
+            prev.outcome = Some(t.outcome);
+            prev.env_reward = Some(t.env_reward);
+        }
+        if let SessionStatus::Finished { test_success, test_actions } = o.status {
+            self.finished = Some((test_success, test_actions));
+            self.final_step = Some(o.step);
+        }
+    }
+
+    pub fn decision(&mut self, d: &Decision) {
+        self.learner_seq.see(d.seq);
+        let row = self.rows.entry(d.step).or_default();
+        row.command = Some(d.command);
+        row.strategy = d.strategy.clone();
+        if d.step > 0 {
+            if let Some(c) = d.credited {
+                self.rows.entry(d.step - 1).or_default().credited = Some(c);
+            }
+        }
+    }
+
+    pub fn feedback(&mut self, f: &Feedback) {
+        self.teacher_seq.see(f.seq);
+        let credited_step = (f.reward.is_some() && f.step > 0).then(|| f.step - 1);
+        if let (Some(r), Some(k)) = (f.reward, credited_step) {
+            if f.source == FeedbackSource::Simulated {
+                self.rows.entry(k).or_default().teacher_reward = Some(r);
+            }
+        }
+        self.feedback.push(FeedbackRow {
+            seq: f.seq,
+            step: f.step,
+            reward: f.reward,
+            guidance: f.guidance,
+            end_training: f.end_training,
+            source: f.source,
+            sent_at_us: f.sent_at_us,
+            credited_step,
+        });
+    }
+
+    pub fn strategy_changed(&mut self, s: &StrategyChanged) {
+        self.learner_seq.see(s.seq);
+        self.strategy_changes.push(s.clone());
+    }
+
+    /// Whether every message of the finished session has arrived: the final observation is
+    /// in, every decision before it is in, and no publisher's sequence has a gap.
+    pub fn is_complete(&self) -> bool {
+        let Some(last) = self.final_step else { return false };
+        self.environment_seq.gaps().is_empty()
+            && self.learner_seq.gaps().is_empty()
+            && self.teacher_seq.gaps().is_empty()
+            && (0..last).all(|k| self.rows.get(&k).is_some_and(|r| r.command.is_some() && r.state.is_some()))
+    }
+
+    /// The decisions of the session, in order (the final observation asks for none).
+    pub fn steps(&self) -> Vec<StepRow> {
+        self.rows
+            .iter()
+            .filter(|(k, _)| self.final_step.map_or(true, |f| **k < f))
+            .filter_map(|(k, r)| {
+                let (action, chosen_by) = match r.command? {
+                    Command::Act { action, chosen_by } => (Some(action), Some(chosen_by)),
+                    Command::EndTraining => (None, None),
+                };
+                Some(StepRow {
+                    step: *k,
+                    phase: r.phase?,
+                    episode: r.episode,
+                    state: r.state?,
+                    action,
+                    chosen_by,
+                    strategy: r.strategy.clone(),
+                    next_state: r.next_state,
+                    outcome: r.outcome,
+                    env_reward: r.env_reward,
+                    teacher_reward: r.teacher_reward,
+                    credited: r.credited,
+                })
+            })
+            .collect()
+    }
+}

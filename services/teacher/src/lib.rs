@@ -1,0 +1,16 @@
+//! Teachers: simulated teacher models, and the core that answers observations with feedback.
+//!
+//! [`oracle`] holds what a simulated teacher knows about a world (distances to the goal and to
+//! disaster, computed once per world by breadth-first search). [`model`] is the oracle teacher
+//! with the human-like distortions the study observed (silence, errors, a positive bias,
+//! strong negatives, guidance about objects). [`population`] draws many such teachers under a
+//! seed. [`TeacherCore`] speaks the bus messages.
+
+pub mod core;
+pub mod model;
+pub mod oracle;
+pub mod population;
+
+pub use crate::core::{Answer, TeacherCore};
+pub use model::{OracleTeacher, TeacherParams, TEACHERS};
+pub use population::Population;

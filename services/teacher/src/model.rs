@@ -1,0 +1,332 @@
+//! The oracle teacher: an all-knowing judge with a person's habits.
+//!
+//! It judges each action by the true distance to the goal (progress is good; standing still or
+//! moving away is not), then distorts that judgment as people do: it is often silent, sometimes
+//! wrong, encourages actions that did not deserve it (the positive bias the paper measured),
+//! gives its strongest negatives to disasters and to moves that bring one within a step, and
+//! may point at an object that the next right action involves. `docs/teachers.md` gives the
+//! source of every default.
+
+use crate::oracle::Knowledge;
+use rand::Rng;
+use std::sync::Arc;
+use tutelage_environment::graph::UNREACHABLE;
+use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::{ObjectId, Observation, Outcome, Transition};
+
+/// The teacher models the registry knows.
+pub const TEACHERS: &[&str] = &["oracle"];
+
+/// The oracle teacher's parameters; all are plugin parameters of the same name.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeacherParams {
+    /// Probability of giving a reward for an action at all (else: silence).
+    pub feedback_probability: f64,
+    /// Probability that a reward's sign is the opposite of the judgment (a mistake).
+    pub error_rate: f64,
+    /// Probability of rewarding positively an action that made no progress (encouragement).
+    pub positive_bias: f64,
+    /// Magnitudes |r| are uniform in [mean − spread, mean + spread], kept inside [0.05, 1].
+    pub magnitude_mean: f64,
+    pub magnitude_spread: f64,
+    /// |r| of the negative reward for a disaster, or for a move that brings one within a step.
+    pub strong_negative: f64,
+    /// Probability, at each training observation, of pointing at an object the next right
+    /// action involves.
+    pub guidance_probability: f64,
+    /// Real-time pacing only: the delay between seeing an action and the reward arriving is
+    /// normal with this mean and standard deviation (seconds), kept at 0.05 s or more.
+    pub delay_mean_s: f64,
+    pub delay_sd_s: f64,
+    /// Probability that, after punishing an action, the teacher judges its reversal (a return
+    /// to the state before it) as progress: the negative meant "go back" (the paper, IV).
+    pub reversal_approval: f64,
+    /// The teacher ends training once the agent has reached the goal this many times.
+    pub goals_to_finish: u32,
+}
+
+impl Default for TeacherParams {
+    fn default() -> Self {
+        TeacherParams {
+            feedback_probability: 0.7,
+            error_rate: 0.05,
+            positive_bias: 0.55,
+            magnitude_mean: 0.6,
+            magnitude_spread: 0.2,
+            strong_negative: 1.0,
+            guidance_probability: 0.0,
+            delay_mean_s: 0.6,
+            delay_sd_s: 0.2,
+            reversal_approval: 1.0,
+            goals_to_finish: 2,
+        }
+    }
+}
+
+impl TeacherParams {
+    pub fn from_spec(spec: &PluginSpec) -> Result<Self, ParamError> {
+        if spec.name != "oracle" {
+            return Err(ParamError::UnknownPlugin { kind: "teacher", name: spec.name.clone(), known: TEACHERS.join(", ") });
+        }
+        let d = TeacherParams::default();
+        let mut r = spec.params.reader("oracle");
+        let p = TeacherParams {
+            feedback_probability: r.take("feedback_probability", d.feedback_probability, 0.0, 1.0)?,
+            error_rate: r.take("error_rate", d.error_rate, 0.0, 1.0)?,
+            positive_bias: r.take("positive_bias", d.positive_bias, 0.0, 1.0)?,
+            magnitude_mean: r.take("magnitude_mean", d.magnitude_mean, 0.0, 1.0)?,
+            magnitude_spread: r.take("magnitude_spread", d.magnitude_spread, 0.0, 1.0)?,
+            strong_negative: r.take("strong_negative", d.strong_negative, 0.0, 1.0)?,
+            guidance_probability: r.take("guidance_probability", d.guidance_probability, 0.0, 1.0)?,
+            delay_mean_s: r.take("delay_mean_s", d.delay_mean_s, 0.0, 60.0)?,
+            delay_sd_s: r.take("delay_sd_s", d.delay_sd_s, 0.0, 60.0)?,
+            reversal_approval: r.take("reversal_approval", d.reversal_approval, 0.0, 1.0)?,
+            goals_to_finish: r.take_u32("goals_to_finish", d.goals_to_finish, 1, 1_000_000)?,
+        };
+        r.finish()?;
+        Ok(p)
+    }
+
+    pub fn to_spec(&self) -> PluginSpec {
+        PluginSpec::named("oracle")
+            .with("feedback_probability", self.feedback_probability)
+            .with("error_rate", self.error_rate)
+            .with("positive_bias", self.positive_bias)
+            .with("magnitude_mean", self.magnitude_mean)
+            .with("magnitude_spread", self.magnitude_spread)
+            .with("strong_negative", self.strong_negative)
+            .with("guidance_probability", self.guidance_probability)
+            .with("delay_mean_s", self.delay_mean_s)
+            .with("delay_sd_s", self.delay_sd_s)
+            .with("reversal_approval", self.reversal_approval)
+            .with("goals_to_finish", f64::from(self.goals_to_finish))
+    }
+}
+
+/// The oracle's verdict on one action, before any distortion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// It reached the goal.
+    Goal,
+    /// It moved closer to the goal.
+    Progress,
+    /// It returned to the state before an action the teacher punished, and the teacher
+    /// approves (with probability `reversal_approval`).
+    Reversal,
+    /// It did not move closer to the goal.
+    NoProgress,
+    /// It brought a disaster within one action without making progress.
+    Danger,
+    /// It caused a disaster.
+    Disaster,
+}
+
+pub struct OracleTeacher {
+    pub params: TeacherParams,
+    pub knowledge: Arc<Knowledge>,
+    /// The last action the teacher rewarded negatively, while it is the latest one.
+    punished: Option<Transition>,
+}
+
+impl OracleTeacher {
+    pub fn new(params: TeacherParams, knowledge: Arc<Knowledge>) -> Self {
+        OracleTeacher { params, knowledge, punished: None }
+    }
+
+    /// The verdict on `t`, without distortion. `reversal` says whether a return to the state
+    /// before a punished action counts as progress.
+    pub fn verdict(&self, t: &Transition, reversal: bool) -> Verdict {
+        let k = &self.knowledge;
+        match t.outcome {
+            Outcome::Goal => return Verdict::Goal,
+            Outcome::Disaster => return Verdict::Disaster,
+            _ => {}
+        }
+        if reversal && self.punished.is_some_and(|p| p.from == t.to) {
+            return Verdict::Reversal;
+        }
+        let (d0, d1) = (k.goal_distance(t.from), k.goal_distance(t.to));
+        if d1 < d0 {
+            return Verdict::Progress;
+        }
+        let (x0, x1) = (k.disaster_distance(t.from), k.disaster_distance(t.to));
+        if x1 == 1 && x0 > 1 {
+            Verdict::Danger
+        } else {
+            Verdict::NoProgress
+        }
+    }
+
+    fn magnitude(&self, rng: &mut impl Rng) -> f64 {
+        let p = &self.params;
+        let lo = (p.magnitude_mean - p.magnitude_spread).clamp(0.05, 1.0);
+        let hi = (p.magnitude_mean + p.magnitude_spread).clamp(0.05, 1.0);
+        if hi > lo {
+            rng.gen_range(lo..=hi)
+        } else {
+            lo
+        }
+    }
+
+    /// The reward for `t`, or `None` for silence.
+    pub fn reward(&mut self, t: &Transition, rng: &mut impl Rng) -> Option<f64> {
+        let r = self.judge(t, rng);
+        self.punished = (r.is_some_and(|r| r < 0.0) && !t.outcome.ends_episode()).then_some(*t);
+        r
+    }
+
+    fn judge(&self, t: &Transition, rng: &mut impl Rng) -> Option<f64> {
+        let p = &self.params;
+        if !rng.gen_bool(p.feedback_probability) {
+            return None;
+        }
+        let v = self.verdict(t, rng.gen_bool(p.reversal_approval));
+        if matches!(v, Verdict::Disaster | Verdict::Danger) {
+            return Some(-p.strong_negative);
+        }
+        let deserved =
+            matches!(v, Verdict::Goal | Verdict::Progress | Verdict::Reversal) || rng.gen_bool(p.positive_bias);
+        let positive = deserved != rng.gen_bool(p.error_rate);
+        let m = self.magnitude(rng);
+        Some(if positive { m } else { -m })
+    }
+
+    /// An object that one of the next right actions involves, with the guidance probability.
+    pub fn guidance(&self, obs: &Observation, rng: &mut impl Rng) -> Option<ObjectId> {
+        if !rng.gen_bool(self.params.guidance_probability) {
+            return None;
+        }
+        let k = &self.knowledge;
+        let dist = |a| {
+            let (next, outcome, _) = k.model.transition(obs.state, a);
+            match outcome {
+                Outcome::Goal => 0,
+                Outcome::Disaster => UNREACHABLE,
+                _ => k.goal_distance(next),
+            }
+        };
+        let best = obs.actions.iter().map(|a| dist(a.id)).min()?;
+        let objects: Vec<ObjectId> = obs
+            .actions
+            .iter()
+            .filter(|a| a.objects != 0 && dist(a.id) == best)
+            .flat_map(|a| (0..32u8).filter(move |i| a.objects & (1 << i) != 0).map(ObjectId))
+            .collect();
+        (!objects.is_empty()).then(|| objects[rng.gen_range(0..objects.len())])
+    }
+
+    /// The delay before a person's reward arrives, for real-time pacing.
+    pub fn delay(&self, rng: &mut impl Rng) -> std::time::Duration {
+        let p = &self.params;
+        // Box–Muller: one normal variate from two uniforms.
+        let (u1, u2): (f64, f64) = (rng.gen_range(f64::EPSILON..1.0), rng.gen());
+        let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        std::time::Duration::from_secs_f64((p.delay_mean_s + p.delay_sd_s * z).max(0.05))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use tutelage_environment::kitchen::{Kitchen, KitchenAction, FLOUR, SPOON, TRAY};
+    use tutelage_environment::Model;
+    use tutelage_schemas::{Phase, StateIndex};
+
+    fn teacher(p: TeacherParams) -> OracleTeacher {
+        OracleTeacher::new(p, Knowledge::of(&PluginSpec::named("kitchen")).unwrap())
+    }
+
+    fn step(from: StateIndex, a: KitchenAction) -> Transition {
+        let (to, outcome, env_reward) = Kitchen::default().transition(from, a.id());
+        Transition { phase: Phase::Training, from, action: a.id(), to, env_reward, outcome }
+    }
+
+    #[test]
+    fn verdicts_follow_the_true_distances() {
+        let t = teacher(TeacherParams::default());
+        let s0 = Kitchen::initial().encode();
+        assert_eq!(t.verdict(&step(s0, KitchenAction::PickUp(FLOUR)), true), Verdict::Progress);
+        assert_eq!(t.verdict(&step(s0, KitchenAction::Go { right: true }), true), Verdict::NoProgress);
+        let spoon = step(s0, KitchenAction::PickUp(SPOON)).to;
+        // Carrying the spoon to the oven puts a disaster one action away.
+        assert_eq!(t.verdict(&step(spoon, KitchenAction::Go { right: false }), true), Verdict::Danger);
+        let at_oven = step(spoon, KitchenAction::Go { right: false }).to;
+        assert_eq!(t.verdict(&step(at_oven, KitchenAction::PutDown(SPOON)), true), Verdict::Disaster);
+    }
+
+    #[test]
+    fn a_perfect_teacher_rewards_progress_and_punishes_the_rest() {
+        let p = TeacherParams { feedback_probability: 1.0, error_rate: 0.0, positive_bias: 0.0, ..Default::default() };
+        let mut t = teacher(p);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let s0 = Kitchen::initial().encode();
+        assert!(t.reward(&step(s0, KitchenAction::PickUp(FLOUR)), &mut rng).unwrap() > 0.0);
+        let away = step(s0, KitchenAction::Go { right: true });
+        assert!(t.reward(&away, &mut rng).unwrap() < 0.0);
+        // Going back after the punished move is what the negative asked for.
+        assert!(t.reward(&step(away.to, KitchenAction::Go { right: false }), &mut rng).unwrap() > 0.0);
+        let spoon = step(s0, KitchenAction::PickUp(SPOON)).to;
+        assert_eq!(t.reward(&step(spoon, KitchenAction::Go { right: false }), &mut rng), Some(-1.0));
+        // Picking up the tray first neither helps nor harms (15 actions to go either way), nor
+        // does putting it back: without reversal approval, both are punished.
+        let tray = step(s0, KitchenAction::PickUp(TRAY));
+        assert_eq!(t.verdict(&tray, false), Verdict::NoProgress);
+        let back = step(tray.to, KitchenAction::PutDown(TRAY));
+        let mut t = teacher(TeacherParams { reversal_approval: 0.0, ..p });
+        assert!(t.reward(&tray, &mut rng).unwrap() < 0.0);
+        assert!(t.reward(&back, &mut rng).unwrap() < 0.0);
+        let mut t = teacher(p);
+        assert!(t.reward(&tray, &mut rng).unwrap() < 0.0);
+        assert!(t.reward(&back, &mut rng).unwrap() > 0.0, "with approval the reversal is rewarded");
+    }
+
+    #[test]
+    fn silence_errors_and_bias_happen_at_their_rates() {
+        let p = TeacherParams { feedback_probability: 0.6, error_rate: 0.1, positive_bias: 0.5, ..Default::default() };
+        let mut t = teacher(p);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let s0 = Kitchen::initial().encode();
+        let (good, idle) = (step(s0, KitchenAction::PickUp(FLOUR)), step(s0, KitchenAction::Go { right: true }));
+        let n = 20_000;
+        let rate = |t: &mut OracleTeacher, tr: &Transition, rng: &mut ChaCha8Rng| {
+            let rs: Vec<f64> = (0..n).filter_map(|_| { t.punished = None; t.reward(tr, rng) }).collect();
+            (rs.len() as f64 / n as f64, rs.iter().filter(|r| **r > 0.0).count() as f64 / rs.len() as f64)
+        };
+        let (given, pos) = rate(&mut t, &good, &mut rng);
+        assert!((given - 0.6).abs() < 0.02 && (pos - 0.9).abs() < 0.02, "{given} {pos}");
+        // No progress: positive with the bias, then flipped by errors: 0.5 * 0.9 + 0.5 * 0.1.
+        let (_, pos) = rate(&mut t, &idle, &mut rng);
+        assert!((pos - 0.5).abs() < 0.02, "{pos}");
+        for _ in 0..100 {
+            let m = t.reward(&good, &mut rng).map_or(0.5, f64::abs);
+            assert!((0.4..=0.8).contains(&m), "{m}");
+        }
+    }
+
+    #[test]
+    fn guidance_points_at_an_object_of_a_right_next_action() {
+        let t = teacher(TeacherParams { guidance_probability: 1.0, ..Default::default() });
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let k = Kitchen::default();
+        let s0 = k.initial_state(0);
+        let obs = tutelage_schemas::Observation {
+            run: tutelage_schemas::RunId::new("r").unwrap(),
+            seq: 1,
+            step: 0,
+            phase: Phase::Training,
+            episode: 0,
+            state: s0,
+            actions: k.available_actions(s0),
+            undo: None,
+            transition: None,
+            status: tutelage_schemas::SessionStatus::Running,
+        };
+        for _ in 0..50 {
+            let o = t.guidance(&obs, &mut rng).unwrap();
+            // From the start, the right first actions pick up the flour or the eggs.
+            assert!(["flour", "eggs"].contains(&k.object_names()[o.0 as usize]), "{o:?}");
+        }
+    }
+}

@@ -1,0 +1,81 @@
+//! A world's true distances, computed once per world and shared by every teacher.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+use tutelage_environment::graph::{StateGraph, UNREACHABLE};
+use tutelage_environment::{make_model, Model};
+use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::{Outcome, StateIndex};
+
+/// What an all-knowing teacher knows about a world.
+pub struct Knowledge {
+    pub model: Arc<dyn Model>,
+    pub graph: StateGraph,
+    /// Actions to the goal from each state of `graph`.
+    pub to_goal: Vec<u32>,
+    /// Actions to the nearest disaster from each state of `graph`.
+    pub to_disaster: Vec<u32>,
+}
+
+impl Knowledge {
+    pub fn build(model: Arc<dyn Model>) -> Self {
+        let graph = StateGraph::explore(&*model);
+        let to_goal = graph.distances(Outcome::Goal);
+        let to_disaster = graph.distances(Outcome::Disaster);
+        Knowledge { model, graph, to_goal, to_disaster }
+    }
+
+    /// The knowledge of the world `spec` names, built on first use and then shared.
+    pub fn of(spec: &PluginSpec) -> Result<Arc<Knowledge>, ParamError> {
+        static CACHE: OnceLock<Mutex<HashMap<String, Arc<Knowledge>>>> = OnceLock::new();
+        let key = format!("{}:{:?}", spec.name, spec.params.0);
+        let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(k) = cache.get(&key) {
+            return Ok(k.clone());
+        }
+        let k = Arc::new(Knowledge::build(make_model(spec)?));
+        cache.insert(key, k.clone());
+        Ok(k)
+    }
+
+    /// Actions to the goal from `s` (`UNREACHABLE` for a state outside the graph).
+    pub fn goal_distance(&self, s: StateIndex) -> u32 {
+        self.graph.position(s).map_or(UNREACHABLE, |i| self.to_goal[i])
+    }
+
+    pub fn disaster_distance(&self, s: StateIndex) -> u32 {
+        self.graph.position(s).map_or(UNREACHABLE, |i| self.to_disaster[i])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tutelage_environment::kitchen::{Kitchen, KitchenAction, KitchenState, FLOUR, SPOON, TRAY};
+
+    #[test]
+    fn kitchen_distances() {
+        let k = Knowledge::of(&PluginSpec::named("kitchen")).unwrap();
+        let start = Kitchen::initial();
+        assert_eq!(k.goal_distance(start.encode()), 15, "the shortest recipe");
+        // Every reachable state can still bake the cake (disasters reset, nothing is lost for good
+        // without ending the episode).
+        assert!(k.to_goal.iter().all(|d| *d != UNREACHABLE));
+        // Holding the flour next to the tray is one action from a disaster (USE flour on tray).
+        let mut s = start;
+        s.apply(KitchenAction::PickUp(FLOUR));
+        assert_eq!(k.disaster_distance(s.encode()), 1);
+        assert_eq!(k.goal_distance(s.encode()), 14, "picking up the flour was progress");
+        // Holding the spoon at the oven: putting it down is a disaster.
+        let mut s = start;
+        s.apply(KitchenAction::PickUp(SPOON));
+        s.apply(KitchenAction::Go { right: false });
+        assert_eq!(k.disaster_distance(s.encode()), 1);
+        // The tray of batter held at the oven is one action from the goal.
+        let mut s = KitchenState::decode(start.encode());
+        s.tray = tutelage_environment::kitchen::Tray::Batter;
+        s.place[TRAY] = tutelage_environment::kitchen::Place::Held;
+        s.apply(KitchenAction::Go { right: false });
+        assert_eq!(k.goal_distance(s.encode()), 1);
+    }
+}

@@ -1,0 +1,109 @@
+//! Populations of simulated teachers: N teachers drawn from distributions of the oracle's
+//! parameters under a seed.
+//!
+//! Each parameter is uniform over a range; a range with equal ends fixes it. Teacher `i`
+//! depends only on the seed and `i`, so a population of 97 begins with the population of 10.
+
+use crate::model::TeacherParams;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+use tutelage_schemas::seed::derive;
+use tutelage_schemas::spec::{ParamError, PluginSpec};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Population {
+    /// The range of each oracle parameter; parameters absent here keep their default.
+    pub ranges: BTreeMap<String, (f64, f64)>,
+}
+
+/// Parameters drawn as whole numbers.
+const WHOLE: &[&str] = &["goals_to_finish"];
+
+impl Default for Population {
+    /// The default population; `docs/teachers.md` says where each range comes from.
+    fn default() -> Self {
+        let ranges = [
+            ("feedback_probability", (0.55, 0.85)),
+            ("error_rate", (0.0, 0.1)),
+            ("positive_bias", (0.35, 0.75)),
+            ("magnitude_mean", (0.4, 0.8)),
+            ("magnitude_spread", (0.1, 0.3)),
+            ("strong_negative", (0.8, 1.0)),
+            ("guidance_probability", (0.0, 0.0)),
+            ("delay_mean_s", (0.3, 1.0)),
+            ("delay_sd_s", (0.1, 0.3)),
+            ("reversal_approval", (0.7, 1.0)),
+            ("goals_to_finish", (1.0, 3.0)),
+        ];
+        Population { ranges: ranges.into_iter().map(|(k, v)| (k.to_owned(), v)).collect() }
+    }
+}
+
+impl Population {
+    /// Replaces the range of one parameter, checking the name and the order of the ends.
+    pub fn set(&mut self, name: &str, lo: f64, hi: f64) -> Result<(), ParamError> {
+        let known = TeacherParams::default().to_spec();
+        if !known.params.0.contains_key(name) {
+            return Err(ParamError::Unknown {
+                plugin: "population".into(),
+                name: name.into(),
+                known: known.params.0.keys().cloned().collect::<Vec<_>>().join(", "),
+            });
+        }
+        if !(lo <= hi) {
+            return Err(ParamError::OutOfRange {
+                plugin: "population".into(),
+                name: name.into(),
+                value: lo,
+                why: format!("the range [{lo}, {hi}] is empty"),
+            });
+        }
+        self.ranges.insert(name.to_owned(), (lo, hi));
+        Ok(())
+    }
+
+    /// Teacher `i` of the population under `seed`, as a plugin spec (validated).
+    pub fn teacher(&self, seed: u64, i: u32) -> Result<PluginSpec, ParamError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(derive(seed, &format!("population-{i}")));
+        let mut spec = PluginSpec::named("oracle");
+        for (name, &(lo, hi)) in &self.ranges {
+            let v = if WHOLE.contains(&name.as_str()) {
+                rng.gen_range(lo.round() as i64..=hi.round() as i64) as f64
+            } else if hi > lo {
+                rng.gen_range(lo..=hi)
+            } else {
+                lo
+            };
+            spec.params.0.insert(name.clone(), v);
+        }
+        TeacherParams::from_spec(&spec)?;
+        Ok(spec)
+    }
+
+    pub fn draw(&self, n: u32, seed: u64) -> Result<Vec<PluginSpec>, ParamError> {
+        (0..n).map(|i| self.teacher(seed, i)).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn draws_are_reproducible_prefix_stable_and_in_range() {
+        let p = Population::default();
+        let a = p.draw(20, 7).unwrap();
+        assert_eq!(a, p.draw(20, 7).unwrap());
+        assert_eq!(a[..10], p.draw(10, 7).unwrap()[..]);
+        assert_ne!(a, p.draw(20, 8).unwrap());
+        for t in &a {
+            let tp = TeacherParams::from_spec(t).unwrap();
+            assert!((0.35..=0.75).contains(&tp.positive_bias));
+            assert!((1..=3).contains(&tp.goals_to_finish));
+        }
+        let mut q = Population::default();
+        assert!(q.set("positve_bias", 0.1, 0.2).is_err());
+        assert!(q.set("positive_bias", 0.5, 0.2).is_err());
+    }
+}

@@ -1,0 +1,8 @@
+//! The `tutelage` binary's library: the command line, experiment planning, the in-memory
+//! runner and the reports. The service cores live in their own crates; this crate wires
+//! them together.
+
+pub mod cli;
+pub mod plan;
+pub mod report;
+pub mod runner;

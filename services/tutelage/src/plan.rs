@@ -1,0 +1,64 @@
+//! From an experiment to its runs, with every plugin checked before anything runs.
+//!
+//! Each plugin validates its own parameters (the registries in the service crates are the
+//! one place for that); this module only builds the run specs and turns a plugin's refusal
+//! into an error that names the line of the experiment file it came from.
+
+use tutelage_environment::EnvironmentCore;
+use tutelage_learner::{make_strategy, QParams};
+use tutelage_schemas::experiment::{Experiment, ExperimentError};
+use tutelage_schemas::spec::ParamError;
+use tutelage_schemas::RunSpec;
+use tutelage_teacher::{Population, TeacherCore};
+
+/// The default experiment: the paper's design, as `deploy/experiments/table1.toml` holds it.
+pub const TABLE1: &str = include_str!("../../../deploy/experiments/table1.toml");
+
+/// Every run of `e`: conditions × teachers × replicates, conditions outermost.
+pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
+    let at = |line: usize| move |err: ParamError| ExperimentError { line, reason: err.to_string() };
+    if e.teacher_model != "oracle" {
+        return Err(ExperimentError {
+            line: e.lines.teacher,
+            reason: format!("unknown teacher model {:?} (known: {})", e.teacher_model, tutelage_teacher::TEACHERS.join(", ")),
+        });
+    }
+    let mut population = Population::default();
+    for (name, (lo, hi)) in &e.population {
+        population.set(name, *lo, *hi).map_err(at(e.lines.teacher))?;
+    }
+    let teachers = population.draw(e.teachers, e.seed).map_err(at(e.lines.teacher))?;
+    let mut runs = Vec::new();
+    for c in &e.conditions {
+        for (i, teacher) in teachers.iter().enumerate() {
+            for r in 0..e.replicates {
+                runs.push(RunSpec {
+                    run: e.run_id(&c.name, i as u32, r),
+                    experiment: e.name.clone(),
+                    condition: c.name.clone(),
+                    seed: e.run_seed(i as u32, r),
+                    teacher_index: i as u32,
+                    environment: e.environment.clone(),
+                    learner: e.learner.clone(),
+                    strategy: c.strategy.clone(),
+                    teacher: teacher.clone(),
+                    protocol: e.protocol.clone(),
+                });
+            }
+        }
+        // Each plugin checks its parameters once per condition, before anything runs.
+        let spec = runs.last().expect("teachers >= 1");
+        EnvironmentCore::new(spec).map_err(|err| ExperimentError { line: e.lines.environment, reason: err.to_string() })?;
+        QParams::from_spec(&spec.learner).map_err(at(e.lines.learner))?;
+        make_strategy(&spec.strategy).map_err(at(c.line))?;
+        TeacherCore::new(spec).map_err(at(e.lines.teacher))?;
+    }
+    Ok(runs)
+}
+
+/// Parses and plans an experiment file's text.
+pub fn load(text: &str) -> Result<(Experiment, Vec<RunSpec>), ExperimentError> {
+    let e = Experiment::parse(text)?;
+    let runs = plan(&e)?;
+    Ok((e, runs))
+}
