@@ -56,6 +56,7 @@ pub struct Lines {
     pub environment: usize,
     pub learner: usize,
     pub teacher: usize,
+    pub credit: usize,
 }
 
 #[derive(Deserialize)]
@@ -86,6 +87,10 @@ struct RawSession {
     max_test_actions: Option<Spanned<u32>>,
     /// Real-time pacing: milliseconds to wait after each action. Absent: lockstep.
     wait_ms: Option<Spanned<u32>>,
+    /// The credit-assignment rule and its parameters.
+    credit: Option<Spanned<String>>,
+    #[serde(default)]
+    credit_params: BTreeMap<String, f64>,
 }
 
 #[derive(Deserialize)]
@@ -169,6 +174,7 @@ impl Experiment {
         };
         let plugin = |p: &RawPlugin| PluginSpec { name: p.name.get_ref().clone(), params: Params(p.params.clone()) };
         let mut protocol = SessionProtocol::default();
+        let mut credit_line = 1;
         if let Some(s) = &raw.session {
             for (field, value) in [(&mut protocol.max_training_actions, &s.max_training_actions), (&mut protocol.max_test_actions, &s.max_test_actions)] {
                 if let Some(v) = value {
@@ -183,6 +189,10 @@ impl Experiment {
                     return Err(err(w.span(), "wait_ms must be at most 60000".into()));
                 }
                 protocol.pacing = Pacing::RealTime { wait_ms: *w.get_ref() };
+            }
+            if let Some(c) = &s.credit {
+                credit_line = line_of(text, c.span());
+                protocol.credit = PluginSpec { name: c.get_ref().clone(), params: Params(s.credit_params.clone()) };
             }
         }
         let mut population = BTreeMap::new();
@@ -211,6 +221,7 @@ impl Experiment {
                 environment: line_of(text, raw.environment.name.span()),
                 learner: raw.learner.as_ref().map_or(1, |l| line_of(text, l.name.span())),
                 teacher: raw.teacher.as_ref().map_or(1, |t| line_of(text, t.model.span())),
+                credit: credit_line,
             },
         })
     }

@@ -1,1 +1,121 @@
-//! placeholder
+//! Every key expression Tutelage uses, built here and nowhere else.
+//!
+//! Per-run traffic lives under `tutelage/run/{run}/…`, one key per kind of message, so a
+//! router's access-control rules can allow a remote teacher to publish `feedback` and read
+//! `obs` of its own run and nothing else. `docs/protocol.md` lists them all.
+
+use crate::ids::RunId;
+use crate::message::Service;
+
+pub const ROOT: &str = "tutelage";
+
+/// The kinds of per-run message, each on its own key.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Topic {
+    /// Environment → everyone: [`crate::Observation`].
+    Obs,
+    /// Teacher (simulated or human) → learner, recorder: [`crate::Feedback`].
+    Feedback,
+    /// Learner → environment, recorder: [`crate::Decision`].
+    Decision,
+    /// Submitter → services: [`crate::ControlMsg`].
+    Control,
+    /// Learner → recorder: [`crate::StrategyChanged`].
+    Event,
+    /// Services → environment: [`crate::Ready`].
+    Ready,
+    /// Recorder → submitter: [`crate::RunStatus`].
+    Status,
+}
+
+impl Topic {
+    pub const ALL: [Topic; 7] =
+        [Topic::Obs, Topic::Feedback, Topic::Decision, Topic::Control, Topic::Event, Topic::Ready, Topic::Status];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Topic::Obs => "obs",
+            Topic::Feedback => "feedback",
+            Topic::Decision => "decision",
+            Topic::Control => "control",
+            Topic::Event => "event",
+            Topic::Ready => "ready",
+            Topic::Status => "status",
+        }
+    }
+}
+
+/// The key of one run's topic: `tutelage/run/{run}/{topic}`.
+pub fn run(run: &RunId, topic: Topic) -> String {
+    format!("{ROOT}/run/{run}/{}", topic.as_str())
+}
+
+/// The topic across all runs: `tutelage/run/*/{topic}`.
+pub fn all_runs(topic: Topic) -> String {
+    format!("{ROOT}/run/*/{}", topic.as_str())
+}
+
+/// Everything of every run: `tutelage/run/**`.
+pub fn everything() -> String {
+    format!("{ROOT}/run/**")
+}
+
+/// Control for every run of a condition: `tutelage/condition/{experiment}/{condition}/control`.
+pub fn condition_control(experiment: &str, condition: &str) -> String {
+    format!("{ROOT}/condition/{experiment}/{condition}/control")
+}
+
+/// Condition control across all conditions.
+pub fn all_condition_control() -> String {
+    format!("{ROOT}/condition/*/*/control")
+}
+
+/// A service instance's liveliness token: `tutelage/alive/{service}/{instance}`.
+pub fn alive(service: Service, instance: &str) -> String {
+    format!("{ROOT}/alive/{}/{instance}", service.as_str())
+}
+
+/// All liveliness tokens.
+pub fn all_alive() -> String {
+    format!("{ROOT}/alive/**")
+}
+
+/// The recorder's queryable for run status: `tutelage/recorder/status/{run}`.
+pub fn status_query(run: &RunId) -> String {
+    format!("{ROOT}/recorder/status/{run}")
+}
+
+pub fn all_status_queries() -> String {
+    format!("{ROOT}/recorder/status/*")
+}
+
+/// The parts of a per-run key, or `None` for a key that is not one.
+pub fn parse_run_key(key: &str) -> Option<(&str, Topic)> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix("/run/")?;
+    let (run, topic) = rest.split_once('/')?;
+    let topic = Topic::ALL.into_iter().find(|t| t.as_str() == topic)?;
+    Some((run, topic))
+}
+
+/// The service and instance of a liveliness key.
+pub fn parse_alive(key: &str) -> Option<(Service, &str)> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix("/alive/")?;
+    let (service, instance) = rest.split_once('/')?;
+    Some((Service::parse(service)?, instance))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_round_trip() {
+        let r = RunId::new("t1.undo.t001.r0").unwrap();
+        for t in Topic::ALL {
+            let k = run(&r, t);
+            assert_eq!(parse_run_key(&k), Some((r.as_str(), t)));
+        }
+        assert_eq!(parse_run_key("tutelage/run/x/nope"), None);
+        assert_eq!(parse_alive(&alive(Service::Learner, "abc")), Some((Service::Learner, "abc")));
+    }
+}

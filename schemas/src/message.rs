@@ -136,7 +136,7 @@ impl Observation {
 
 /// Where a feedback message came from: recorded, and used by the learner to know whether
 /// it must wait for a lockstep answer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 pub enum FeedbackSource {
     /// A simulated teacher model answering in lockstep.
     Simulated,
@@ -184,6 +184,19 @@ pub struct Decision {
     /// The total reward the learner credited to decision `step - 1` (environment reward plus
     /// teacher reward, clamped to [-1, 1]), or `None` when it learned nothing from it.
     pub credited: Option<f64>,
+    /// The feedback events whose rewards were credited at this decision, and to which step.
+    pub credits: Vec<Credit>,
+}
+
+/// One feedback event's reward, credited to one decision.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Credit {
+    /// The feedback message, by its source and sequence number.
+    pub source: FeedbackSource,
+    pub feedback_seq: u64,
+    /// The decision the reward was credited to.
+    pub step: u64,
+    pub reward: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -194,11 +207,20 @@ pub enum Command {
     EndTraining,
 }
 
+/// Which instance of each service plays a run: the instance ids of their liveliness tokens.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Assignment {
+    pub environment: String,
+    pub learner: String,
+    pub teacher: String,
+    pub recorder: String,
+}
+
 /// A message on a run's control key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Control {
-    /// Start a run: every service takes its part of the spec.
-    Start(RunSpec),
+    /// Start a run: each assigned instance takes its part of the spec.
+    Start { spec: RunSpec, assignment: Assignment },
     /// Replace the run's feedback strategy at the next step boundary, keeping the value function.
     SetStrategy { strategy: PluginSpec },
 }
@@ -220,4 +242,60 @@ pub struct StrategyChanged {
     pub step: u64,
     pub from: String,
     pub to: PluginSpec,
+}
+
+/// The four kinds of service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Service {
+    Environment,
+    Learner,
+    Teacher,
+    Recorder,
+}
+
+impl Service {
+    pub const ALL: [Service; 4] = [Service::Environment, Service::Learner, Service::Teacher, Service::Recorder];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Service::Environment => "environment",
+            Service::Learner => "learner",
+            Service::Teacher => "teacher",
+            Service::Recorder => "recorder",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Service> {
+        Service::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+}
+
+/// A service has taken its part of a run and subscribed to its keys: the environment waits
+/// for the learner, the teacher and the recorder before it publishes the first observation.
+/// A handshake, not part of the run's record: it carries no sequence number.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Ready {
+    pub run: RunId,
+    pub service: Service,
+    pub instance: String,
+}
+
+/// The recorder's answer to "is run R complete?".
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunStatus {
+    pub run: RunId,
+    pub state: RunState,
+    /// Steps written so far.
+    pub steps: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum RunState {
+    /// Not known to this recorder.
+    Unknown,
+    Running,
+    /// Every message arrived; the session's rows are written.
+    Complete { test_success: bool, test_actions: u32 },
+    /// The session finished but sequence numbers are missing: the run is not complete.
+    Gap { missing: String },
 }

@@ -131,11 +131,20 @@ pub struct SessionProtocol {
     /// The test episode fails when it has not reached the goal after this many actions.
     pub max_test_actions: u32,
     pub pacing: Pacing,
+    /// The credit-assignment rule for feedback in real time (`last-action`, `delay-window`).
+    /// In lockstep every reward answers one observation, so it is credited to the action that
+    /// led there whatever the rule.
+    pub credit: PluginSpec,
 }
 
 impl Default for SessionProtocol {
     fn default() -> Self {
-        SessionProtocol { max_training_actions: 2000, max_test_actions: 100, pacing: Pacing::Lockstep }
+        SessionProtocol {
+            max_training_actions: 2000,
+            max_test_actions: 100,
+            pacing: Pacing::Lockstep,
+            credit: PluginSpec::named("last-action"),
+        }
     }
 }
 

@@ -1,1 +1,194 @@
-//! placeholder
+//! Validation of everything that arrives from the bus, with typed reasons.
+//!
+//! Decoding calls [`Validate::validate`], so a service never sees a message that breaks
+//! these rules. Rules that need a service's state (is this run known here?) use the same
+//! error type, [`Invalid`], so every rejection is counted and logged the same way.
+
+use crate::message::*;
+use crate::spec::RunSpec;
+
+/// Why an inbound message was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Invalid {
+    #[error("empty payload")]
+    Empty,
+    #[error("wire version {got}, expected {expected}")]
+    WireVersion { got: u8, expected: u8 },
+    #[error("malformed: {0}")]
+    Malformed(String),
+    #[error("{what} too large: {len} > {max}")]
+    TooLarge { what: &'static str, len: usize, max: usize },
+    #[error("reward {0} is not a finite number in [-1, 1]")]
+    Reward(f64),
+    #[error("unknown run {0}")]
+    UnknownRun(String),
+    #[error("message for run {msg} on the key of run {key}")]
+    WrongKey { key: String, msg: String },
+    #[error("unexpected encoding {0:?}")]
+    Encoding(String),
+    #[error("{0}")]
+    Refused(String),
+}
+
+/// Limits on sizes, so one message cannot make a service allocate without bound.
+pub const MAX_ACTIONS: usize = 256;
+pub const MAX_NAME: usize = 64;
+pub const MAX_PARAMS: usize = 64;
+
+/// A reward must be a finite number in [-1, 1].
+pub fn reward(r: f64) -> Result<f64, Invalid> {
+    if r.is_finite() && (-1.0..=1.0).contains(&r) {
+        Ok(r)
+    } else {
+        Err(Invalid::Reward(r))
+    }
+}
+
+fn name(what: &'static str, s: &str) -> Result<(), Invalid> {
+    if s.len() > MAX_NAME {
+        return Err(Invalid::TooLarge { what, len: s.len(), max: MAX_NAME });
+    }
+    Ok(())
+}
+
+/// What every inbound message is checked against, whatever service receives it.
+pub trait Validate {
+    fn run(&self) -> &crate::RunId;
+    fn validate(&self) -> Result<(), Invalid>;
+}
+
+impl Validate for Observation {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        if self.actions.len() > MAX_ACTIONS {
+            return Err(Invalid::TooLarge { what: "actions", len: self.actions.len(), max: MAX_ACTIONS });
+        }
+        if let Some(t) = &self.transition {
+            if !t.env_reward.is_finite() {
+                return Err(Invalid::Reward(t.env_reward));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Validate for Feedback {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        if let Some(r) = self.reward {
+            reward(r)?;
+        }
+        Ok(())
+    }
+}
+
+impl Validate for Decision {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        name("strategy name", &self.strategy)?;
+        if let Some(c) = self.credited {
+            reward(c)?;
+        }
+        if self.credits.len() > MAX_ACTIONS {
+            return Err(Invalid::TooLarge { what: "credits", len: self.credits.len(), max: MAX_ACTIONS });
+        }
+        self.credits.iter().try_for_each(|c| reward(c.reward).map(|_| ()))
+    }
+}
+
+fn spec(s: &crate::spec::PluginSpec) -> Result<(), Invalid> {
+    name("plugin name", &s.name)?;
+    if s.params.0.len() > MAX_PARAMS {
+        return Err(Invalid::TooLarge { what: "parameters", len: s.params.0.len(), max: MAX_PARAMS });
+    }
+    s.params.0.iter().try_for_each(|(k, v)| {
+        name("parameter name", k)?;
+        if v.is_finite() {
+            Ok(())
+        } else {
+            Err(Invalid::Refused(format!("parameter {k} = {v} is not finite")))
+        }
+    })
+}
+
+fn run_spec(r: &RunSpec) -> Result<(), Invalid> {
+    name("experiment name", &r.experiment)?;
+    name("condition name", &r.condition)?;
+    [&r.environment, &r.learner, &r.strategy, &r.teacher].into_iter().try_for_each(spec)
+}
+
+impl Validate for ControlMsg {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        match &self.control {
+            Control::Start { spec: s, assignment } => {
+                if s.run != self.run {
+                    return Err(Invalid::WrongKey { key: self.run.to_string(), msg: s.run.to_string() });
+                }
+                for i in [&assignment.environment, &assignment.learner, &assignment.teacher, &assignment.recorder] {
+                    name("instance id", i)?;
+                }
+                run_spec(s)
+            }
+            Control::SetStrategy { strategy } => spec(strategy),
+        }
+    }
+}
+
+impl Validate for StrategyChanged {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        name("strategy name", &self.from)?;
+        spec(&self.to)
+    }
+}
+
+impl Validate for Ready {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        name("instance id", &self.instance)
+    }
+}
+
+impl Validate for RunStatus {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        Ok(())
+    }
+}
+
+/// A message arrived on `key_run`'s key: it must be about that run.
+pub fn on_key<T: Validate>(key_run: &str, msg: T) -> Result<T, Invalid> {
+    if msg.run().as_str() == key_run {
+        Ok(msg)
+    } else {
+        Err(Invalid::WrongKey { key: key_run.to_owned(), msg: msg.run().to_string() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rewards() {
+        assert!(reward(1.0).is_ok() && reward(-1.0).is_ok() && reward(0.0).is_ok());
+        for bad in [f64::NAN, f64::INFINITY, -1.0001, 2.0] {
+            assert!(reward(bad).is_err(), "{bad}");
+        }
+    }
+}

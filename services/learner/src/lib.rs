@@ -6,9 +6,11 @@
 //! [`LearnerCore`] turns observations and feedback into decisions, with no bus inside.
 
 pub mod core;
+pub mod credit;
 pub mod qtable;
 pub mod strategy;
 
-pub use crate::core::{LearnerCore, LearnerError};
+pub use crate::core::{Inbound, LearnerCore, LearnerError};
+pub use credit::{make_credit, CreditAssignment, CREDIT_RULES};
 pub use qtable::{QParams, QTable, Update};
 pub use strategy::{make_strategy, Cycle, FeedbackStrategy, STRATEGIES};

@@ -26,7 +26,7 @@ pub struct StepRow {
     pub next_state: Option<StateIndex>,
     pub outcome: Option<Outcome>,
     pub env_reward: Option<f64>,
-    /// The lockstep teacher's reward for this action (`None`: silence or not asked).
+    /// The teachers' rewards credited to this action, summed (`None`: none was).
     pub teacher_reward: Option<f64>,
     /// The total reward the learner credited to this action.
     pub credited: Option<f64>,
@@ -43,8 +43,6 @@ pub struct FeedbackRow {
     pub end_training: bool,
     pub source: FeedbackSource,
     pub sent_at_us: u64,
-    /// The decision its reward was credited to (lockstep: the one before `step`).
-    pub credited_step: Option<u64>,
 }
 
 #[derive(Debug, Default)]
@@ -90,6 +88,8 @@ pub struct RunRecord {
     rows: BTreeMap<u64, Partial>,
     pub feedback: Vec<FeedbackRow>,
     pub strategy_changes: Vec<StrategyChanged>,
+    /// Which step each feedback message's reward was credited to, from the learner's decisions.
+    credits: BTreeMap<(FeedbackSource, u64), u64>,
     pub finished: Option<(bool, u32)>,
     /// The step of the observation that finished the session.
     final_step: Option<u64>,
@@ -127,15 +127,16 @@ impl RunRecord {
                 self.rows.entry(d.step - 1).or_default().credited = Some(c);
             }
         }
+        for c in &d.credits {
+            let row = self.rows.entry(c.step).or_default();
+            row.teacher_reward = Some(row.teacher_reward.unwrap_or(0.0) + c.reward);
+            self.credits.insert((c.source, c.feedback_seq), c.step);
+        }
     }
 
     pub fn feedback(&mut self, f: &Feedback) {
-        self.teacher_seq.see(f.seq);
-        let credited_step = (f.reward.is_some() && f.step > 0).then(|| f.step - 1);
-        if let (Some(r), Some(k)) = (f.reward, credited_step) {
-            if f.source == FeedbackSource::Simulated {
-                self.rows.entry(k).or_default().teacher_reward = Some(r);
-            }
+        if f.source == FeedbackSource::Simulated {
+            self.teacher_seq.see(f.seq);
         }
         self.feedback.push(FeedbackRow {
             seq: f.seq,
@@ -145,8 +146,12 @@ impl RunRecord {
             end_training: f.end_training,
             source: f.source,
             sent_at_us: f.sent_at_us,
-            credited_step,
         });
+    }
+
+    /// The step each feedback message's reward was credited to, by (source, seq).
+    pub fn credited_step(&self, source: FeedbackSource, seq: u64) -> Option<u64> {
+        self.credits.get(&(source, seq)).copied()
     }
 
     pub fn strategy_changed(&mut self, s: &StrategyChanged) {

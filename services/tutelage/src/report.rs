@@ -21,7 +21,7 @@ pub fn first_quarter_positive_share(r: &RunResult) -> Option<f64> {
         .record
         .feedback
         .iter()
-        .filter(|f| f.credited_step.is_some_and(|k| k < quarter))
+        .filter(|f| r.record.credited_step(f.source, f.seq).is_some_and(|k| k < quarter))
         .filter_map(|f| f.reward)
         .collect();
     (!rewards.is_empty()).then(|| rewards.iter().filter(|r| **r > 0.0).count() as f64 / rewards.len() as f64)

@@ -7,7 +7,7 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use tutelage_environment::{EnvError, EnvironmentCore};
-use tutelage_learner::{LearnerCore, LearnerError};
+use tutelage_learner::{Inbound, LearnerCore, LearnerError};
 use tutelage_recorder::{Measures, RunRecord};
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::{Observation, RunSpec};
@@ -53,8 +53,9 @@ pub fn run_session_with(
         if let Some(s) = swap(&obs) {
             learner.set_strategy(&s).map_err(|source| RunError::Learner { run: run(), source })?;
         }
+        let inbound: Vec<Inbound> = feedback.into_iter().map(|feedback| Inbound { feedback, received_us: 0 }).collect();
         let (decision, changed) =
-            learner.decide(&obs, feedback.as_ref()).map_err(|source| RunError::Learner { run: run(), source })?;
+            learner.decide(&obs, &inbound, 0).map_err(|source| RunError::Learner { run: run(), source })?;
         if let Some(c) = changed {
             record.strategy_changed(&c);
         }
