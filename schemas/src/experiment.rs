@@ -233,9 +233,9 @@ impl Experiment {
     }
 
     /// The seed of one session: the same for every condition, so conditions differ only in
-    /// their strategy.
+    /// their strategy. 63 bits, so that SQLite stores it as it is.
     pub fn run_seed(&self, teacher: u32, replicate: u32) -> u64 {
-        crate::seed::derive(self.seed, &format!("run-{teacher}-{replicate}"))
+        crate::seed::derive(self.seed, &format!("run-{teacher}-{replicate}")) & (i64::MAX as u64)
     }
 }
 

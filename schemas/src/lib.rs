@@ -17,4 +17,4 @@ pub mod validate;
 
 pub use ids::{ActionId, ObjectId, RunId, StateIndex};
 pub use message::*;
-pub use spec::{Params, PluginSpec, RunSpec, SessionProtocol};
+pub use spec::{Pacing, Params, PluginSpec, RunSpec, SessionProtocol};

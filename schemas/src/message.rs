@@ -295,7 +295,29 @@ pub enum RunState {
     Unknown,
     Running,
     /// Every message arrived; the session's rows are written.
-    Complete { test_success: bool, test_actions: u32 },
+    Complete { measures: Measures },
     /// The session finished but sequence numbers are missing: the run is not complete.
     Gap { missing: String },
+}
+
+/// The paper's per-session measures (Table I) over the training phase, and the test score.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Measures {
+    /// Distinct states in which the agent took a training action.
+    pub unique_states: u32,
+    /// Training episodes that ended in a disaster.
+    pub failures: u32,
+    /// Disasters before the first goal (all of them when the goal was never reached).
+    pub failures_before_goal: u32,
+    /// Actions up to and including the one that first reached the goal; `None` if never.
+    pub actions_to_goal: Option<u32>,
+    /// Training actions.
+    pub actions: u32,
+    pub goals: u32,
+    /// The test episode: success, and its number of actions.
+    pub test_success: bool,
+    pub test_actions: u32,
+    /// The share of positive rewards among the teacher's rewards credited to the first
+    /// quarter of the training actions (the paper's Fig. 3).
+    pub first_quarter_positive: Option<f64>,
 }

@@ -169,10 +169,55 @@ impl RunRecord {
             && (0..last).all(|k| self.rows.get(&k).is_some_and(|r| r.command.is_some() && r.state.is_some()))
     }
 
+    /// The number of leading steps whose rows are final: decision `k`'s row is final once
+    /// decision `k + 1` has arrived (it carries the credit) or observation `k + 1` ended the
+    /// session. Rewards credited late to older steps go to the credits, not to the rows.
+    pub fn final_prefix(&self) -> u64 {
+        let mut k = 0;
+        loop {
+            let here = self.rows.get(&k).is_some_and(|r| r.command.is_some() && r.state.is_some());
+            let next = self.rows.get(&(k + 1)).is_some_and(|r| r.state.is_some() && (r.command.is_some() || self.final_step == Some(k + 1)));
+            if !(here && next) {
+                return k;
+            }
+            k += 1;
+        }
+    }
+
+    /// The step of the observation that finished the session, once it has arrived.
+    pub fn final_step(&self) -> Option<u64> {
+        self.final_step
+    }
+
+    /// What is missing for the run to be complete, in words.
+    pub fn missing(&self) -> String {
+        let mut parts = Vec::new();
+        for (name, t) in [("environment", &self.environment_seq), ("learner", &self.learner_seq), ("teacher", &self.teacher_seq)] {
+            let g = t.gaps();
+            if !g.is_empty() {
+                parts.push(format!("{name} seq {g:?}"));
+            }
+        }
+        if let Some(last) = self.final_step {
+            let absent: Vec<u64> = (0..last).filter(|k| !self.rows.get(k).is_some_and(|r| r.command.is_some() && r.state.is_some())).collect();
+            if !absent.is_empty() {
+                parts.push(format!("steps {absent:?}"));
+            }
+        } else {
+            parts.push("the final observation".into());
+        }
+        parts.join("; ")
+    }
+
     /// The decisions of the session, in order (the final observation asks for none).
     pub fn steps(&self) -> Vec<StepRow> {
+        self.steps_in(0, u64::MAX)
+    }
+
+    /// The decisions `from..to` that have all their parts.
+    pub fn steps_in(&self, from: u64, to: u64) -> Vec<StepRow> {
         self.rows
-            .iter()
+            .range(from..to)
             .filter(|(k, _)| self.final_step.map_or(true, |f| **k < f))
             .filter_map(|(k, r)| {
                 let (action, chosen_by) = match r.command? {

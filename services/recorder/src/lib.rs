@@ -2,11 +2,16 @@
 //!
 //! [`assemble`] turns a run's messages, in whatever order they arrive, into step rows and
 //! feedback events, and knows when a run is complete (every publisher's sequence gap-free).
-//! [`measures`] computes the paper's per-session measures from step rows (the SQL views
-//! compute the same from the database).
+//! [`measures`] computes the paper's per-session measures from a record (the SQL views
+//! compute the same from the database). [`core`] decides what to write and when a run is
+//! complete; [`store`] writes it, behind the [`Store`] trait, to SQLite.
 
 pub mod assemble;
+pub mod core;
+pub mod store;
 pub mod measures;
 
 pub use assemble::{FeedbackRow, RunRecord, StepRow};
-pub use measures::Measures;
+pub use measures::measures;
+pub use crate::core::{RecorderCore, Row};
+pub use store::{SqliteStore, Store, StoreError};

@@ -3,7 +3,10 @@
 //! Each subcommand parses its arguments here and calls into the library; nothing here is
 //! logic that a test would want to reach.
 
-use crate::{plan, report, runner};
+use crate::bus::{shutdown_signal, Bus, BusOptions, DEFAULT_HUB};
+use crate::submit::StrategyTarget;
+use crate::up::{is_listening, Services};
+use crate::{plan, report, runner, serve, submit};
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -12,7 +15,7 @@ use tutelage_environment::graph::StateGraph;
 use tutelage_environment::kitchen::Kitchen;
 use tutelage_environment::Model;
 use tutelage_schemas::experiment::Experiment;
-use tutelage_schemas::Outcome;
+use tutelage_schemas::{Outcome, PluginSpec, RunId};
 
 #[derive(Parser)]
 #[command(name = "tutelage", version, about = "Interactive reinforcement-learning experiments with human and simulated teachers")]
@@ -43,6 +46,58 @@ enum Command {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// Run the environment service.
+    Environment {
+        #[command(flatten)]
+        bus: BusOptions,
+    },
+    /// Run the learner service.
+    Learner {
+        #[command(flatten)]
+        bus: BusOptions,
+    },
+    /// Run the teacher service (simulated teachers).
+    Teacher {
+        #[command(flatten)]
+        bus: BusOptions,
+    },
+    /// Run the recorder service, writing every run to a SQLite file.
+    Recorder {
+        #[command(flatten)]
+        bus: BusOptions,
+        #[arg(long, default_value = "tutelage.db")]
+        db: PathBuf,
+    },
+    /// Start the four services as separate processes on loopback, until SIGINT or SIGTERM.
+    Up {
+        /// Where the recorder listens and the others (and `tutelage experiment`) connect.
+        #[arg(long, default_value = DEFAULT_HUB)]
+        listen: String,
+        #[arg(long, default_value = "tutelage.db")]
+        db: PathBuf,
+    },
+    /// Run an experiment file on the services: the running ones at --connect, or, when none
+    /// answer there, four started for it. Prints each condition's summary.
+    Experiment {
+        file: PathBuf,
+        /// Where running services are found.
+        #[arg(long, default_value = DEFAULT_HUB)]
+        connect: String,
+        /// The database, when the services are started for this experiment.
+        #[arg(long, default_value = "tutelage.db")]
+        db: PathBuf,
+        /// Sessions played at once.
+        #[arg(long, default_value_t = 16)]
+        window: usize,
+        /// Override the file's number of teachers per condition.
+        #[arg(long)]
+        teachers: Option<u32>,
+    },
+    /// Change the feedback strategy of running learners.
+    Strategy {
+        #[command(subcommand)]
+        what: StrategyCommand,
+    },
     /// Play one session of an experiment in this process and print every step.
     Trace {
         #[arg(long)]
@@ -56,6 +111,31 @@ enum Command {
 }
 
 #[derive(Subcommand)]
+enum StrategyCommand {
+    /// `tutelage strategy set --run R undo`, or `--experiment E --condition C undo`: the change
+    /// takes effect at the run's next decision and keeps its value function.
+    Set {
+        #[arg(long, conflicts_with_all = ["experiment", "condition"])]
+        run: Option<String>,
+        #[arg(long, requires = "condition")]
+        experiment: Option<String>,
+        #[arg(long, requires = "experiment")]
+        condition: Option<String>,
+        strategy: String,
+        /// A strategy parameter, name=value (repeatable).
+        #[arg(long = "param", value_parser = parse_param)]
+        params: Vec<(String, f64)>,
+        #[arg(long, default_value = DEFAULT_HUB)]
+        connect: String,
+    },
+}
+
+fn parse_param(s: &str) -> Result<(String, f64), String> {
+    let (k, v) = s.split_once('=').ok_or("expected name=value")?;
+    Ok((k.to_owned(), v.parse().map_err(|e| format!("{v}: {e}"))?))
+}
+
+#[derive(Subcommand)]
 enum KitchenCommand {
     /// State counts, actions per state, and the shortest successful sequence.
     Stats,
@@ -63,7 +143,27 @@ enum KitchenCommand {
 
 pub fn main() -> Result<()> {
     let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_target(false)
+        .init();
     match cli.command {
+        Command::Environment { bus } => service(bus, "environment", |b| async move { Ok(serve::environment::run(b).await?) }),
+        Command::Learner { bus } => service(bus, "learner", |b| async move { Ok(serve::learner::run(b).await?) }),
+        Command::Teacher { bus } => service(bus, "teacher", |b| async move { Ok(serve::teacher::run(b).await?) }),
+        Command::Recorder { bus, db } => service(bus, "recorder", |b| async move { Ok(serve::recorder::run(b, db).await?) }),
+        Command::Up { listen, db } => runtime()?.block_on(up(listen, db)),
+        Command::Experiment { file, connect, db, window, teachers } => {
+            runtime()?.block_on(experiment(file, connect, db, window, teachers))
+        }
+        Command::Strategy { what: StrategyCommand::Set { run, experiment, condition, strategy, params, connect } } => {
+            runtime()?.block_on(strategy_set(run, experiment, condition, strategy, params, connect))
+        }
         Command::Kitchen { what: KitchenCommand::Stats } => kitchen_stats(),
         Command::Simulate { teachers, seed, experiment, threads } => simulate(teachers, seed, experiment, threads),
         Command::Trace { experiment, run, limit } => trace(experiment, &run, limit),
@@ -116,7 +216,8 @@ fn simulate(teachers: Option<u32>, seed: Option<u64>, experiment: Option<PathBuf
     let secs = t0.elapsed().as_secs_f64();
     eprintln!("  {steps} steps in {secs:.2} s ({:.0} steps/s)", steps as f64 / secs);
     let conditions: Vec<String> = e.conditions.iter().map(|c| c.name.clone()).collect();
-    print!("{}", report::summary(&results, &conditions));
+    let sessions: Vec<_> = results.iter().map(|r| (r.spec.condition.clone(), r.measures)).collect();
+    print!("{}", report::summary(&sessions, &conditions));
     Ok(())
 }
 
@@ -142,5 +243,126 @@ fn trace(experiment: Option<PathBuf>, run: &str, limit: usize) -> Result<()> {
         );
     }
     println!("{:?}", result.measures);
+    Ok(())
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+}
+
+/// Runs one service until it is asked to stop. A service started without endpoints listens on
+/// a free loopback port.
+fn service<F, Fut>(mut opts: BusOptions, name: &'static str, body: F) -> Result<()>
+where
+    F: FnOnce(Bus) -> Fut,
+    Fut: std::future::Future<Output = Result<()>>,
+{
+    runtime()?.block_on(async move {
+        if opts.listen.is_empty() && !opts.client {
+            opts.listen.push(crate::bus::free_loopback_endpoint()?);
+        }
+        let bus = Bus::open(&opts, name).await?;
+        tracing::info!(service = name, instance = %bus.instance, listen = ?opts.listen, connect = ?opts.connect, "joined the bus");
+        body(bus.clone()).await?;
+        bus.session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+        Ok(())
+    })
+}
+
+async fn up(listen: String, db: PathBuf) -> Result<()> {
+    anyhow::ensure!(!is_listening(&listen), "something already listens on {listen}: are the services up already?");
+    let mut services = Services::spawn(Some(listen.clone()), &db).await?;
+    let bus = Bus::open(&BusOptions { connect: vec![listen.clone()], ..Default::default() }, "up").await?;
+    services.wait_ready(&bus.session, std::time::Duration::from_secs(30)).await?;
+    eprintln!("tutelage: the four services are up; the hub is {listen}, the database {}", db.display());
+    eprintln!("tutelage: run an experiment with `tutelage experiment FILE`; stop with Ctrl-C");
+    tokio::select! {
+        _ = shutdown_signal() => {}
+        name = services.any_exit() => eprintln!("tutelage: the {name} exited; stopping the others"),
+    }
+    drop(bus);
+    services.stop().await;
+    Ok(())
+}
+
+async fn experiment(file: PathBuf, connect: String, db: PathBuf, window: usize, teachers: Option<u32>) -> Result<()> {
+    let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    let mut e = Experiment::parse(&text).with_context(|| format!("{} is refused", file.display()))?;
+    if let Some(t) = teachers {
+        anyhow::ensure!(t >= 1, "--teachers must be at least 1");
+        e.teachers = t;
+    }
+    let runs = plan::plan(&e).with_context(|| format!("{} is refused", file.display()))?;
+    let (services, hub) = if is_listening(&connect) {
+        eprintln!("tutelage: using the services at {connect}");
+        (None, connect)
+    } else {
+        eprintln!("tutelage: no services at {connect}; starting four for this experiment (database {})", db.display());
+        let s = Services::spawn(None, &db).await?;
+        let hub = s.hub.clone();
+        (Some(s), hub)
+    };
+    let bus = Bus::open(&BusOptions { connect: vec![hub], listen: vec![crate::bus::free_loopback_endpoint()?], ..Default::default() }, "experiment").await?;
+    let result = async {
+        if let Some(s) = &services {
+            s.wait_ready(&bus.session, std::time::Duration::from_secs(30)).await?;
+        } else {
+            wait_for_instances(&bus).await?;
+        }
+        eprintln!("{}: {} conditions x {} teachers x {} replicates = {} sessions", e.name, e.conditions.len(), e.teachers, e.replicates, runs.len());
+        let t0 = Instant::now();
+        let results = submit::run_all(&bus, &runs, window, true, std::time::Duration::from_secs(120)).await?;
+        let steps: u64 = results.iter().map(|(_, m)| u64::from(m.actions + m.test_actions)).sum();
+        eprintln!("  {} sessions, {steps} actions recorded in {:.1} s", results.len(), t0.elapsed().as_secs_f64());
+        anyhow::Ok(results)
+    }
+    .await;
+    if let Some(s) = services {
+        s.stop().await;
+    }
+    let results = result?;
+    let conditions: Vec<String> = e.conditions.iter().map(|c| c.name.clone()).collect();
+    let sessions: Vec<_> = results.iter().map(|(s, m)| (s.condition.clone(), *m)).collect();
+    print!("{}", report::summary(&sessions, &conditions));
+    Ok(())
+}
+
+/// Waits a little for the services' liveliness tokens to reach a fresh session.
+async fn wait_for_instances(bus: &Bus) -> Result<()> {
+    let t0 = Instant::now();
+    loop {
+        match submit::instances(bus).await {
+            Ok(_) => return Ok(()),
+            Err(e) if t0.elapsed() > std::time::Duration::from_secs(10) => return Err(e.into()),
+            Err(_) => tokio::time::sleep(std::time::Duration::from_millis(200)).await,
+        }
+    }
+}
+
+async fn strategy_set(
+    run: Option<String>,
+    experiment: Option<String>,
+    condition: Option<String>,
+    strategy: String,
+    params: Vec<(String, f64)>,
+    connect: String,
+) -> Result<()> {
+    let mut spec = PluginSpec::named(&strategy);
+    for (k, v) in params {
+        spec = spec.with(&k, v);
+    }
+    tutelage_learner::make_strategy(&spec).context("the strategy is refused")?;
+    let target = match (run, experiment, condition) {
+        (Some(r), _, _) => StrategyTarget::Run(RunId::new(r)?),
+        (None, Some(experiment), Some(condition)) => StrategyTarget::Condition { experiment, condition },
+        _ => anyhow::bail!("name a run (--run) or a condition (--experiment and --condition)"),
+    };
+    let bus = Bus::open(&BusOptions { connect: vec![connect], listen: vec![crate::bus::free_loopback_endpoint()?], ..Default::default() }, "cli").await?;
+    wait_for_instances(&bus).await?;
+    submit::set_strategy(&bus, target, spec).await?;
+    // Give the message time to leave before the session closes.
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    bus.session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+    eprintln!("tutelage: strategy change sent");
     Ok(())
 }

@@ -2,7 +2,11 @@
 //! runner and the reports. The service cores live in their own crates; this crate wires
 //! them together.
 
+pub mod bus;
 pub mod cli;
 pub mod plan;
 pub mod report;
 pub mod runner;
+pub mod serve;
+pub mod submit;
+pub mod up;

@@ -1,7 +1,7 @@
 //! Per-condition summaries of finished sessions, as the terminal shows them.
 
-use crate::runner::RunResult;
 use std::fmt::Write;
+use tutelage_schemas::Measures;
 
 /// Mean and sample standard deviation.
 pub fn mean_sd(xs: &[f64]) -> (f64, f64) {
@@ -14,49 +14,37 @@ pub fn mean_sd(xs: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
-/// The share of positive rewards among the teacher's rewards in the first quarter of training.
-pub fn first_quarter_positive_share(r: &RunResult) -> Option<f64> {
-    let quarter = (u64::from(r.measures.actions) + 3) / 4;
-    let rewards: Vec<f64> = r
-        .record
-        .feedback
-        .iter()
-        .filter(|f| r.record.credited_step(f.source, f.seq).is_some_and(|k| k < quarter))
-        .filter_map(|f| f.reward)
-        .collect();
-    (!rewards.is_empty()).then(|| rewards.iter().filter(|r| **r > 0.0).count() as f64 / rewards.len() as f64)
-}
-
 /// One line per condition: the means (± sd) of the five measures of Table I and the test score.
-pub fn summary(results: &[RunResult], conditions: &[String]) -> String {
+/// `sessions` pairs each session's condition with its measures.
+pub fn summary(sessions: &[(String, Measures)], conditions: &[String]) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:<12} {:>4} {:>13} {:>12} {:>13} {:>16} {:>15} {:>9} {:>11} {:>9}",
+        "{:<12} {:>4} {:>13} {:>12} {:>13} {:>17} {:>15} {:>8} {:>12} {:>8}",
         "condition", "n", "# states", "# F", "# F before G", "# actions to G", "# actions", "test ok", "test acts", "+ in Q1"
     );
     for c in conditions {
-        let rs: Vec<&RunResult> = results.iter().filter(|r| &r.spec.condition == c).collect();
-        let col = |f: &dyn Fn(&RunResult) -> f64| {
-            let (m, sd) = mean_sd(&rs.iter().map(|r| f(r)).collect::<Vec<_>>());
+        let ms: Vec<&Measures> = sessions.iter().filter(|(k, _)| k == c).map(|(_, m)| m).collect();
+        let col = |f: &dyn Fn(&Measures) -> f64| {
+            let (m, sd) = mean_sd(&ms.iter().map(|r| f(r)).collect::<Vec<_>>());
             format!("{m:.2} ±{sd:.1}")
         };
-        let reached: Vec<f64> = rs.iter().filter_map(|r| r.measures.actions_to_goal.map(f64::from)).collect();
+        let reached: Vec<f64> = ms.iter().filter_map(|m| m.actions_to_goal.map(f64::from)).collect();
         let (g, gsd) = mean_sd(&reached);
-        let ok = rs.iter().filter(|r| r.measures.test_success).count();
-        let pos: Vec<f64> = rs.iter().filter_map(|r| first_quarter_positive_share(r)).collect();
+        let ok = ms.iter().filter(|m| m.test_success).count();
+        let pos: Vec<f64> = ms.iter().filter_map(|m| m.first_quarter_positive).collect();
         let _ = writeln!(
             out,
-            "{:<12} {:>4} {:>13} {:>12} {:>13} {:>16} {:>15} {:>9} {:>11} {:>8.1}%",
+            "{:<12} {:>4} {:>13} {:>12} {:>13} {:>17} {:>15} {:>8} {:>12} {:>7.1}%",
             c,
-            rs.len(),
-            col(&|r| f64::from(r.measures.unique_states)),
-            col(&|r| f64::from(r.measures.failures)),
-            col(&|r| f64::from(r.measures.failures_before_goal)),
+            ms.len(),
+            col(&|m| f64::from(m.unique_states)),
+            col(&|m| f64::from(m.failures)),
+            col(&|m| f64::from(m.failures_before_goal)),
             format!("{g:.2} ±{gsd:.1} ({})", reached.len()),
-            col(&|r| f64::from(r.measures.actions)),
-            format!("{ok}/{}", rs.len()),
-            col(&|r| f64::from(r.measures.test_actions)),
+            col(&|m| f64::from(m.actions)),
+            format!("{ok}/{}", ms.len()),
+            col(&|m| f64::from(m.test_actions)),
             100.0 * mean_sd(&pos).0,
         );
     }

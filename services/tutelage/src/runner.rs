@@ -8,7 +8,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use tutelage_environment::{EnvError, EnvironmentCore};
 use tutelage_learner::{Inbound, LearnerCore, LearnerError};
-use tutelage_recorder::{Measures, RunRecord};
+use tutelage_recorder::{measures, RunRecord};
+use tutelage_schemas::Measures;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::{Observation, RunSpec};
 use tutelage_teacher::TeacherCore;
@@ -63,8 +64,7 @@ pub fn run_session_with(
         record.decision(&d);
         obs = env.on_decision(&d).map_err(|source| RunError::Environment { run: run(), source })?;
     }
-    let test = record.finished.ok_or_else(|| RunError::Unfinished(run()))?;
-    let measures = Measures::of(&record.steps(), test);
+    let measures = measures(&record).ok_or_else(|| RunError::Unfinished(run()))?;
     Ok(RunResult { spec: spec.clone(), record, measures })
 }
 
@@ -151,7 +151,7 @@ mod tests {
     fn the_default_population_gives_about_seventy_percent_positive_rewards_in_the_first_quarter() {
         let runs: Vec<RunSpec> = table1(97, 7).into_iter().filter(|r| r.condition == "baseline").collect();
         let results = run_all(&runs, 2, false).unwrap();
-        let shares: Vec<f64> = results.iter().filter_map(crate::report::first_quarter_positive_share).collect();
+        let shares: Vec<f64> = results.iter().filter_map(|r| r.measures.first_quarter_positive).collect();
         let (mean, sd) = crate::report::mean_sd(&shares);
         assert!((mean - 0.698).abs() <= 0.05, "mean positive share {mean:.3} (sd {sd:.3})");
     }

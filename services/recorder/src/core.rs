@@ -1,0 +1,213 @@
+//! The recorder's core: messages in, rows to write out, with no database inside.
+//!
+//! It keeps each run's [`RunRecord`] while the run is live, hands the writer every step row as
+//! soon as it is final (so the database follows the run closely), and decides when a run is
+//! complete: the session finished and every publisher's sequence is gap-free. A finished
+//! session with a gap is reported as such after a grace period, never marked complete.
+
+use crate::assemble::{FeedbackRow, RunRecord, StepRow};
+use crate::measures::measures;
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+use tutelage_environment::{make_model, Model};
+use tutelage_schemas::spec::ParamError;
+use tutelage_schemas::{
+    Credit, Decision, Feedback, Observation, Outcome, Phase, RunId, RunSpec, RunState, RunStatus, StrategyChanged,
+};
+
+/// How long a finished session may wait for stragglers before a gap is reported.
+pub const GAP_GRACE_US: u64 = 3_000_000;
+
+/// One row for the store to write.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Row {
+    Experiment { name: String, at_us: u64 },
+    Run { spec: RunSpec, started_us: u64 },
+    Step { run: RunId, step: StepRow, action_name: Option<String> },
+    Episode { run: RunId, episode: u32, phase: Phase, outcome: String, first_step: u64, last_step: u64, actions: u64 },
+    Feedback { run: RunId, feedback: FeedbackRow, received_us: u64 },
+    Credit { run: RunId, credit: Credit, credited_at: u64 },
+    StrategyChange { run: RunId, change: StrategyChanged, received_us: u64 },
+    Finished { run: RunId, state: RunState, finished_us: u64 },
+    Rejected { key: String, reason: String, received_us: u64 },
+}
+
+struct Live {
+    record: RunRecord,
+    model: Arc<dyn Model>,
+    /// Steps `0..written` are handed to the store.
+    written: u64,
+    finished_seen_us: Option<u64>,
+    gap_reported: bool,
+}
+
+pub struct RecorderCore {
+    live: HashMap<RunId, Live>,
+    done: HashMap<RunId, RunStatus>,
+    experiments: HashSet<String>,
+}
+
+impl Default for RecorderCore {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl RecorderCore {
+    pub fn new() -> Self {
+        RecorderCore { live: HashMap::new(), done: HashMap::new(), experiments: HashSet::new() }
+    }
+
+    pub fn is_live(&self, run: &RunId) -> bool {
+        self.live.contains_key(run)
+    }
+
+    /// Whether this recorder has the run, live or done.
+    pub fn knows(&self, run: &RunId) -> bool {
+        self.live.contains_key(run) || self.done.contains_key(run)
+    }
+
+    pub fn live_runs(&self) -> usize {
+        self.live.len()
+    }
+
+    pub fn start(&mut self, spec: &RunSpec, now_us: u64) -> Result<Vec<Row>, ParamError> {
+        let model = make_model(&spec.environment)?;
+        let mut rows = Vec::new();
+        if self.experiments.insert(spec.experiment.clone()) {
+            rows.push(Row::Experiment { name: spec.experiment.clone(), at_us: now_us });
+        }
+        rows.push(Row::Run { spec: spec.clone(), started_us: now_us });
+        self.done.remove(&spec.run);
+        self.live.insert(
+            spec.run.clone(),
+            Live { record: RunRecord::default(), model, written: 0, finished_seen_us: None, gap_reported: false },
+        );
+        Ok(rows)
+    }
+
+    pub fn observation(&mut self, o: &Observation, now_us: u64) -> Vec<Row> {
+        let Some(live) = self.live.get_mut(&o.run) else { return Vec::new() };
+        live.record.observation(o);
+        if live.record.finished.is_some() && live.finished_seen_us.is_none() {
+            live.finished_seen_us = Some(now_us);
+        }
+        Self::ready_steps(&o.run, live)
+    }
+
+    pub fn decision(&mut self, d: &Decision) -> Vec<Row> {
+        let Some(live) = self.live.get_mut(&d.run) else { return Vec::new() };
+        live.record.decision(d);
+        let mut rows: Vec<Row> =
+            d.credits.iter().map(|c| Row::Credit { run: d.run.clone(), credit: *c, credited_at: d.step }).collect();
+        rows.extend(Self::ready_steps(&d.run, live));
+        rows
+    }
+
+    pub fn feedback(&mut self, f: &Feedback, now_us: u64) -> Vec<Row> {
+        let Some(live) = self.live.get_mut(&f.run) else { return Vec::new() };
+        live.record.feedback(f);
+        let row = live.record.feedback.last().expect("just pushed").clone();
+        vec![Row::Feedback { run: f.run.clone(), feedback: row, received_us: now_us }]
+    }
+
+    pub fn strategy_changed(&mut self, s: &StrategyChanged, now_us: u64) -> Vec<Row> {
+        let Some(live) = self.live.get_mut(&s.run) else { return Vec::new() };
+        live.record.strategy_changed(s);
+        vec![Row::StrategyChange { run: s.run.clone(), change: s.clone(), received_us: now_us }]
+    }
+
+    fn ready_steps(run: &RunId, live: &mut Live) -> Vec<Row> {
+        let upto = live.record.final_prefix();
+        if upto <= live.written {
+            return Vec::new();
+        }
+        let rows = Self::step_rows(run, live, live.written, upto);
+        live.written = upto;
+        rows
+    }
+
+    fn step_rows(run: &RunId, live: &Live, from: u64, to: u64) -> Vec<Row> {
+        live.record
+            .steps_in(from, to)
+            .into_iter()
+            .map(|step| Row::Step {
+                run: run.clone(),
+                action_name: step.action.map(|a| live.model.action_name(a)),
+                step,
+            })
+            .collect()
+    }
+
+    /// Completes the runs that can be completed and reports gaps; returns the rows to write
+    /// and the statuses to announce.
+    pub fn poll(&mut self, now_us: u64) -> (Vec<Row>, Vec<RunStatus>) {
+        let mut rows = Vec::new();
+        let mut statuses = Vec::new();
+        let mut completed = Vec::new();
+        for (run, live) in self.live.iter_mut() {
+            if live.record.is_complete() {
+                let last = live.record.final_step().expect("complete runs are finished");
+                rows.extend(Self::step_rows(run, live, live.written, last));
+                live.written = last;
+                rows.extend(episodes(run, &live.record));
+                let m = measures(&live.record).expect("complete runs are finished");
+                let state = RunState::Complete { measures: m };
+                rows.push(Row::Finished { run: run.clone(), state: state.clone(), finished_us: now_us });
+                statuses.push(RunStatus { run: run.clone(), state, steps: last });
+                completed.push(run.clone());
+            } else if !live.gap_reported && live.finished_seen_us.is_some_and(|t| now_us.saturating_sub(t) > GAP_GRACE_US) {
+                live.gap_reported = true;
+                let state = RunState::Gap { missing: live.record.missing() };
+                rows.push(Row::Finished { run: run.clone(), state: state.clone(), finished_us: now_us });
+                statuses.push(RunStatus { run: run.clone(), state, steps: live.written });
+            }
+        }
+        for run in completed {
+            self.live.remove(&run);
+        }
+        for s in &statuses {
+            self.done.insert(s.run.clone(), s.clone());
+        }
+        (rows, statuses)
+    }
+
+    pub fn status(&self, run: &RunId) -> RunStatus {
+        if let Some(s) = self.done.get(run) {
+            return s.clone();
+        }
+        match self.live.get(run) {
+            Some(l) => RunStatus { run: run.clone(), state: RunState::Running, steps: l.written },
+            None => RunStatus { run: run.clone(), state: RunState::Unknown, steps: 0 },
+        }
+    }
+}
+
+/// The episodes of a finished session, from its steps.
+fn episodes(run: &RunId, record: &RunRecord) -> Vec<Row> {
+    let steps = record.steps();
+    let mut rows = Vec::new();
+    let mut i = 0;
+    while i < steps.len() {
+        let ep = steps[i].episode;
+        let j = steps[i..].iter().position(|s| s.episode != ep).map_or(steps.len(), |p| i + p);
+        let last = &steps[j - 1];
+        let outcome = match last.outcome {
+            Some(Outcome::Goal) => "goal",
+            Some(Outcome::Disaster) => "disaster",
+            Some(Outcome::Truncated) => "truncated",
+            _ => "ended",
+        };
+        rows.push(Row::Episode {
+            run: run.clone(),
+            episode: ep,
+            phase: steps[i].phase,
+            outcome: outcome.into(),
+            first_step: steps[i].step,
+            last_step: last.step,
+            actions: steps[i..j].iter().filter(|s| s.action.is_some()).count() as u64,
+        });
+        i = j;
+    }
+    rows
+}

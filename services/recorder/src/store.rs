@@ -1,0 +1,295 @@
+//! Where rows go: the [`Store`] trait, and SQLite through sqlx.
+//!
+//! SQLite in WAL mode with `synchronous = NORMAL`; the schema in `migrations/` is applied when
+//! the store opens. Each batch is one `BEGIN IMMEDIATE` transaction of multi-row `INSERT`s
+//! (an immediate transaction takes the write lock up front, so a reader cannot make it fail
+//! half-way with SQLITE_BUSY).
+
+use crate::core::Row;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqliteSynchronous};
+use sqlx::{ConnectOptions, Connection, QueryBuilder, Sqlite, SqliteConnection};
+use std::future::Future;
+use std::path::Path;
+use tutelage_schemas::{FeedbackSource, Outcome, Pacing, Phase, RunState};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Sql(#[from] sqlx::Error),
+    #[error("migrations: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+/// A place rows can be written to, one batch at a time.
+pub trait Store: Send {
+    fn write(&mut self, rows: Vec<Row>) -> impl Future<Output = Result<(), StoreError>> + Send;
+}
+
+/// Rows per multi-row `INSERT`: well under SQLite's limit on bound parameters.
+const CHUNK: usize = 400;
+
+pub struct SqliteStore {
+    conn: SqliteConnection,
+}
+
+pub fn phase(p: Phase) -> &'static str {
+    match p {
+        Phase::Training => "training",
+        Phase::Test => "test",
+    }
+}
+
+pub fn outcome(o: Outcome) -> &'static str {
+    match o {
+        Outcome::Continue => "continue",
+        Outcome::Goal => "goal",
+        Outcome::Disaster => "disaster",
+        Outcome::Truncated => "truncated",
+    }
+}
+
+pub fn source(s: FeedbackSource) -> &'static str {
+    match s {
+        FeedbackSource::Simulated => "simulated",
+        FeedbackSource::Human => "human",
+    }
+}
+
+fn json(p: &tutelage_schemas::Params) -> String {
+    serde_json::to_string(&p.0).expect("a map of numbers serialises")
+}
+
+impl SqliteStore {
+    /// Opens (creating if missing) the database at `path` and applies the migrations.
+    pub async fn open(path: &Path) -> Result<Self, StoreError> {
+        let mut conn = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(std::time::Duration::from_secs(10))
+            .connect()
+            .await?;
+        sqlx::migrate!("../../migrations").run(&mut conn).await?;
+        Ok(SqliteStore { conn })
+    }
+
+    pub fn connection(&mut self) -> &mut SqliteConnection {
+        &mut self.conn
+    }
+
+    pub async fn close(self) -> Result<(), StoreError> {
+        self.conn.close().await?;
+        Ok(())
+    }
+}
+
+impl Store for SqliteStore {
+    async fn write(&mut self, rows: Vec<Row>) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let mut experiments = Vec::new();
+        let mut runs = Vec::new();
+        let mut steps = Vec::new();
+        let mut episodes = Vec::new();
+        let mut feedback = Vec::new();
+        let mut credits = Vec::new();
+        let mut changes = Vec::new();
+        let mut finished = Vec::new();
+        let mut rejected = Vec::new();
+        for r in rows {
+            match r {
+                Row::Experiment { .. } => experiments.push(r),
+                Row::Run { .. } => runs.push(r),
+                Row::Step { .. } => steps.push(r),
+                Row::Episode { .. } => episodes.push(r),
+                Row::Feedback { .. } => feedback.push(r),
+                Row::Credit { .. } => credits.push(r),
+                Row::StrategyChange { .. } => changes.push(r),
+                Row::Finished { .. } => finished.push(r),
+                Row::Rejected { .. } => rejected.push(r),
+            }
+        }
+        let c = &mut self.conn;
+        sqlx::query("BEGIN IMMEDIATE").execute(&mut *c).await?;
+        let result: Result<(), sqlx::Error> = async {
+            for chunk in experiments.chunks(CHUNK) {
+                let mut q = QueryBuilder::<Sqlite>::new("INSERT OR IGNORE INTO experiments (name, created_us) ");
+                q.push_values(chunk, |mut b, r| {
+                    let Row::Experiment { name, at_us } = r else { unreachable!() };
+                    b.push_bind(name.clone()).push_bind(*at_us as i64);
+                });
+                q.build().execute(&mut *c).await?;
+            }
+            for chunk in runs.chunks(CHUNK) {
+                let mut q = QueryBuilder::<Sqlite>::new(
+                    "INSERT OR REPLACE INTO runs (run_id, experiment, condition, strategy, strategy_params, environment, \
+                     environment_params, learner, learner_params, teacher_model, teacher_params, teacher_index, seed, \
+                     pacing, wait_ms, credit_rule, max_training_actions, max_test_actions, status, started_us) ",
+                );
+                q.push_values(chunk, |mut b, r| {
+                    let Row::Run { spec: s, started_us } = r else { unreachable!() };
+                    let (pacing, wait) = match s.protocol.pacing {
+                        Pacing::Lockstep => ("lockstep", None),
+                        Pacing::RealTime { wait_ms } => ("realtime", Some(i64::from(wait_ms))),
+                    };
+                    b.push_bind(s.run.to_string())
+                        .push_bind(s.experiment.clone())
+                        .push_bind(s.condition.clone())
+                        .push_bind(s.strategy.name.clone())
+                        .push_bind(json(&s.strategy.params))
+                        .push_bind(s.environment.name.clone())
+                        .push_bind(json(&s.environment.params))
+                        .push_bind(s.learner.name.clone())
+                        .push_bind(json(&s.learner.params))
+                        .push_bind(s.teacher.name.clone())
+                        .push_bind(json(&s.teacher.params))
+                        .push_bind(i64::from(s.teacher_index))
+                        .push_bind(s.seed as i64)
+                        .push_bind(pacing)
+                        .push_bind(wait)
+                        .push_bind(s.protocol.credit.name.clone())
+                        .push_bind(i64::from(s.protocol.max_training_actions))
+                        .push_bind(i64::from(s.protocol.max_test_actions))
+                        .push_bind("running")
+                        .push_bind(*started_us as i64);
+                });
+                q.build().execute(&mut *c).await?;
+            }
+            for chunk in steps.chunks(CHUNK) {
+                let mut q = QueryBuilder::<Sqlite>::new(
+                    "INSERT OR REPLACE INTO steps (run_id, step, phase, episode, state, action, action_name, chosen_by, \
+                     strategy, next_state, outcome, env_reward, credited) ",
+                );
+                q.push_values(chunk, |mut b, r| {
+                    let Row::Step { run, step: s, action_name } = r else { unreachable!() };
+                    b.push_bind(run.to_string())
+                        .push_bind(s.step as i64)
+                        .push_bind(phase(s.phase))
+                        .push_bind(i64::from(s.episode))
+                        .push_bind(i64::from(s.state.0))
+                        .push_bind(s.action.map(|a| i64::from(a.0)))
+                        .push_bind(action_name.clone())
+                        .push_bind(s.chosen_by.map(|c| c.as_str()))
+                        .push_bind(s.strategy.clone())
+                        .push_bind(s.next_state.map(|n| i64::from(n.0)))
+                        .push_bind(s.outcome.map(outcome))
+                        .push_bind(s.env_reward)
+                        .push_bind(s.credited);
+                });
+                q.build().execute(&mut *c).await?;
+            }
+            for chunk in episodes.chunks(CHUNK) {
+                let mut q = QueryBuilder::<Sqlite>::new(
+                    "INSERT OR REPLACE INTO episodes (run_id, episode, phase, outcome, first_step, last_step, actions) ",
+                );
+                q.push_values(chunk, |mut b, r| {
+                    let Row::Episode { run, episode, phase: p, outcome: o, first_step, last_step, actions } = r else {
+                        unreachable!()
+                    };
+                    b.push_bind(run.to_string())
+                        .push_bind(i64::from(*episode))
+                        .push_bind(phase(*p))
+                        .push_bind(o.clone())
+                        .push_bind(*first_step as i64)
+                        .push_bind(*last_step as i64)
+                        .push_bind(*actions as i64);
+                });
+                q.build().execute(&mut *c).await?;
+            }
+            for chunk in feedback.chunks(CHUNK) {
+                let mut q = QueryBuilder::<Sqlite>::new(
+                    "INSERT OR IGNORE INTO feedback (run_id, source, seq, step, reward, guidance, end_training, sent_us, \
+                     received_us) ",
+                );
+                q.push_values(chunk, |mut b, r| {
+                    let Row::Feedback { run, feedback: f, received_us } = r else { unreachable!() };
+                    b.push_bind(run.to_string())
+                        .push_bind(source(f.source))
+                        .push_bind(f.seq as i64)
+                        .push_bind(f.step as i64)
+                        .push_bind(f.reward)
+                        .push_bind(f.guidance.map(|o| i64::from(o.0)))
+                        .push_bind(f.end_training)
+                        .push_bind(f.sent_at_us as i64)
+                        .push_bind(*received_us as i64);
+                });
+                q.build().execute(&mut *c).await?;
+            }
+            for chunk in credits.chunks(CHUNK) {
+                let mut q = QueryBuilder::<Sqlite>::new(
+                    "INSERT OR IGNORE INTO credits (run_id, source, feedback_seq, step, reward, credited_at) ",
+                );
+                q.push_values(chunk, |mut b, r| {
+                    let Row::Credit { run, credit, credited_at } = r else { unreachable!() };
+                    b.push_bind(run.to_string())
+                        .push_bind(source(credit.source))
+                        .push_bind(credit.feedback_seq as i64)
+                        .push_bind(credit.step as i64)
+                        .push_bind(credit.reward)
+                        .push_bind(*credited_at as i64);
+                });
+                q.build().execute(&mut *c).await?;
+            }
+            for chunk in changes.chunks(CHUNK) {
+                let mut q = QueryBuilder::<Sqlite>::new(
+                    "INSERT OR IGNORE INTO strategy_changes (run_id, seq, step, from_strategy, to_strategy, to_params, \
+                     received_us) ",
+                );
+                q.push_values(chunk, |mut b, r| {
+                    let Row::StrategyChange { run, change, received_us } = r else { unreachable!() };
+                    b.push_bind(run.to_string())
+                        .push_bind(change.seq as i64)
+                        .push_bind(change.step as i64)
+                        .push_bind(change.from.clone())
+                        .push_bind(change.to.name.clone())
+                        .push_bind(json(&change.to.params))
+                        .push_bind(*received_us as i64);
+                });
+                q.build().execute(&mut *c).await?;
+            }
+            for r in &finished {
+                let Row::Finished { run, state, finished_us } = r else { unreachable!() };
+                let (status, gap, success, actions) = match state {
+                    RunState::Complete { measures: m } => {
+                        ("complete", None, Some(m.test_success), Some(i64::from(m.test_actions)))
+                    }
+                    RunState::Gap { missing } => ("gap", Some(missing.clone()), None, None),
+                    RunState::Running | RunState::Unknown => continue,
+                };
+                sqlx::query(
+                    "UPDATE runs SET status = ?, gap = ?, test_success = ?, test_actions = ?, finished_us = ? WHERE run_id = ?",
+                )
+                .bind(status)
+                .bind(gap)
+                .bind(success)
+                .bind(actions)
+                .bind(*finished_us as i64)
+                .bind(run.to_string())
+                .execute(&mut *c)
+                .await?;
+            }
+            for chunk in rejected.chunks(CHUNK) {
+                let mut q = QueryBuilder::<Sqlite>::new("INSERT INTO rejected (key, reason, received_us) ");
+                q.push_values(chunk, |mut b, r| {
+                    let Row::Rejected { key, reason, received_us } = r else { unreachable!() };
+                    b.push_bind(key.clone()).push_bind(reason.clone()).push_bind(*received_us as i64);
+                });
+                q.build().execute(&mut *c).await?;
+            }
+            Ok(())
+        }
+        .await;
+        match result {
+            Ok(()) => {
+                sqlx::query("COMMIT").execute(&mut *c).await?;
+                Ok(())
+            }
+            Err(e) => {
+                let _ = sqlx::query("ROLLBACK").execute(&mut *c).await;
+                Err(e.into())
+            }
+        }
+    }
+}

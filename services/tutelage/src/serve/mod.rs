@@ -1,0 +1,69 @@
+//! The four services: each a core from its crate behind a thin Zenoh adapter.
+//!
+//! Every adapter has the same shape: subscribe to its keys, announce itself with a liveliness
+//! token, then loop over inbound samples — decode (rejections are counted and logged by
+//! [`crate::bus::Bus::decode`]), hand the message to the core of its run, publish what the core
+//! returns — until SIGINT or SIGTERM.
+
+pub mod environment;
+pub mod learner;
+pub mod recorder;
+pub mod teacher;
+
+use std::collections::HashSet;
+use tutelage_schemas::validate::Invalid;
+use tutelage_schemas::{Assignment, RunId, Service};
+
+/// The runs an instance has heard of: its own, and those assigned to other instances.
+#[derive(Default)]
+pub struct Runs {
+    others: HashSet<RunId>,
+    finished: HashSet<RunId>,
+}
+
+/// What an instance makes of a message's run.
+pub enum Whose {
+    Mine,
+    /// Another instance plays it, or it is over: ignore quietly.
+    NotMine,
+    Unknown,
+}
+
+impl Runs {
+    /// Records a started run; whether this instance plays it.
+    pub fn start(&mut self, run: &RunId, assignment: &Assignment, service: Service, instance: &str) -> bool {
+        let who = match service {
+            Service::Environment => &assignment.environment,
+            Service::Learner => &assignment.learner,
+            Service::Teacher => &assignment.teacher,
+            Service::Recorder => &assignment.recorder,
+        };
+        self.finished.remove(run);
+        if who == instance {
+            self.others.remove(run);
+            true
+        } else {
+            self.others.insert(run.clone());
+            false
+        }
+    }
+
+    pub fn finish(&mut self, run: &RunId) {
+        self.finished.insert(run.clone());
+    }
+
+    pub fn whose(&self, run: &RunId, live: bool) -> Whose {
+        if live {
+            Whose::Mine
+        } else if self.others.contains(run) || self.finished.contains(run) {
+            Whose::NotMine
+        } else {
+            Whose::Unknown
+        }
+    }
+}
+
+/// The rejection for a message of a run nobody started.
+pub fn unknown(run: &RunId) -> Invalid {
+    Invalid::UnknownRun(run.to_string())
+}

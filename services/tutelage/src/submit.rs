@@ -1,0 +1,122 @@
+//! Submitting an experiment to running services and waiting until it is recorded.
+//!
+//! Runs are assigned round-robin to the live instances of each service (so a second instance
+//! takes a share), started a window at a time, and counted done only when the recorder
+//! announces them complete: every step recorded, no sequence gap.
+
+use crate::bus::{discover, Bus, BusError};
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+use tutelage_schemas::keys::{self, Topic};
+use tutelage_schemas::{Assignment, Control, ControlMsg, Measures, RunId, RunSpec, RunState, RunStatus, Service};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SubmitError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("no live {0} instance on the bus")]
+    NoInstance(&'static str),
+    #[error("no run finished for {secs} s; waiting for: {runs}")]
+    Stalled { secs: u64, runs: String },
+    #[error("{0} runs finished with sequence gaps (see the recorder's log): {1}")]
+    Gaps(usize, String),
+}
+
+/// The live instances of each service, from their liveliness tokens.
+pub async fn instances(bus: &Bus) -> Result<HashMap<Service, Vec<String>>, SubmitError> {
+    let found = discover(&bus.session, Duration::from_secs(1)).await?;
+    for s in Service::ALL {
+        if found.get(&s).is_none_or(|v| v.is_empty()) {
+            return Err(SubmitError::NoInstance(s.as_str()));
+        }
+    }
+    Ok(found)
+}
+
+/// Plays every run on the services, `window` at a time; returns each run's measures.
+pub async fn run_all(
+    bus: &Bus,
+    runs: &[RunSpec],
+    window: usize,
+    progress: bool,
+    stall: Duration,
+) -> Result<Vec<(RunSpec, Measures)>, SubmitError> {
+    let found = instances(bus).await?;
+    let pick = |s: Service, i: usize| {
+        let v = &found[&s];
+        v[i % v.len()].clone()
+    };
+    let (_sub, mut statuses) = bus.subscribe(&keys::all_runs(Topic::Status)).await?;
+    let mut pending: HashMap<RunId, usize> = HashMap::new();
+    let mut results: Vec<Option<Measures>> = vec![None; runs.len()];
+    let mut gaps = Vec::new();
+    let mut next = 0;
+    let mut done = 0;
+    let mut last_progress = Instant::now();
+    let t0 = Instant::now();
+    while done < runs.len() {
+        while next < runs.len() && pending.len() < window.max(1) {
+            let spec = &runs[next];
+            let assignment = Assignment {
+                environment: pick(Service::Environment, next),
+                learner: pick(Service::Learner, next),
+                teacher: pick(Service::Teacher, next),
+                recorder: pick(Service::Recorder, next),
+            };
+            let msg = ControlMsg { run: spec.run.clone(), seq: next as u64 + 1, control: Control::Start { spec: spec.clone(), assignment } };
+            bus.put(&keys::run(&spec.run, Topic::Control), &msg).await?;
+            pending.insert(spec.run.clone(), next);
+            next += 1;
+        }
+        let raw = match tokio::time::timeout(Duration::from_secs(1), statuses.recv()).await {
+            Ok(Some(raw)) => raw,
+            Ok(None) => break,
+            Err(_) => {
+                if last_progress.elapsed() > stall {
+                    let mut waiting: Vec<String> = pending.keys().map(|r| r.to_string()).collect();
+                    waiting.sort();
+                    return Err(SubmitError::Stalled { secs: stall.as_secs(), runs: waiting.join(", ") });
+                }
+                continue;
+            }
+        };
+        let Some(status) = bus.decode::<RunStatus>(&raw) else { continue };
+        let Some(i) = pending.remove(&status.run) else { continue };
+        match status.state {
+            RunState::Complete { measures } => results[i] = Some(measures),
+            RunState::Gap { missing } => gaps.push(format!("{} ({missing})", status.run)),
+            RunState::Running | RunState::Unknown => {
+                pending.insert(status.run, i);
+                continue;
+            }
+        }
+        done += 1;
+        last_progress = Instant::now();
+        if progress && (done % 10 == 0 || done == runs.len()) {
+            eprintln!("  {done}/{} sessions recorded ({:.1} s)", runs.len(), t0.elapsed().as_secs_f64());
+        }
+    }
+    if !gaps.is_empty() {
+        return Err(SubmitError::Gaps(gaps.len(), gaps.join("; ")));
+    }
+    Ok(runs.iter().cloned().zip(results).filter_map(|(s, m)| m.map(|m| (s, m))).collect())
+}
+
+/// Sends a strategy change to one run, or to every run of a condition.
+pub async fn set_strategy(bus: &Bus, target: StrategyTarget, strategy: tutelage_schemas::PluginSpec) -> Result<(), SubmitError> {
+    let (key, run) = match &target {
+        StrategyTarget::Run(r) => (keys::run(r, Topic::Control), r.clone()),
+        StrategyTarget::Condition { experiment, condition } => (
+            keys::condition_control(experiment, condition),
+            RunId::new(format!("{experiment}.{condition}")).map_err(|e| BusError::Config { key: "run".into(), value: e.0, error: "not a valid name".into() })?,
+        ),
+    };
+    let msg = ControlMsg { run, seq: 1, control: Control::SetStrategy { strategy } };
+    bus.put(&key, &msg).await?;
+    Ok(())
+}
+
+pub enum StrategyTarget {
+    Run(RunId),
+    Condition { experiment: String, condition: String },
+}

@@ -1,0 +1,138 @@
+//! Starting the four services as separate processes on one machine.
+//!
+//! The recorder listens on the hub endpoint; the others connect to it and listen on a
+//! loopback port of their own, so that Zenoh's gossip lets every peer reach every other
+//! directly. Each child's log lines are printed with its name in front.
+
+use crate::bus::{discover, free_loopback_endpoint, BusError};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::{Child, Command};
+use tutelage_schemas::Service;
+
+#[derive(Debug, thiserror::Error)]
+pub enum UpError {
+    #[error("starting {0}: {1}")]
+    Spawn(&'static str, std::io::Error),
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("the services did not all announce themselves within {0:?} (seen: {1})")]
+    NotReady(Duration, String),
+}
+
+/// The four service processes.
+pub struct Services {
+    children: Vec<(&'static str, Child)>,
+    /// The endpoint the recorder listens on; everyone else connects to it.
+    pub hub: String,
+    pub db: PathBuf,
+}
+
+/// Where the `tutelage` binary is, for starting children.
+pub fn exe() -> PathBuf {
+    std::env::current_exe().unwrap_or_else(|_| PathBuf::from("tutelage"))
+}
+
+impl Services {
+    /// Starts the four services. `hub`: the endpoint for the recorder to listen on (a free
+    /// loopback port when `None`).
+    pub async fn spawn(hub: Option<String>, db: &Path) -> Result<Services, UpError> {
+        let hub = match hub {
+            Some(h) => h,
+            None => free_loopback_endpoint()?,
+        };
+        let mut children = Vec::new();
+        for service in [Service::Recorder, Service::Environment, Service::Learner, Service::Teacher] {
+            let name = service.as_str();
+            let mut cmd = Command::new(exe());
+            cmd.arg(name);
+            if service == Service::Recorder {
+                cmd.args(["--listen", &hub]).arg("--db").arg(db);
+            } else {
+                cmd.args(["--connect", &hub, "--listen", &free_loopback_endpoint()?]);
+            }
+            cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).kill_on_drop(true);
+            let mut child = cmd.spawn().map_err(|e| UpError::Spawn(name, e))?;
+            for stream in [child.stdout.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>), child.stderr.take().map(|s| Box::new(s) as _)].into_iter().flatten() {
+                tokio::spawn(async move {
+                    let mut lines = BufReader::new(stream).lines();
+                    while let Ok(Some(line)) = lines.next_line().await {
+                        eprintln!("[{name:<11}] {line}");
+                    }
+                });
+            }
+            children.push((name, child));
+            if service == Service::Recorder {
+                // The hub must be listening before the others try to connect.
+                wait_listening(&hub, Duration::from_secs(20)).await;
+            }
+        }
+        Ok(Services { children, hub, db: db.to_owned() })
+    }
+
+    /// Waits until each of the four has announced itself on the bus.
+    pub async fn wait_ready(&self, session: &zenoh::Session, limit: Duration) -> Result<(), UpError> {
+        let t0 = Instant::now();
+        loop {
+            let found = discover(session, Duration::from_millis(500)).await?;
+            if Service::ALL.iter().all(|s| found.get(s).is_some_and(|v| !v.is_empty())) {
+                return Ok(());
+            }
+            if t0.elapsed() > limit {
+                return Err(UpError::NotReady(limit, format!("{found:?}")));
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// Asks every child to stop (SIGTERM: the recorder writes what it has) and waits for them.
+    pub async fn stop(mut self) {
+        for (_, child) in &self.children {
+            if let Some(pid) = child.id() {
+                // SAFETY: kill(2) on a child process id we own; no memory is touched.
+                unsafe {
+                    libc::kill(pid as i32, libc::SIGTERM);
+                }
+            }
+        }
+        for (name, child) in &mut self.children {
+            match tokio::time::timeout(Duration::from_secs(20), child.wait()).await {
+                Ok(Ok(status)) if !status.success() => eprintln!("[{name:<11}] exited with {status}"),
+                Ok(_) => {}
+                Err(_) => {
+                    eprintln!("[{name:<11}] did not stop in time; killing it");
+                    let _ = child.kill().await;
+                }
+            }
+        }
+    }
+
+    /// Waits until any child exits, returning its name.
+    pub async fn any_exit(&mut self) -> &'static str {
+        loop {
+            for (name, child) in &mut self.children {
+                if let Ok(Some(_)) = child.try_wait() {
+                    return name;
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+}
+
+/// Whether something accepts TCP connections at a `tcp/host:port` endpoint.
+pub fn is_listening(endpoint: &str) -> bool {
+    let Some(addr) = endpoint.strip_prefix("tcp/").and_then(|a| a.parse::<std::net::SocketAddr>().ok()) else {
+        return false;
+    };
+    std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(300)).is_ok()
+}
+
+async fn wait_listening(endpoint: &str, limit: Duration) {
+    let t0 = Instant::now();
+    while !is_listening(endpoint) && t0.elapsed() < limit {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
