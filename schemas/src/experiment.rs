@@ -24,8 +24,11 @@ pub struct ExperimentError {
 pub struct Condition {
     pub name: String,
     pub strategy: PluginSpec,
-    /// The line of the condition's table, for errors found later (an unknown strategy).
+    /// The line of the condition's table.
     pub line: usize,
+    /// The lines of its `strategy` and `params` keys, for errors the strategy finds later.
+    pub strategy_line: usize,
+    pub params_line: usize,
 }
 
 /// A parsed experiment: every run it implies is `conditions × teachers × replicates`.
@@ -97,9 +100,8 @@ struct RawSession {
 #[serde(deny_unknown_fields)]
 struct RawCondition {
     name: Spanned<String>,
-    strategy: String,
-    #[serde(default)]
-    params: BTreeMap<String, f64>,
+    strategy: Spanned<String>,
+    params: Option<Spanned<BTreeMap<String, f64>>>,
 }
 
 #[derive(Deserialize)]
@@ -154,10 +156,17 @@ impl Experiment {
             if conditions.iter().any(|k: &Condition| k.name == cname) {
                 return Err(err(c.get_ref().name.span(), format!("condition {cname:?} appears twice")));
             }
+            let rc = c.get_ref();
+            let strategy_line = line_of(text, rc.strategy.span());
             conditions.push(Condition {
                 name: cname,
-                strategy: PluginSpec { name: c.get_ref().strategy.clone(), params: Params(c.get_ref().params.clone()) },
+                strategy: PluginSpec {
+                    name: rc.strategy.get_ref().clone(),
+                    params: Params(rc.params.as_ref().map(|p| p.get_ref().clone()).unwrap_or_default()),
+                },
                 line: line_of(text, c.span()),
+                strategy_line,
+                params_line: rc.params.as_ref().map_or(strategy_line, |p| line_of(text, p.span())),
             });
         }
         if conditions.is_empty() {

@@ -50,7 +50,10 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
         let spec = runs.last().expect("teachers >= 1");
         EnvironmentCore::new(spec).map_err(|err| ExperimentError { line: e.lines.environment, reason: err.to_string() })?;
         QParams::from_spec(&spec.learner).map_err(at(e.lines.learner))?;
-        make_strategy(&spec.strategy).map_err(at(c.line))?;
+        make_strategy(&spec.strategy).map_err(|err| {
+            let line = if matches!(err, ParamError::UnknownPlugin { .. }) { c.strategy_line } else { c.params_line };
+            ExperimentError { line, reason: err.to_string() }
+        })?;
         TeacherCore::new(spec).map_err(at(e.lines.teacher))?;
     }
     Ok(runs)

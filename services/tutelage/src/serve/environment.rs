@@ -2,7 +2,9 @@
 //!
 //! A run starts when its `Start` control names this instance; the first observation is
 //! published once the learner, the teacher and the recorder have said they are ready (so none
-//! of them can miss it); each decision is answered with the next observation.
+//! of them can miss it); each decision is answered with the next observation. A service may
+//! say it is ready before this one has seen the `Start` (they all receive it independently):
+//! such early words are kept until the run starts here.
 
 use super::{unknown, Runs, Whose};
 use crate::bus::{shutdown_signal, Bus, BusError};
@@ -27,6 +29,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
         let _token = bus.announce(Service::Environment).await?;
         info!("ready");
         let mut live: HashMap<RunId, Live> = HashMap::new();
+        let mut early: HashMap<RunId, HashSet<Service>> = HashMap::new();
         let mut runs = Runs::default();
         let stop = shutdown_signal();
         tokio::pin!(stop);
@@ -40,17 +43,32 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                             match EnvironmentCore::new(&spec) {
                                 Ok(core) => {
                                     info!(run = %spec.run, "run started");
-                                    let waiting = HashSet::from([Service::Learner, Service::Teacher, Service::Recorder]);
-                                    live.insert(spec.run.clone(), Live { core, waiting });
+                                    let mut waiting = HashSet::from([Service::Learner, Service::Teacher, Service::Recorder]);
+                                    for s in early.remove(&spec.run).unwrap_or_default() {
+                                        waiting.remove(&s);
+                                    }
+                                    let mut l = Live { core, waiting };
+                                    if l.waiting.is_empty() {
+                                        let obs = l.core.start();
+                                        bus.put(&keys::run(&spec.run, Topic::Obs), &obs).await?;
+                                    }
+                                    live.insert(spec.run.clone(), l);
                                 }
                                 Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                             }
+                        } else {
+                            early.remove(&spec.run);
                         }
                     }
                 }
                 Some(raw) = ready.recv() => {
                     let Some(r) = bus.decode::<Ready>(&raw) else { continue };
-                    let Some(l) = live.get_mut(&r.run) else { continue };
+                    let Some(l) = live.get_mut(&r.run) else {
+                        if !runs.is_other(&r.run) {
+                            early.entry(r.run.clone()).or_default().insert(r.service);
+                        }
+                        continue;
+                    };
                     if l.waiting.remove(&r.service) && l.waiting.is_empty() {
                         let obs = l.core.start();
                         bus.put(&keys::run(&r.run, Topic::Obs), &obs).await?;

@@ -48,6 +48,11 @@ impl Runs {
         }
     }
 
+    /// Whether another instance plays this run.
+    pub fn is_other(&self, run: &RunId) -> bool {
+        self.others.contains(run)
+    }
+
     pub fn finish(&mut self, run: &RunId) {
         self.finished.insert(run.clone());
     }

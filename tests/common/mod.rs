@@ -1,0 +1,230 @@
+//! Helpers for the cross-service tests: real processes of the `tutelage` binary on loopback
+//! (multicast scouting is always off; ports are picked by the OS), and the SQLite file they
+//! write, read back with sqlx.
+
+#![allow(dead_code)]
+
+use sqlx::sqlite::SqliteConnectOptions;
+use sqlx::{ConnectOptions, Row, SqliteConnection};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+pub fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_tutelage")
+}
+
+/// A fresh directory for one test.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tutelage-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A loopback endpoint on a port the OS chose (nothing listens on it yet).
+pub fn free_endpoint() -> String {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    format!("tcp/127.0.0.1:{}", l.local_addr().unwrap().port())
+}
+
+/// A child process whose standard error is collected.
+pub struct Proc {
+    child: Child,
+    pub log: Arc<Mutex<String>>,
+}
+
+impl Proc {
+    pub fn start(args: &[&str]) -> Proc {
+        let mut child = Command::new(bin())
+            .args(args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start tutelage");
+        let log = Arc::new(Mutex::new(String::new()));
+        for stream in [
+            Box::new(child.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
+            Box::new(child.stderr.take().unwrap()),
+        ] {
+            let log = log.clone();
+            std::thread::spawn(move || {
+                for line in BufReader::new(stream).lines().map_while(Result::ok) {
+                    let mut l = log.lock().unwrap();
+                    l.push_str(&line);
+                    l.push('\n');
+                }
+            });
+        }
+        Proc { child, log }
+    }
+
+    pub fn log(&self) -> String {
+        self.log.lock().unwrap().clone()
+    }
+
+    pub fn is_running(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_none()
+    }
+
+    /// Waits for the process to exit by itself.
+    pub fn wait(&mut self, limit: Duration) -> std::process::ExitStatus {
+        let t0 = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                std::thread::sleep(Duration::from_millis(100)); // let the log threads drain
+                return s;
+            }
+            if t0.elapsed() > limit {
+                let _ = self.child.kill();
+                panic!("timed out after {limit:?}; log:\n{}", self.log());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// SIGTERM, then waits.
+    pub fn terminate(&mut self) -> std::process::ExitStatus {
+        unsafe {
+            libc::kill(self.child.id() as i32, libc::SIGTERM);
+        }
+        self.wait(Duration::from_secs(30))
+    }
+
+    /// Waits until the log contains `needle` `n` times.
+    pub fn wait_for(&self, needle: &str, n: usize, limit: Duration) {
+        let t0 = Instant::now();
+        while self.log().matches(needle).count() < n {
+            assert!(t0.elapsed() < limit, "no {n} x {needle:?} after {limit:?}; log:\n{}", self.log());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+    }
+}
+
+pub async fn open_db(path: &Path) -> SqliteConnection {
+    SqliteConnectOptions::new().filename(path).read_only(true).connect().await.expect("open the database")
+}
+
+/// One row of the step table, timestamps aside, as a comparable tuple.
+pub type StepTuple =
+    (i64, String, i64, i64, Option<i64>, Option<String>, String, Option<i64>, Option<String>, Option<f64>, Option<f64>, Option<f64>);
+
+pub async fn steps(db: &mut SqliteConnection, run: &str) -> Vec<StepTuple> {
+    sqlx::query(
+        "SELECT step, phase, episode, state, action, chosen_by, strategy, next_state, outcome, env_reward, credited, \
+         teacher_reward FROM step_rewards WHERE run_id = ? ORDER BY step",
+    )
+    .bind(run)
+    .fetch_all(db)
+    .await
+    .unwrap()
+    .into_iter()
+    .map(|r| {
+        (
+            r.get(0), r.get(1), r.get(2), r.get(3), r.get(4), r.get(5), r.get(6), r.get(7), r.get(8), r.get(9),
+            r.get(10), r.get(11),
+        )
+    })
+    .collect()
+}
+
+/// The in-memory runner's step rows in the same shape.
+pub fn memory_steps(record: &tutelage_recorder::RunRecord) -> Vec<StepTuple> {
+    use tutelage_recorder::store::{outcome, phase};
+    record
+        .steps()
+        .into_iter()
+        .map(|s| {
+            (
+                s.step as i64,
+                phase(s.phase).to_owned(),
+                i64::from(s.episode),
+                i64::from(s.state.0),
+                s.action.map(|a| i64::from(a.0)),
+                s.chosen_by.map(|c| c.as_str().to_owned()),
+                s.strategy.clone(),
+                s.next_state.map(|n| i64::from(n.0)),
+                s.outcome.map(|o| outcome(o).to_owned()),
+                s.env_reward,
+                s.credited,
+                s.teacher_reward,
+            )
+        })
+        .collect()
+}
+
+/// Feedback rows, timestamps aside.
+pub async fn feedback(db: &mut SqliteConnection, run: &str) -> Vec<(String, i64, i64, Option<f64>, Option<i64>, bool)> {
+    sqlx::query("SELECT source, seq, step, reward, guidance, end_training FROM feedback WHERE run_id = ? ORDER BY source, seq")
+        .bind(run)
+        .fetch_all(db)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4), r.get(5)))
+        .collect()
+}
+
+pub fn memory_feedback(record: &tutelage_recorder::RunRecord) -> Vec<(String, i64, i64, Option<f64>, Option<i64>, bool)> {
+    let mut v: Vec<_> = record
+        .feedback
+        .iter()
+        .map(|f| {
+            (
+                tutelage_recorder::store::source(f.source).to_owned(),
+                f.seq as i64,
+                f.step as i64,
+                f.reward,
+                f.guidance.map(|o| i64::from(o.0)),
+                f.end_training,
+            )
+        })
+        .collect();
+    v.sort_by(|a, b| (a.0.clone(), a.1).cmp(&(b.0.clone(), b.1)));
+    v
+}
+
+pub fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// A small experiment: both conditions, `teachers` teachers, short sessions.
+pub fn small_experiment(name: &str, teachers: u32, extra: &str) -> String {
+    format!(
+        r#"name = "{name}"
+seed = 11
+teachers = {teachers}
+
+[environment]
+name = "kitchen"
+
+[teacher]
+model = "oracle"
+{extra}
+
+[session]
+max_training_actions = 400
+max_test_actions = 50
+
+[[condition]]
+name = "baseline"
+strategy = "symmetric"
+
+[[condition]]
+name = "undo"
+strategy = "undo"
+"#
+    )
+}

@@ -1,0 +1,197 @@
+//! Cross-service tests: the four services as real processes on a real Zenoh bus (loopback,
+//! multicast scouting off, OS-chosen ports), writing a real SQLite file.
+
+mod common;
+
+use common::*;
+use std::time::Duration;
+use tutelage::plan;
+use tutelage::runner::{run_session, run_session_with};
+use tutelage_schemas::keys::{self, Topic};
+use tutelage_schemas::{codec, Feedback, FeedbackSource, PluginSpec, RunId};
+
+/// The central test: the same experiment in the in-memory runner and across four service
+/// processes gives identical step tables and feedback, timestamps aside.
+#[tokio::test(flavor = "multi_thread")]
+async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
+    let dir = scratch("determinism");
+    let text = small_experiment("det", 3, "");
+    let file = write(&dir, "det.toml", &text);
+    let db = dir.join("det.db");
+    let mut p = Proc::start(&["experiment", file.to_str().unwrap(), "--db", db.to_str().unwrap(), "--connect", &free_endpoint()]);
+    assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
+    assert!(p.log().contains("6/6 sessions recorded"), "{}", p.log());
+
+    let (_, runs) = plan::load(&text).unwrap();
+    let mut conn = open_db(&db).await;
+    for spec in &runs {
+        let mem = run_session(spec).unwrap();
+        let recorded = steps(&mut conn, spec.run.as_str()).await;
+        assert!(!recorded.is_empty(), "{} has no steps", spec.run);
+        assert_eq!(recorded, memory_steps(&mem.record), "steps of {}", spec.run);
+        assert_eq!(feedback(&mut conn, spec.run.as_str()).await, memory_feedback(&mem.record), "feedback of {}", spec.run);
+        let status: String = sqlx::query_scalar("SELECT status FROM runs WHERE run_id = ?").bind(spec.run.as_str()).fetch_one(&mut conn).await.unwrap();
+        assert_eq!(status, "complete");
+    }
+}
+
+/// A refused experiment file names the line and the reason, and nothing starts.
+#[test]
+fn a_mistaken_experiment_file_is_refused_before_anything_runs() {
+    let dir = scratch("refused");
+    let text = small_experiment("bad", 2, "").replace("strategy = \"undo\"", "strategy = \"undo\"\nparams = { treshold = -0.5 }");
+    let file = write(&dir, "bad.toml", &text);
+    let db = dir.join("bad.db");
+    let mut p = Proc::start(&["experiment", file.to_str().unwrap(), "--db", db.to_str().unwrap(), "--connect", &free_endpoint()]);
+    let status = p.wait(Duration::from_secs(30));
+    assert!(!status.success());
+    let log = p.log();
+    assert!(log.contains("line 23") && log.contains("treshold"), "{log}");
+    assert!(!log.contains("starting four"), "services were started: {log}");
+    assert!(!db.exists());
+}
+
+/// Garbage, a wrong wire version, NaN and out-of-range rewards, messages for unknown runs and
+/// messages on another run's key, published onto the runs' keys while they play: every
+/// service keeps running, counts and logs each, and the record equals a clean run's.
+#[tokio::test(flavor = "multi_thread")]
+async fn bad_messages_are_counted_and_change_nothing() {
+    let dir = scratch("bad-input");
+    let text = small_experiment("noisy", 2, "");
+    let file = write(&dir, "noisy.toml", &text);
+    let db = dir.join("noisy.db");
+    let hub = free_endpoint();
+    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
+    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+
+    let (_, runs) = plan::load(&text).unwrap();
+    let mut config = zenoh::Config::default();
+    config.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    config.insert_json5("connect/endpoints", &format!("[\"{hub}\"]")).unwrap();
+    let session = zenoh::open(config).await.unwrap();
+
+    let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
+    let bad = |run: &RunId, reward: f64| Feedback {
+        run: run.clone(),
+        seq: 999_999,
+        step: 1,
+        reward: Some(reward),
+        guidance: None,
+        end_training: false,
+        source: FeedbackSource::Simulated,
+        sent_at_us: 0,
+    };
+    let stranger = RunId::new("nobody.started.this").unwrap();
+    let mut sent = 0;
+    for round in 0..30 {
+        for spec in &runs {
+            let r = &spec.run;
+            let mut wrong_version = codec::encode(&bad(r, 0.5));
+            wrong_version[0] = 7;
+            let puts: Vec<(String, Vec<u8>)> = vec![
+                (keys::run(r, Topic::Obs), vec![0xde, 0xad, 0xbe, 0xef]),
+                (keys::run(r, Topic::Decision), vec![1, 2, 3]),
+                (keys::run(r, Topic::Control), b"not a message".to_vec()),
+                (keys::run(r, Topic::Feedback), wrong_version),
+                (keys::run(r, Topic::Feedback), codec::encode(&bad(r, f64::NAN))),
+                (keys::run(r, Topic::Feedback), codec::encode(&bad(r, 1.5))),
+                (keys::run(r, Topic::Feedback), codec::encode(&bad(&stranger, 0.5))),
+                (keys::run(&stranger, Topic::Feedback), codec::encode(&bad(&stranger, 0.5))),
+            ];
+            for (k, v) in puts {
+                session.put(k, v).await.unwrap();
+                sent += 1;
+            }
+        }
+        if round % 5 == 0 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    let ok = exp.wait(Duration::from_secs(120)).success();
+    assert!(ok, "{}\n{}", exp.log(), up.log());
+    assert!(up.is_running(), "a service stopped: {}", up.log());
+    assert!(up.terminate().success(), "{}", up.log());
+    let log = up.log();
+    for service in ["environment", "learner", "teacher", "recorder"] {
+        let n = log.lines().filter(|l| l.starts_with(&format!("[{service:<11}]")) && l.contains("rejected message")).count();
+        assert!(n > 0, "the {service} logged no rejection");
+    }
+    for reason in ["wire version 7", "is not a finite number", "unknown run", "malformed", "on the key of run"] {
+        assert!(log.contains(reason), "no rejection for {reason:?}");
+    }
+    assert!(log.contains("bad messages"), "no rejection counts at shutdown");
+    assert!(sent > 0);
+
+    let mut conn = open_db(&db).await;
+    for spec in &runs {
+        let mem = run_session(spec).unwrap();
+        assert_eq!(steps(&mut conn, spec.run.as_str()).await, memory_steps(&mem.record), "steps of {}", spec.run);
+        assert_eq!(feedback(&mut conn, spec.run.as_str()).await, memory_feedback(&mem.record), "feedback of {}", spec.run);
+    }
+    let rejected: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected").fetch_one(&mut conn).await.unwrap();
+    assert!(rejected > 0, "the recorder kept no record of what it refused");
+}
+
+/// `tutelage strategy set` on a condition switches its running learners from symmetric to
+/// UNDO at a step boundary: the switch is recorded, later steps show UNDO choices, and each
+/// session equals the in-memory session swapped at the same step, which it could not if the
+/// value function had been reset.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_strategy_swapped_mid_run_is_recorded_and_keeps_q() {
+    let dir = scratch("hot-swap");
+    let text = r#"name = "swap"
+seed = 5
+teachers = 24
+
+[environment]
+name = "kitchen"
+
+[teacher]
+model = "oracle"
+population = { goals_to_finish = [1000, 1000] }
+
+[session]
+max_training_actions = 2000
+max_test_actions = 50
+
+[[condition]]
+name = "flip"
+strategy = "symmetric"
+"#;
+    let file = write(&dir, "swap.toml", text);
+    let db = dir.join("swap.db");
+    let hub = free_endpoint();
+    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
+    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub, "--window", "4"]);
+    // Once a few sessions are done, the ones playing get the change.
+    exp.wait_for("sessions recorded", 0, Duration::from_secs(60));
+    up.wait_for("run complete", 2, Duration::from_secs(60));
+    let mut set = Proc::start(&["strategy", "set", "--experiment", "swap", "--condition", "flip", "undo", "--connect", &hub]);
+    assert!(set.wait(Duration::from_secs(30)).success(), "{}", set.log());
+    let ok = exp.wait(Duration::from_secs(180)).success();
+    assert!(ok, "{}\n{}", exp.log(), up.log());
+    up.terminate();
+
+    let (_, runs) = plan::load(text).unwrap();
+    let mut conn = open_db(&db).await;
+    let changes: Vec<(String, i64, String, String)> =
+        sqlx::query_as("SELECT run_id, step, from_strategy, to_strategy FROM strategy_changes ORDER BY run_id")
+            .fetch_all(&mut conn)
+            .await
+            .unwrap();
+    assert!(!changes.is_empty(), "no run was switched; log:\n{}", up.log());
+    for (run, at, from, to) in &changes {
+        assert_eq!((from.as_str(), to.as_str()), ("symmetric", "undo"));
+        let spec = runs.iter().find(|r| r.run.as_str() == run).unwrap();
+        let recorded = steps(&mut conn, run).await;
+        let at = *at as usize;
+        assert!(recorded[..at].iter().all(|s| s.6 == "symmetric" && s.5.as_deref() != Some("undo")));
+        assert!(recorded[at..].iter().all(|s| s.6 == "undo"));
+        if recorded.len() > at + 300 {
+            assert!(recorded[at..].iter().any(|s| s.5.as_deref() == Some("undo")), "{run}: no UNDO after the switch");
+        }
+        let swapped = run_session_with(spec, |o| (o.step == at as u64).then(|| PluginSpec::named("undo"))).unwrap();
+        assert_eq!(recorded, memory_steps(&swapped.record), "{run} differs from the in-memory swap at step {at}");
+    }
+}
