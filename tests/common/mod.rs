@@ -106,8 +106,19 @@ impl Proc {
 }
 
 impl Drop for Proc {
+    /// SIGTERM first, so that a process can stop its own children; SIGKILL if it lingers.
     fn drop(&mut self) {
-        let _ = self.child.kill();
+        if self.is_running() {
+            unsafe {
+                libc::kill(self.child.id() as i32, libc::SIGTERM);
+            }
+            let t0 = Instant::now();
+            while self.is_running() && t0.elapsed() < Duration::from_secs(10) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
     }
 }
 

@@ -172,8 +172,9 @@ impl RunRecord {
     /// The number of leading steps whose rows are final: decision `k`'s row is final once
     /// decision `k + 1` has arrived (it carries the credit) or observation `k + 1` ended the
     /// session. Rewards credited late to older steps go to the credits, not to the rows.
-    pub fn final_prefix(&self) -> u64 {
-        let mut k = 0;
+    /// `known` is a prefix already known to be final, where the search starts.
+    pub fn final_prefix(&self, known: u64) -> u64 {
+        let mut k = known;
         loop {
             let here = self.rows.get(&k).is_some_and(|r| r.command.is_some() && r.state.is_some());
             let next = self.rows.get(&(k + 1)).is_some_and(|r| r.state.is_some() && (r.command.is_some() || self.final_step == Some(k + 1)));

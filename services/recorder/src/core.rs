@@ -118,7 +118,7 @@ impl RecorderCore {
     }
 
     fn ready_steps(run: &RunId, live: &mut Live) -> Vec<Row> {
-        let upto = live.record.final_prefix();
+        let upto = live.record.final_prefix(live.written);
         if upto <= live.written {
             return Vec::new();
         }
@@ -210,4 +210,114 @@ fn episodes(run: &RunId, record: &RunRecord) -> Vec<Row> {
         i = j;
     }
     rows
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    use tutelage_environment::EnvironmentCore;
+    use tutelage_learner::{Inbound, LearnerCore};
+    use tutelage_schemas::spec::{PluginSpec, SessionProtocol};
+    use tutelage_teacher::TeacherCore;
+
+    enum Msg {
+        O(Observation),
+        D(Decision),
+        F(Feedback),
+    }
+
+    /// A short session's messages, played in memory.
+    fn session() -> (RunSpec, Vec<Msg>) {
+        let spec = RunSpec {
+            run: RunId::new("r").unwrap(),
+            experiment: "e".into(),
+            condition: "c".into(),
+            seed: 3,
+            teacher_index: 0,
+            environment: PluginSpec::named("kitchen"),
+            learner: PluginSpec::named("q-learning"),
+            strategy: PluginSpec::named("undo"),
+            teacher: PluginSpec::named("oracle"),
+            protocol: SessionProtocol { max_training_actions: 120, max_test_actions: 20, ..Default::default() },
+        };
+        let (mut env, mut learner, mut teacher) =
+            (EnvironmentCore::new(&spec).unwrap(), LearnerCore::new(&spec).unwrap(), TeacherCore::new(&spec).unwrap());
+        let mut msgs = Vec::new();
+        let mut obs = env.start();
+        loop {
+            msgs.push(Msg::O(obs.clone()));
+            let fb = teacher.on_observation(&obs).map(|a| a.feedback);
+            if let Some(f) = &fb {
+                msgs.push(Msg::F(f.clone()));
+            }
+            let inbound: Vec<Inbound> = fb.into_iter().map(|feedback| Inbound { feedback, received_us: 0 }).collect();
+            let Some(d) = learner.decide(&obs, &inbound, 0).unwrap().0 else { break };
+            msgs.push(Msg::D(d.clone()));
+            obs = env.on_decision(&d).unwrap();
+        }
+        (spec, msgs)
+    }
+
+    fn feed(core: &mut RecorderCore, msgs: &[Msg]) -> Vec<Row> {
+        let mut rows = Vec::new();
+        for m in msgs {
+            rows.extend(match m {
+                Msg::O(o) => core.observation(o, 1),
+                Msg::D(d) => core.decision(d),
+                Msg::F(f) => core.feedback(f, 1),
+            });
+        }
+        rows
+    }
+
+    fn step_rows(rows: &[Row]) -> Vec<StepRow> {
+        let mut v: Vec<StepRow> = rows.iter().filter_map(|r| if let Row::Step { step, .. } = r { Some(step.clone()) } else { None }).collect();
+        v.sort_by_key(|s| s.step);
+        v
+    }
+
+    #[test]
+    fn arrival_order_does_not_change_the_rows_and_every_step_is_written_once() {
+        let (spec, msgs) = session();
+        let mut a = RecorderCore::new();
+        a.start(&spec, 0).unwrap();
+        let mut rows_a = feed(&mut a, &msgs);
+        rows_a.extend(a.poll(10).0);
+        let mut shuffled: Vec<&Msg> = msgs.iter().collect();
+        shuffled.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
+        let mut b = RecorderCore::new();
+        b.start(&spec, 0).unwrap();
+        let mut rows_b = Vec::new();
+        for m in shuffled {
+            rows_b.extend(feed(&mut b, std::slice::from_ref(m)));
+        }
+        let (more, statuses) = b.poll(10);
+        rows_b.extend(more);
+        let (sa, sb) = (step_rows(&rows_a), step_rows(&rows_b));
+        assert!(!sa.is_empty());
+        assert_eq!(sa, sb);
+        let mut steps: Vec<u64> = sb.iter().map(|s| s.step).collect();
+        steps.dedup();
+        assert_eq!(steps.len(), sb.len(), "a step was written twice");
+        assert!(matches!(statuses[0].state, RunState::Complete { .. }));
+    }
+
+    #[test]
+    fn a_missing_message_is_reported_as_a_gap_never_as_complete() {
+        let (spec, mut msgs) = session();
+        let i = msgs.iter().position(|m| matches!(m, Msg::D(d) if d.step == 30)).unwrap();
+        msgs.remove(i);
+        let mut core = RecorderCore::new();
+        core.start(&spec, 0).unwrap();
+        feed(&mut core, &msgs);
+        let (_, statuses) = core.poll(10);
+        assert!(statuses.is_empty(), "not complete, and the grace period is not over");
+        let (rows, statuses) = core.poll(10 + GAP_GRACE_US + 1);
+        let RunState::Gap { missing } = &statuses[0].state else { panic!("{:?}", statuses[0]) };
+        assert!(missing.contains("learner seq") && missing.contains("steps [30]"), "{missing}");
+        assert!(rows.iter().any(|r| matches!(r, Row::Finished { state: RunState::Gap { .. }, .. })));
+        assert!(matches!(core.status(&spec.run).state, RunState::Gap { .. }));
+    }
 }

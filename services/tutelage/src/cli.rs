@@ -98,6 +98,11 @@ enum Command {
         #[command(subcommand)]
         what: StrategyCommand,
     },
+    /// Benchmarks that start real processes and print their figures.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Play one session of an experiment in this process and print every step.
     Trace {
         #[arg(long)]
@@ -107,6 +112,28 @@ enum Command {
         /// Print at most this many steps.
         #[arg(long, default_value_t = 200)]
         limit: usize,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Steps per second of one lockstep run across processes, in memory, and the transport's limit.
+    Bus {
+        #[arg(long, default_value_t = 5000)]
+        actions: u32,
+    },
+    /// Recorder ingest under concurrent runs, against a plain multi-row insert.
+    Recorder {
+        #[arg(long, default_value_t = 64)]
+        runs: u32,
+        #[arg(long, default_value_t = 1000)]
+        actions: u32,
+    },
+    /// The echo side of the ping-pong (started by `bench bus`).
+    #[command(hide = true)]
+    Pong {
+        #[arg(long)]
+        connect: String,
     },
 }
 
@@ -161,6 +188,13 @@ pub fn main() -> Result<()> {
         Command::Experiment { file, connect, db, window, teachers } => {
             runtime()?.block_on(experiment(file, connect, db, window, teachers))
         }
+        Command::Bench { what } => runtime()?.block_on(async move {
+            match what {
+                BenchCommand::Bus { actions } => crate::bench::bus(actions).await,
+                BenchCommand::Recorder { runs, actions } => crate::bench::recorder(runs, actions).await,
+                BenchCommand::Pong { connect } => crate::bench::pong(connect).await,
+            }
+        }),
         Command::Strategy { what: StrategyCommand::Set { run, experiment, condition, strategy, params, connect } } => {
             runtime()?.block_on(strategy_set(run, experiment, condition, strategy, params, connect))
         }

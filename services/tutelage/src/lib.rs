@@ -2,6 +2,7 @@
 //! runner and the reports. The service cores live in their own crates; this crate wires
 //! them together.
 
+pub mod bench;
 pub mod bus;
 pub mod cli;
 pub mod plan;

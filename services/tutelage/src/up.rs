@@ -54,6 +54,14 @@ impl Services {
                 cmd.args(["--connect", &hub, "--listen", &free_loopback_endpoint()?]);
             }
             cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).kill_on_drop(true);
+            // SAFETY: prctl(2) in the child between fork and exec, touching no memory: the child
+            // is sent SIGTERM when this process dies, however it dies, so no service outlives it.
+            unsafe {
+                cmd.pre_exec(|| {
+                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                    Ok(())
+                });
+            }
             let mut child = cmd.spawn().map_err(|e| UpError::Spawn(name, e))?;
             for stream in [child.stdout.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>), child.stderr.take().map(|s| Box::new(s) as _)].into_iter().flatten() {
                 tokio::spawn(async move {
@@ -130,7 +138,7 @@ pub fn is_listening(endpoint: &str) -> bool {
     std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(300)).is_ok()
 }
 
-async fn wait_listening(endpoint: &str, limit: Duration) {
+pub async fn wait_listening(endpoint: &str, limit: Duration) {
     let t0 = Instant::now();
     while !is_listening(endpoint) && t0.elapsed() < limit {
         tokio::time::sleep(Duration::from_millis(50)).await;

@@ -30,15 +30,19 @@ pub enum RecorderError {
 
 /// The largest batch the writer takes at once.
 const BATCH: usize = 5_000;
+/// How long the writer gathers rows before a transaction: one transaction per message would
+/// cost more CPU than the messages themselves.
+const GATHER: Duration = Duration::from_millis(20);
 
 /// Writes rows as they come, in batches, until the channel closes; then closes the database.
 pub async fn writer(mut store: SqliteStore, mut rx: mpsc::UnboundedReceiver<Vec<Row>>) -> Result<u64, StoreError> {
     let mut written = 0u64;
     while let Some(mut batch) = rx.recv().await {
+        let deadline = tokio::time::Instant::now() + GATHER;
         while batch.len() < BATCH {
-            match rx.try_recv() {
-                Ok(more) => batch.extend(more),
-                Err(_) => break,
+            match tokio::time::timeout_at(deadline, rx.recv()).await {
+                Ok(Some(more)) => batch.extend(more),
+                Ok(None) | Err(_) => break,
             }
         }
         written += batch.len() as u64;
