@@ -18,7 +18,14 @@ async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
     let text = small_experiment("det", 3, "");
     let file = write(&dir, "det.toml", &text);
     let db = dir.join("det.db");
-    let mut p = Proc::start(&["experiment", file.to_str().unwrap(), "--db", db.to_str().unwrap(), "--connect", &free_endpoint()]);
+    let mut p = Proc::start(&[
+        "experiment",
+        file.to_str().unwrap(),
+        "--db",
+        db.to_str().unwrap(),
+        "--connect",
+        &free_endpoint(),
+    ]);
     assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
     assert!(p.log().contains("6/6 sessions recorded"), "{}", p.log());
 
@@ -29,8 +36,17 @@ async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
         let recorded = steps(&mut conn, spec.run.as_str()).await;
         assert!(!recorded.is_empty(), "{} has no steps", spec.run);
         assert_eq!(recorded, memory_steps(&mem.record), "steps of {}", spec.run);
-        assert_eq!(feedback(&mut conn, spec.run.as_str()).await, memory_feedback(&mem.record), "feedback of {}", spec.run);
-        let status: String = sqlx::query_scalar("SELECT status FROM runs WHERE run_id = ?").bind(spec.run.as_str()).fetch_one(&mut conn).await.unwrap();
+        assert_eq!(
+            feedback(&mut conn, spec.run.as_str()).await,
+            memory_feedback(&mem.record),
+            "feedback of {}",
+            spec.run
+        );
+        let status: String = sqlx::query_scalar("SELECT status FROM runs WHERE run_id = ?")
+            .bind(spec.run.as_str())
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
         assert_eq!(status, "complete");
     }
 }
@@ -39,15 +55,28 @@ async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
 #[test]
 fn a_mistaken_experiment_file_is_refused_before_anything_runs() {
     let dir = scratch("refused");
-    let text = small_experiment("bad", 2, "").replace("strategy = \"undo\"", "strategy = \"undo\"\nparams = { treshold = -0.5 }");
+    let text = small_experiment("bad", 2, "").replace(
+        "strategy = \"undo\"",
+        "strategy = \"undo\"\nparams = { treshold = -0.5 }",
+    );
     let file = write(&dir, "bad.toml", &text);
     let db = dir.join("bad.db");
-    let mut p = Proc::start(&["experiment", file.to_str().unwrap(), "--db", db.to_str().unwrap(), "--connect", &free_endpoint()]);
+    let mut p = Proc::start(&[
+        "experiment",
+        file.to_str().unwrap(),
+        "--db",
+        db.to_str().unwrap(),
+        "--connect",
+        &free_endpoint(),
+    ]);
     let status = p.wait(Duration::from_secs(30));
     assert!(!status.success());
     let log = p.log();
     assert!(log.contains("line 23") && log.contains("treshold"), "{log}");
-    assert!(!log.contains("starting four"), "services were started: {log}");
+    assert!(
+        !log.contains("starting four"),
+        "services were started: {log}"
+    );
     assert!(!db.exists());
 }
 
@@ -66,8 +95,12 @@ async fn bad_messages_are_counted_and_change_nothing() {
 
     let (_, runs) = plan::load(&text).unwrap();
     let mut config = zenoh::Config::default();
-    config.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    config.insert_json5("connect/endpoints", &format!("[\"{hub}\"]")).unwrap();
+    config
+        .insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    config
+        .insert_json5("connect/endpoints", &format!("[\"{hub}\"]"))
+        .unwrap();
     let session = zenoh::open(config).await.unwrap();
 
     let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
@@ -93,10 +126,19 @@ async fn bad_messages_are_counted_and_change_nothing() {
                 (keys::run(r, Topic::Decision), vec![1, 2, 3]),
                 (keys::run(r, Topic::Control), b"not a message".to_vec()),
                 (keys::run(r, Topic::Feedback), wrong_version),
-                (keys::run(r, Topic::Feedback), codec::encode(&bad(r, f64::NAN))),
+                (
+                    keys::run(r, Topic::Feedback),
+                    codec::encode(&bad(r, f64::NAN)),
+                ),
                 (keys::run(r, Topic::Feedback), codec::encode(&bad(r, 1.5))),
-                (keys::run(r, Topic::Feedback), codec::encode(&bad(&stranger, 0.5))),
-                (keys::run(&stranger, Topic::Feedback), codec::encode(&bad(&stranger, 0.5))),
+                (
+                    keys::run(r, Topic::Feedback),
+                    codec::encode(&bad(&stranger, 0.5)),
+                ),
+                (
+                    keys::run(&stranger, Topic::Feedback),
+                    codec::encode(&bad(&stranger, 0.5)),
+                ),
             ];
             for (k, v) in puts {
                 session.put(k, v).await.unwrap();
@@ -113,23 +155,53 @@ async fn bad_messages_are_counted_and_change_nothing() {
     assert!(up.terminate().success(), "{}", up.log());
     let log = up.log();
     for service in ["environment", "learner", "teacher", "recorder"] {
-        let n = log.lines().filter(|l| l.starts_with(&format!("[{service:<11}]")) && l.contains("rejected message")).count();
+        let n = log
+            .lines()
+            .filter(|l| {
+                l.starts_with(&format!("[{service:<11}]")) && l.contains("rejected message")
+            })
+            .count();
         assert!(n > 0, "the {service} logged no rejection");
     }
-    for reason in ["wire version 7", "is not a finite number", "unknown run", "malformed", "on the key of run"] {
+    for reason in [
+        "wire version 7",
+        "is not a finite number",
+        "unknown run",
+        "malformed",
+        "on the key of run",
+    ] {
         assert!(log.contains(reason), "no rejection for {reason:?}");
     }
-    assert!(log.contains("bad messages"), "no rejection counts at shutdown");
+    assert!(
+        log.contains("bad messages"),
+        "no rejection counts at shutdown"
+    );
     assert!(sent > 0);
 
     let mut conn = open_db(&db).await;
     for spec in &runs {
         let mem = run_session(spec).unwrap();
-        assert_eq!(steps(&mut conn, spec.run.as_str()).await, memory_steps(&mem.record), "steps of {}", spec.run);
-        assert_eq!(feedback(&mut conn, spec.run.as_str()).await, memory_feedback(&mem.record), "feedback of {}", spec.run);
+        assert_eq!(
+            steps(&mut conn, spec.run.as_str()).await,
+            memory_steps(&mem.record),
+            "steps of {}",
+            spec.run
+        );
+        assert_eq!(
+            feedback(&mut conn, spec.run.as_str()).await,
+            memory_feedback(&mem.record),
+            "feedback of {}",
+            spec.run
+        );
     }
-    let rejected: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected").fetch_one(&mut conn).await.unwrap();
-    assert!(rejected > 0, "the recorder kept no record of what it refused");
+    let rejected: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    assert!(
+        rejected > 0,
+        "the recorder kept no record of what it refused"
+    );
 }
 
 /// `tutelage strategy set` on a condition switches its running learners from symmetric to
@@ -163,11 +235,28 @@ strategy = "symmetric"
     let hub = free_endpoint();
     let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
     up.wait_for("the four services are up", 1, Duration::from_secs(60));
-    let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub, "--window", "4"]);
+    let mut exp = Proc::start(&[
+        "experiment",
+        file.to_str().unwrap(),
+        "--connect",
+        &hub,
+        "--window",
+        "4",
+    ]);
     // Once a few sessions are done, the ones playing get the change.
     exp.wait_for("sessions recorded", 0, Duration::from_secs(60));
     up.wait_for("run complete", 2, Duration::from_secs(60));
-    let mut set = Proc::start(&["strategy", "set", "--experiment", "swap", "--condition", "flip", "undo", "--connect", &hub]);
+    let mut set = Proc::start(&[
+        "strategy",
+        "set",
+        "--experiment",
+        "swap",
+        "--condition",
+        "flip",
+        "undo",
+        "--connect",
+        &hub,
+    ]);
     assert!(set.wait(Duration::from_secs(30)).success(), "{}", set.log());
     let ok = exp.wait(Duration::from_secs(180)).success();
     assert!(ok, "{}\n{}", exp.log(), up.log());
@@ -175,23 +264,42 @@ strategy = "symmetric"
 
     let (_, runs) = plan::load(text).unwrap();
     let mut conn = open_db(&db).await;
-    let changes: Vec<(String, i64, String, String)> =
-        sqlx::query_as("SELECT run_id, step, from_strategy, to_strategy FROM strategy_changes ORDER BY run_id")
-            .fetch_all(&mut conn)
-            .await
-            .unwrap();
-    assert!(!changes.is_empty(), "no run was switched; log:\n{}", up.log());
+    let changes: Vec<(String, i64, String, String)> = sqlx::query_as(
+        "SELECT run_id, step, from_strategy, to_strategy FROM strategy_changes ORDER BY run_id",
+    )
+    .fetch_all(&mut conn)
+    .await
+    .unwrap();
+    assert!(
+        !changes.is_empty(),
+        "no run was switched; log:\n{}",
+        up.log()
+    );
     for (run, at, from, to) in &changes {
         assert_eq!((from.as_str(), to.as_str()), ("symmetric", "undo"));
         let spec = runs.iter().find(|r| r.run.as_str() == run).unwrap();
         let recorded = steps(&mut conn, run).await;
         let at = *at as usize;
-        assert!(recorded[..at].iter().all(|s| s.6 == "symmetric" && s.5.as_deref() != Some("undo")));
+        assert!(recorded[..at]
+            .iter()
+            .all(|s| s.6 == "symmetric" && s.5.as_deref() != Some("undo")));
         assert!(recorded[at..].iter().all(|s| s.6 == "undo"));
         if recorded.len() > at + 300 {
-            assert!(recorded[at..].iter().any(|s| s.5.as_deref() == Some("undo")), "{run}: no UNDO after the switch");
+            assert!(
+                recorded[at..]
+                    .iter()
+                    .any(|s| s.5.as_deref() == Some("undo")),
+                "{run}: no UNDO after the switch"
+            );
         }
-        let swapped = run_session_with(spec, |o| (o.step == at as u64).then(|| PluginSpec::named("undo"))).unwrap();
-        assert_eq!(recorded, memory_steps(&swapped.record), "{run} differs from the in-memory swap at step {at}");
+        let swapped = run_session_with(spec, |o| {
+            (o.step == at as u64).then(|| PluginSpec::named("undo"))
+        })
+        .unwrap();
+        assert_eq!(
+            recorded,
+            memory_steps(&swapped.record),
+            "{run} differs from the in-memory swap at step {at}"
+        );
     }
 }

@@ -31,23 +31,34 @@ fn config() -> bincode::config::Configuration {
 /// Encodes a message: the version byte, then bincode.
 pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
     let mut out = vec![WIRE_VERSION];
-    bincode::serde::encode_into_std_write(msg, &mut out, config()).expect("writing to a Vec cannot fail");
+    bincode::serde::encode_into_std_write(msg, &mut out, config())
+        .expect("writing to a Vec cannot fail");
     out
 }
 
 /// Decodes and validates a binary message.
 pub fn decode<T: DeserializeOwned + Validate>(bytes: &[u8]) -> Result<T, Invalid> {
     if bytes.len() > MAX_PAYLOAD {
-        return Err(Invalid::TooLarge { what: "payload", len: bytes.len(), max: MAX_PAYLOAD });
+        return Err(Invalid::TooLarge {
+            what: "payload",
+            len: bytes.len(),
+            max: MAX_PAYLOAD,
+        });
     }
     let (&version, body) = bytes.split_first().ok_or(Invalid::Empty)?;
     if version != WIRE_VERSION {
-        return Err(Invalid::WireVersion { got: version, expected: WIRE_VERSION });
+        return Err(Invalid::WireVersion {
+            got: version,
+            expected: WIRE_VERSION,
+        });
     }
-    let (msg, used): (T, usize) =
-        bincode::serde::decode_from_slice(body, config()).map_err(|e| Invalid::Malformed(e.to_string()))?;
+    let (msg, used): (T, usize) = bincode::serde::decode_from_slice(body, config())
+        .map_err(|e| Invalid::Malformed(e.to_string()))?;
     if used != body.len() {
-        return Err(Invalid::Malformed(format!("{} trailing bytes", body.len() - used)));
+        return Err(Invalid::Malformed(format!(
+            "{} trailing bytes",
+            body.len() - used
+        )));
     }
     msg.validate()?;
     Ok(msg)
@@ -96,9 +107,14 @@ pub fn decode_feedback(bytes: &[u8], format: Format) -> Result<Feedback, Invalid
         Format::Bincode => decode(bytes),
         Format::Json => {
             if bytes.len() > MAX_PAYLOAD {
-                return Err(Invalid::TooLarge { what: "payload", len: bytes.len(), max: MAX_PAYLOAD });
+                return Err(Invalid::TooLarge {
+                    what: "payload",
+                    len: bytes.len(),
+                    max: MAX_PAYLOAD,
+                });
             }
-            let j: JsonFeedback = serde_json::from_slice(bytes).map_err(|e| Invalid::Malformed(e.to_string()))?;
+            let j: JsonFeedback =
+                serde_json::from_slice(bytes).map_err(|e| Invalid::Malformed(e.to_string()))?;
             let f = Feedback::from(j);
             f.validate()?;
             Ok(f)
@@ -135,20 +151,45 @@ mod tests {
         assert_eq!(decode::<Feedback>(&[]), Err(Invalid::Empty));
         let mut v = encode(&feedback(None));
         v[0] = 9;
-        assert_eq!(decode::<Feedback>(&v), Err(Invalid::WireVersion { got: 9, expected: 1 }));
-        assert!(matches!(decode::<Feedback>(&[1, 0xff, 0xff, 0xff]), Err(Invalid::Malformed(_))));
+        assert_eq!(
+            decode::<Feedback>(&v),
+            Err(Invalid::WireVersion {
+                got: 9,
+                expected: 1
+            })
+        );
+        assert!(matches!(
+            decode::<Feedback>(&[1, 0xff, 0xff, 0xff]),
+            Err(Invalid::Malformed(_))
+        ));
         let mut v = encode(&feedback(None));
         v.push(0);
         assert!(matches!(decode::<Feedback>(&v), Err(Invalid::Malformed(_))));
-        assert!(matches!(decode::<Feedback>(&encode(&feedback(Some(f64::NAN)))), Err(Invalid::Reward(_))));
-        assert!(matches!(decode::<Feedback>(&encode(&feedback(Some(1.5)))), Err(Invalid::Reward(_))));
-        assert!(matches!(decode::<Feedback>(&vec![1; MAX_PAYLOAD + 1]), Err(Invalid::TooLarge { .. })));
+        assert!(matches!(
+            decode::<Feedback>(&encode(&feedback(Some(f64::NAN)))),
+            Err(Invalid::Reward(_))
+        ));
+        assert!(matches!(
+            decode::<Feedback>(&encode(&feedback(Some(1.5)))),
+            Err(Invalid::Reward(_))
+        ));
+        assert!(matches!(
+            decode::<Feedback>(&vec![1; MAX_PAYLOAD + 1]),
+            Err(Invalid::TooLarge { .. })
+        ));
     }
 
     #[test]
     fn json_feedback() {
-        let f = decode_feedback(br#"{"run":"r1","seq":2,"reward":-0.5,"guidance":3}"#, Format::Json).unwrap();
-        assert_eq!((f.reward, f.guidance, f.source), (Some(-0.5), Some(ObjectId(3)), FeedbackSource::Human));
+        let f = decode_feedback(
+            br#"{"run":"r1","seq":2,"reward":-0.5,"guidance":3}"#,
+            Format::Json,
+        )
+        .unwrap();
+        assert_eq!(
+            (f.reward, f.guidance, f.source),
+            (Some(-0.5), Some(ObjectId(3)), FeedbackSource::Human)
+        );
         assert!(decode_feedback(br#"{"run":"r1","seq":2,"reward":2}"#, Format::Json).is_err());
         assert!(decode_feedback(br#"{"run":"a/b","seq":2}"#, Format::Json).is_err());
         assert!(decode_feedback(br#"{"run":"r1","seq":2,"rewrd":1}"#, Format::Json).is_err());

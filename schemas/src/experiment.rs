@@ -126,7 +126,11 @@ fn one() -> Spanned<u32> {
 
 /// The 1-based line of a byte offset.
 fn line_of(text: &str, span: Range<usize>) -> usize {
-    text[..span.start.min(text.len())].bytes().filter(|b| *b == b'\n').count() + 1
+    text[..span.start.min(text.len())]
+        .bytes()
+        .filter(|b| *b == b'\n')
+        .count()
+        + 1
 }
 
 impl Experiment {
@@ -135,17 +139,29 @@ impl Experiment {
             line: e.span().map_or(1, |s| line_of(text, s)),
             reason: e.message().trim().to_owned(),
         })?;
-        let err = |span: Range<usize>, reason: String| ExperimentError { line: line_of(text, span), reason };
+        let err = |span: Range<usize>, reason: String| ExperimentError {
+            line: line_of(text, span),
+            reason,
+        };
 
         let name = raw.name.get_ref().clone();
         if crate::ids::RunId::new(name.clone()).is_err() || name.len() > 32 {
-            return Err(err(raw.name.span(), format!("name {name:?} must be 1 to 32 characters of A-Z, a-z, 0-9, '_', '.', '-'")));
+            return Err(err(
+                raw.name.span(),
+                format!("name {name:?} must be 1 to 32 characters of A-Z, a-z, 0-9, '_', '.', '-'"),
+            ));
         }
         if *raw.teachers.get_ref() == 0 {
-            return Err(err(raw.teachers.span(), "teachers must be at least 1".into()));
+            return Err(err(
+                raw.teachers.span(),
+                "teachers must be at least 1".into(),
+            ));
         }
         if *raw.replicates.get_ref() == 0 {
-            return Err(err(raw.replicates.span(), "replicates must be at least 1".into()));
+            return Err(err(
+                raw.replicates.span(),
+                "replicates must be at least 1".into(),
+            ));
         }
         let mut conditions = Vec::new();
         for c in raw.condition.get_ref() {
@@ -154,7 +170,10 @@ impl Experiment {
                 return Err(err(c.get_ref().name.span(), format!("condition name {cname:?} must be 1 to 16 characters of A-Z, a-z, 0-9, '_', '.', '-'")));
             }
             if conditions.iter().any(|k: &Condition| k.name == cname) {
-                return Err(err(c.get_ref().name.span(), format!("condition {cname:?} appears twice")));
+                return Err(err(
+                    c.get_ref().name.span(),
+                    format!("condition {cname:?} appears twice"),
+                ));
             }
             let rc = c.get_ref();
             let strategy_line = line_of(text, rc.strategy.span());
@@ -162,30 +181,50 @@ impl Experiment {
                 name: cname,
                 strategy: PluginSpec {
                     name: rc.strategy.get_ref().clone(),
-                    params: Params(rc.params.as_ref().map(|p| p.get_ref().clone()).unwrap_or_default()),
+                    params: Params(
+                        rc.params
+                            .as_ref()
+                            .map(|p| p.get_ref().clone())
+                            .unwrap_or_default(),
+                    ),
                 },
                 line: line_of(text, c.span()),
                 strategy_line,
-                params_line: rc.params.as_ref().map_or(strategy_line, |p| line_of(text, p.span())),
+                params_line: rc
+                    .params
+                    .as_ref()
+                    .map_or(strategy_line, |p| line_of(text, p.span())),
             });
         }
         if conditions.is_empty() {
-            return Err(err(raw.condition.span(), "an experiment needs at least one [[condition]]".into()));
+            return Err(err(
+                raw.condition.span(),
+                "an experiment needs at least one [[condition]]".into(),
+            ));
         }
         let baseline = match &raw.baseline {
             Some(b) => {
                 if !conditions.iter().any(|c| &c.name == b.get_ref()) {
-                    return Err(err(b.span(), format!("baseline {:?} is not one of the conditions", b.get_ref())));
+                    return Err(err(
+                        b.span(),
+                        format!("baseline {:?} is not one of the conditions", b.get_ref()),
+                    ));
                 }
                 b.get_ref().clone()
             }
             None => conditions[0].name.clone(),
         };
-        let plugin = |p: &RawPlugin| PluginSpec { name: p.name.get_ref().clone(), params: Params(p.params.clone()) };
+        let plugin = |p: &RawPlugin| PluginSpec {
+            name: p.name.get_ref().clone(),
+            params: Params(p.params.clone()),
+        };
         let mut protocol = SessionProtocol::default();
         let mut credit_line = 1;
         if let Some(s) = &raw.session {
-            for (field, value) in [(&mut protocol.max_training_actions, &s.max_training_actions), (&mut protocol.max_test_actions, &s.max_test_actions)] {
+            for (field, value) in [
+                (&mut protocol.max_training_actions, &s.max_training_actions),
+                (&mut protocol.max_test_actions, &s.max_test_actions),
+            ] {
                 if let Some(v) = value {
                     if *v.get_ref() == 0 {
                         return Err(err(v.span(), "must be at least 1".into()));
@@ -197,11 +236,16 @@ impl Experiment {
                 if *w.get_ref() > 60_000 {
                     return Err(err(w.span(), "wait_ms must be at most 60000".into()));
                 }
-                protocol.pacing = Pacing::RealTime { wait_ms: *w.get_ref() };
+                protocol.pacing = Pacing::RealTime {
+                    wait_ms: *w.get_ref(),
+                };
             }
             if let Some(c) = &s.credit {
                 credit_line = line_of(text, c.span());
-                protocol.credit = PluginSpec { name: c.get_ref().clone(), params: Params(s.credit_params.clone()) };
+                protocol.credit = PluginSpec {
+                    name: c.get_ref().clone(),
+                    params: Params(s.credit_params.clone()),
+                };
             }
         }
         let mut population = BTreeMap::new();
@@ -221,15 +265,28 @@ impl Experiment {
             replicates: *raw.replicates.get_ref(),
             baseline,
             environment: plugin(&raw.environment),
-            learner: raw.learner.as_ref().map(plugin).unwrap_or_else(|| PluginSpec::named("q-learning")),
-            teacher_model: raw.teacher.as_ref().map_or_else(|| "oracle".into(), |t| t.model.get_ref().clone()),
+            learner: raw
+                .learner
+                .as_ref()
+                .map(plugin)
+                .unwrap_or_else(|| PluginSpec::named("q-learning")),
+            teacher_model: raw
+                .teacher
+                .as_ref()
+                .map_or_else(|| "oracle".into(), |t| t.model.get_ref().clone()),
             population,
             protocol,
             conditions,
             lines: Lines {
                 environment: line_of(text, raw.environment.name.span()),
-                learner: raw.learner.as_ref().map_or(1, |l| line_of(text, l.name.span())),
-                teacher: raw.teacher.as_ref().map_or(1, |t| line_of(text, t.model.span())),
+                learner: raw
+                    .learner
+                    .as_ref()
+                    .map_or(1, |l| line_of(text, l.name.span())),
+                teacher: raw
+                    .teacher
+                    .as_ref()
+                    .map_or(1, |t| line_of(text, t.model.span())),
                 credit: credit_line,
             },
         })
@@ -237,8 +294,11 @@ impl Experiment {
 
     /// The run id of one session: `{experiment}.{condition}.t{teacher}.r{replicate}`.
     pub fn run_id(&self, condition: &str, teacher: u32, replicate: u32) -> crate::ids::RunId {
-        crate::ids::RunId::new(format!("{}.{}.t{:03}.r{}", self.name, condition, teacher, replicate))
-            .expect("names are checked at parse time")
+        crate::ids::RunId::new(format!(
+            "{}.{}.t{:03}.r{}",
+            self.name, condition, teacher, replicate
+        ))
+        .expect("names are checked at parse time")
     }
 
     /// The seed of one session: the same for every condition, so conditions differ only in

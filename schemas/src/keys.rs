@@ -29,8 +29,15 @@ pub enum Topic {
 }
 
 impl Topic {
-    pub const ALL: [Topic; 7] =
-        [Topic::Obs, Topic::Feedback, Topic::Decision, Topic::Control, Topic::Event, Topic::Ready, Topic::Status];
+    pub const ALL: [Topic; 7] = [
+        Topic::Obs,
+        Topic::Feedback,
+        Topic::Decision,
+        Topic::Control,
+        Topic::Event,
+        Topic::Ready,
+        Topic::Status,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -116,6 +123,9 @@ mod tests {
             assert_eq!(parse_run_key(&k), Some((r.as_str(), t)));
         }
         assert_eq!(parse_run_key("tutelage/run/x/nope"), None);
-        assert_eq!(parse_alive(&alive(Service::Learner, "abc")), Some((Service::Learner, "abc")));
+        assert_eq!(
+            parse_alive(&alive(Service::Learner, "abc")),
+            Some((Service::Learner, "abc"))
+        );
     }
 }

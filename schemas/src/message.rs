@@ -102,7 +102,10 @@ pub struct Transition {
 pub enum SessionStatus {
     Running,
     /// The test episode is over: its success and its number of actions are the score.
-    Finished { test_success: bool, test_actions: u32 },
+    Finished {
+        test_success: bool,
+        test_actions: u32,
+    },
 }
 
 /// The environment's view of the world before decision `step`.
@@ -202,7 +205,10 @@ pub struct Credit {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Command {
     /// Take this action.
-    Act { action: ActionId, chosen_by: ChosenBy },
+    Act {
+        action: ActionId,
+        chosen_by: ChosenBy,
+    },
     /// The teacher ended training: start the test episode.
     EndTraining,
 }
@@ -220,7 +226,10 @@ pub struct Assignment {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Control {
     /// Start a run: each assigned instance takes its part of the spec.
-    Start { spec: RunSpec, assignment: Assignment },
+    Start {
+        spec: RunSpec,
+        assignment: Assignment,
+    },
     /// Replace the run's feedback strategy at the next step boundary, keeping the value function.
     SetStrategy { strategy: PluginSpec },
 }
@@ -254,7 +263,12 @@ pub enum Service {
 }
 
 impl Service {
-    pub const ALL: [Service; 4] = [Service::Environment, Service::Learner, Service::Teacher, Service::Recorder];
+    pub const ALL: [Service; 4] = [
+        Service::Environment,
+        Service::Learner,
+        Service::Teacher,
+        Service::Recorder,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -295,9 +309,13 @@ pub enum RunState {
     Unknown,
     Running,
     /// Every message arrived; the session's rows are written.
-    Complete { measures: Measures },
+    Complete {
+        measures: Measures,
+    },
     /// The session finished but sequence numbers are missing: the run is not complete.
-    Gap { missing: String },
+    Gap {
+        missing: String,
+    },
 }
 
 /// The paper's per-session measures (Table I) over the training phase, and the test score.

@@ -19,11 +19,24 @@ pub struct Params(pub BTreeMap<String, f64>);
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ParamError {
     #[error("{plugin}: unknown parameter {name:?} (known: {known})")]
-    Unknown { plugin: String, name: String, known: String },
+    Unknown {
+        plugin: String,
+        name: String,
+        known: String,
+    },
     #[error("{plugin}: parameter {name} = {value} is out of range: {why}")]
-    OutOfRange { plugin: String, name: String, value: f64, why: String },
+    OutOfRange {
+        plugin: String,
+        name: String,
+        value: f64,
+        why: String,
+    },
     #[error("unknown {kind} plugin {name:?} (known: {known})")]
-    UnknownPlugin { kind: &'static str, name: String, known: String },
+    UnknownPlugin {
+        kind: &'static str,
+        name: String,
+        known: String,
+    },
 }
 
 /// Reads a plugin's parameters, remembering which names it asked for.
@@ -44,13 +57,23 @@ impl Params {
     }
 
     pub fn reader<'a>(&'a self, plugin: &'a str) -> ParamReader<'a> {
-        ParamReader { plugin, params: self, asked: Vec::new() }
+        ParamReader {
+            plugin,
+            params: self,
+            asked: Vec::new(),
+        }
     }
 }
 
 impl<'a> ParamReader<'a> {
     /// The value of `name`, or `default`; it must be finite and lie in `lo..=hi`.
-    pub fn take(&mut self, name: &'static str, default: f64, lo: f64, hi: f64) -> Result<f64, ParamError> {
+    pub fn take(
+        &mut self,
+        name: &'static str,
+        default: f64,
+        lo: f64,
+        hi: f64,
+    ) -> Result<f64, ParamError> {
         self.asked.push(name);
         let value = self.params.0.get(name).copied().unwrap_or(default);
         if !value.is_finite() || value < lo || value > hi {
@@ -65,7 +88,13 @@ impl<'a> ParamReader<'a> {
     }
 
     /// Like [`ParamReader::take`] for a whole number.
-    pub fn take_u32(&mut self, name: &'static str, default: u32, lo: u32, hi: u32) -> Result<u32, ParamError> {
+    pub fn take_u32(
+        &mut self,
+        name: &'static str,
+        default: u32,
+        lo: u32,
+        hi: u32,
+    ) -> Result<u32, ParamError> {
         let v = self.take(name, f64::from(default), f64::from(lo), f64::from(hi))?;
         if v.fract() != 0.0 {
             return Err(ParamError::OutOfRange {
@@ -103,7 +132,10 @@ pub struct PluginSpec {
 
 impl PluginSpec {
     pub fn named(name: &str) -> Self {
-        PluginSpec { name: name.to_owned(), params: Params::default() }
+        PluginSpec {
+            name: name.to_owned(),
+            params: Params::default(),
+        }
     }
     pub fn with(mut self, name: &str, value: f64) -> Self {
         self.params.0.insert(name.to_owned(), value);

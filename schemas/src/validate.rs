@@ -17,7 +17,11 @@ pub enum Invalid {
     #[error("malformed: {0}")]
     Malformed(String),
     #[error("{what} too large: {len} > {max}")]
-    TooLarge { what: &'static str, len: usize, max: usize },
+    TooLarge {
+        what: &'static str,
+        len: usize,
+        max: usize,
+    },
     #[error("reward {0} is not a finite number in [-1, 1]")]
     Reward(f64),
     #[error("unknown run {0}")]
@@ -46,7 +50,11 @@ pub fn reward(r: f64) -> Result<f64, Invalid> {
 
 fn name(what: &'static str, s: &str) -> Result<(), Invalid> {
     if s.len() > MAX_NAME {
-        return Err(Invalid::TooLarge { what, len: s.len(), max: MAX_NAME });
+        return Err(Invalid::TooLarge {
+            what,
+            len: s.len(),
+            max: MAX_NAME,
+        });
     }
     Ok(())
 }
@@ -63,7 +71,11 @@ impl Validate for Observation {
     }
     fn validate(&self) -> Result<(), Invalid> {
         if self.actions.len() > MAX_ACTIONS {
-            return Err(Invalid::TooLarge { what: "actions", len: self.actions.len(), max: MAX_ACTIONS });
+            return Err(Invalid::TooLarge {
+                what: "actions",
+                len: self.actions.len(),
+                max: MAX_ACTIONS,
+            });
         }
         if let Some(t) = &self.transition {
             if !t.env_reward.is_finite() {
@@ -96,23 +108,35 @@ impl Validate for Decision {
             reward(c)?;
         }
         if self.credits.len() > MAX_ACTIONS {
-            return Err(Invalid::TooLarge { what: "credits", len: self.credits.len(), max: MAX_ACTIONS });
+            return Err(Invalid::TooLarge {
+                what: "credits",
+                len: self.credits.len(),
+                max: MAX_ACTIONS,
+            });
         }
-        self.credits.iter().try_for_each(|c| reward(c.reward).map(|_| ()))
+        self.credits
+            .iter()
+            .try_for_each(|c| reward(c.reward).map(|_| ()))
     }
 }
 
 fn spec(s: &crate::spec::PluginSpec) -> Result<(), Invalid> {
     name("plugin name", &s.name)?;
     if s.params.0.len() > MAX_PARAMS {
-        return Err(Invalid::TooLarge { what: "parameters", len: s.params.0.len(), max: MAX_PARAMS });
+        return Err(Invalid::TooLarge {
+            what: "parameters",
+            len: s.params.0.len(),
+            max: MAX_PARAMS,
+        });
     }
     s.params.0.iter().try_for_each(|(k, v)| {
         name("parameter name", k)?;
         if v.is_finite() {
             Ok(())
         } else {
-            Err(Invalid::Refused(format!("parameter {k} = {v} is not finite")))
+            Err(Invalid::Refused(format!(
+                "parameter {k} = {v} is not finite"
+            )))
         }
     })
 }
@@ -120,7 +144,9 @@ fn spec(s: &crate::spec::PluginSpec) -> Result<(), Invalid> {
 fn run_spec(r: &RunSpec) -> Result<(), Invalid> {
     name("experiment name", &r.experiment)?;
     name("condition name", &r.condition)?;
-    [&r.environment, &r.learner, &r.strategy, &r.teacher].into_iter().try_for_each(spec)
+    [&r.environment, &r.learner, &r.strategy, &r.teacher]
+        .into_iter()
+        .try_for_each(spec)
 }
 
 impl Validate for ControlMsg {
@@ -129,11 +155,22 @@ impl Validate for ControlMsg {
     }
     fn validate(&self) -> Result<(), Invalid> {
         match &self.control {
-            Control::Start { spec: s, assignment } => {
+            Control::Start {
+                spec: s,
+                assignment,
+            } => {
                 if s.run != self.run {
-                    return Err(Invalid::WrongKey { key: self.run.to_string(), msg: s.run.to_string() });
+                    return Err(Invalid::WrongKey {
+                        key: self.run.to_string(),
+                        msg: s.run.to_string(),
+                    });
                 }
-                for i in [&assignment.environment, &assignment.learner, &assignment.teacher, &assignment.recorder] {
+                for i in [
+                    &assignment.environment,
+                    &assignment.learner,
+                    &assignment.teacher,
+                    &assignment.recorder,
+                ] {
                     name("instance id", i)?;
                 }
                 run_spec(s)
@@ -176,7 +213,10 @@ pub fn on_key<T: Validate>(key_run: &str, msg: T) -> Result<T, Invalid> {
     if msg.run().as_str() == key_run {
         Ok(msg)
     } else {
-        Err(Invalid::WrongKey { key: key_run.to_owned(), msg: msg.run().to_string() })
+        Err(Invalid::WrongKey {
+            key: key_run.to_owned(),
+            msg: msg.run().to_string(),
+        })
     }
 }
 

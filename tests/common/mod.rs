@@ -99,7 +99,11 @@ impl Proc {
     pub fn wait_for(&self, needle: &str, n: usize, limit: Duration) {
         let t0 = Instant::now();
         while self.log().matches(needle).count() < n {
-            assert!(t0.elapsed() < limit, "no {n} x {needle:?} after {limit:?}; log:\n{}", self.log());
+            assert!(
+                t0.elapsed() < limit,
+                "no {n} x {needle:?} after {limit:?}; log:\n{}",
+                self.log()
+            );
             std::thread::sleep(Duration::from_millis(50));
         }
     }
@@ -123,12 +127,29 @@ impl Drop for Proc {
 }
 
 pub async fn open_db(path: &Path) -> SqliteConnection {
-    SqliteConnectOptions::new().filename(path).read_only(true).connect().await.expect("open the database")
+    SqliteConnectOptions::new()
+        .filename(path)
+        .read_only(true)
+        .connect()
+        .await
+        .expect("open the database")
 }
 
 /// One row of the step table, timestamps aside, as a comparable tuple.
-pub type StepTuple =
-    (i64, String, i64, i64, Option<i64>, Option<String>, String, Option<i64>, Option<String>, Option<f64>, Option<f64>, Option<f64>);
+pub type StepTuple = (
+    i64,
+    String,
+    i64,
+    i64,
+    Option<i64>,
+    Option<String>,
+    String,
+    Option<i64>,
+    Option<String>,
+    Option<f64>,
+    Option<f64>,
+    Option<f64>,
+);
 
 pub async fn steps(db: &mut SqliteConnection, run: &str) -> Vec<StepTuple> {
     sqlx::query(
@@ -175,7 +196,10 @@ pub fn memory_steps(record: &tutelage_recorder::RunRecord) -> Vec<StepTuple> {
 }
 
 /// Feedback rows, timestamps aside.
-pub async fn feedback(db: &mut SqliteConnection, run: &str) -> Vec<(String, i64, i64, Option<f64>, Option<i64>, bool)> {
+pub async fn feedback(
+    db: &mut SqliteConnection,
+    run: &str,
+) -> Vec<(String, i64, i64, Option<f64>, Option<i64>, bool)> {
     sqlx::query("SELECT source, seq, step, reward, guidance, end_training FROM feedback WHERE run_id = ? ORDER BY source, seq")
         .bind(run)
         .fetch_all(db)
@@ -186,7 +210,9 @@ pub async fn feedback(db: &mut SqliteConnection, run: &str) -> Vec<(String, i64,
         .collect()
 }
 
-pub fn memory_feedback(record: &tutelage_recorder::RunRecord) -> Vec<(String, i64, i64, Option<f64>, Option<i64>, bool)> {
+pub fn memory_feedback(
+    record: &tutelage_recorder::RunRecord,
+) -> Vec<(String, i64, i64, Option<f64>, Option<i64>, bool)> {
     let mut v: Vec<_> = record
         .feedback
         .iter()

@@ -10,7 +10,8 @@ use crate::registry::make_model;
 use crate::EnvError;
 use tutelage_schemas::seed::derive;
 use tutelage_schemas::{
-    Command, Decision, Observation, Outcome, Phase, RunId, RunSpec, SessionProtocol, SessionStatus, Transition,
+    Command, Decision, Observation, Outcome, Phase, RunId, RunSpec, SessionProtocol, SessionStatus,
+    Transition,
 };
 
 pub struct EnvironmentCore {
@@ -67,7 +68,10 @@ impl EnvironmentCore {
             return Err(EnvError::Finished);
         }
         if d.step != self.step {
-            return Err(EnvError::OutOfOrder { expected: self.step, got: d.step });
+            return Err(EnvError::OutOfOrder {
+                expected: self.step,
+                got: d.step,
+            });
         }
         match d.command {
             Command::EndTraining => {
@@ -103,7 +107,8 @@ impl EnvironmentCore {
                     }
                     Phase::Test => {
                         self.test_actions += 1;
-                        if st.outcome == Outcome::Goal || st.outcome == Outcome::Disaster
+                        if st.outcome == Outcome::Goal
+                            || st.outcome == Outcome::Disaster
                             || self.test_actions >= self.protocol.max_test_actions
                         {
                             self.status = SessionStatus::Finished {
@@ -125,12 +130,17 @@ impl EnvironmentCore {
 
     fn undo_of(&self, a: tutelage_schemas::ActionId) -> Option<tutelage_schemas::ActionId> {
         let u = self.sim.model.undo(a)?;
-        self.sim.model.available(self.sim.state()).contains(&u).then_some(u)
+        self.sim
+            .model
+            .available(self.sim.state())
+            .contains(&u)
+            .then_some(u)
     }
 
     fn new_episode(&mut self) {
         self.episode += 1;
-        self.sim.reset(derive(self.seed, &format!("episode-{}", self.episode)));
+        self.sim
+            .reset(derive(self.seed, &format!("episode-{}", self.episode)));
     }
 
     fn begin_test(&mut self) {
@@ -138,7 +148,11 @@ impl EnvironmentCore {
         self.new_episode();
     }
 
-    fn observe(&mut self, transition: Option<Transition>, undo: Option<tutelage_schemas::ActionId>) -> Observation {
+    fn observe(
+        &mut self,
+        transition: Option<Transition>,
+        undo: Option<tutelage_schemas::ActionId>,
+    ) -> Observation {
         self.seq += 1;
         Observation {
             run: self.run.clone(),

@@ -31,7 +31,11 @@ pub struct StateGraph {
 impl StateGraph {
     pub fn explore(model: &dyn Model) -> Self {
         let start = model.initial_state(0);
-        let mut g = StateGraph { states: vec![start], position: HashMap::from([(start, 0)]), edges: Vec::new() };
+        let mut g = StateGraph {
+            states: vec![start],
+            position: HashMap::from([(start, 0)]),
+            edges: Vec::new(),
+        };
         let mut queue = VecDeque::from([0usize]);
         while let Some(i) = queue.pop_front() {
             let s = g.states[i];

@@ -65,11 +65,16 @@ pub struct KitchenState {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum KitchenAction {
     /// GO left (`false`) or right (`true`).
-    Go { right: bool },
+    Go {
+        right: bool,
+    },
     PickUp(usize),
     PutDown(usize),
     /// USE the held object on another object at the current station.
-    Use { held: usize, on: usize },
+    Use {
+        held: usize,
+        on: usize,
+    },
 }
 
 const USE_BASE: u16 = 12;
@@ -114,7 +119,11 @@ pub struct Kitchen {
 
 impl Default for Kitchen {
     fn default() -> Self {
-        Kitchen { goal_reward: 1.0, disaster_reward: -1.0, step_reward: 0.0 }
+        Kitchen {
+            goal_reward: 1.0,
+            disaster_reward: -1.0,
+            step_reward: 0.0,
+        }
     }
 }
 
@@ -131,7 +140,12 @@ impl Kitchen {
     }
 
     pub fn initial() -> KitchenState {
-        KitchenState { agent: Loc::Shelf, place: [Place::At(Loc::Shelf); 5], bowl: Bowl::Empty, tray: Tray::Empty }
+        KitchenState {
+            agent: Loc::Shelf,
+            place: [Place::At(Loc::Shelf); 5],
+            bowl: Bowl::Empty,
+            tray: Tray::Empty,
+        }
     }
 }
 
@@ -180,8 +194,20 @@ impl KitchenState {
         }
         KitchenState {
             agent: LOCS[d[0] as usize],
-            place: [place_of(d[1]), place_of(d[2]), place_of(d[3]), place_of(d[4]), place_of(d[5])],
-            bowl: [Bowl::Empty, Bowl::Flour, Bowl::Eggs, Bowl::Both, Bowl::Mixed][d[6] as usize],
+            place: [
+                place_of(d[1]),
+                place_of(d[2]),
+                place_of(d[3]),
+                place_of(d[4]),
+                place_of(d[5]),
+            ],
+            bowl: [
+                Bowl::Empty,
+                Bowl::Flour,
+                Bowl::Eggs,
+                Bowl::Both,
+                Bowl::Mixed,
+            ][d[6] as usize],
             tray: [Tray::Empty, Tray::Batter, Tray::Baked][d[7] as usize],
         }
     }
@@ -195,12 +221,19 @@ impl KitchenState {
     }
 
     pub fn actions(&self) -> Vec<KitchenAction> {
-        let mut v = vec![KitchenAction::Go { right: false }, KitchenAction::Go { right: true }];
+        let mut v = vec![
+            KitchenAction::Go { right: false },
+            KitchenAction::Go { right: true },
+        ];
         match self.held() {
             None => v.extend((0..5).filter(|&o| self.here(o)).map(KitchenAction::PickUp)),
             Some(h) => {
                 v.push(KitchenAction::PutDown(h));
-                v.extend((0..5).filter(|&o| o != h && self.here(o)).map(|on| KitchenAction::Use { held: h, on }));
+                v.extend(
+                    (0..5)
+                        .filter(|&o| o != h && self.here(o))
+                        .map(|on| KitchenAction::Use { held: h, on }),
+                );
             }
         }
         v
@@ -280,9 +313,18 @@ impl KitchenState {
         }
         out += ".";
         for (li, name) in LOC_NAMES.iter().enumerate() {
-            let here: Vec<&str> =
-                (0..5).filter(|&o| self.place[o] == Place::At(LOCS[li])).map(|o| OBJECTS[o]).collect();
-            out += &format!(" {name}: {};", if here.is_empty() { "-".to_owned() } else { here.join(", ") });
+            let here: Vec<&str> = (0..5)
+                .filter(|&o| self.place[o] == Place::At(LOCS[li]))
+                .map(|o| OBJECTS[o])
+                .collect();
+            out += &format!(
+                " {name}: {};",
+                if here.is_empty() {
+                    "-".to_owned()
+                } else {
+                    here.join(", ")
+                }
+            );
         }
         let bowl = ["empty", "flour", "eggs", "flour and eggs", "batter"][self.bowl as usize];
         let tray = ["empty", "batter", "a baked cake"][self.tray as usize];
@@ -304,7 +346,11 @@ impl Model for Kitchen {
         Kitchen::initial().encode()
     }
     fn available(&self, s: StateIndex) -> Vec<ActionId> {
-        let mut v: Vec<ActionId> = KitchenState::decode(s).actions().into_iter().map(KitchenAction::id).collect();
+        let mut v: Vec<ActionId> = KitchenState::decode(s)
+            .actions()
+            .into_iter()
+            .map(KitchenAction::id)
+            .collect();
         v.sort();
         v
     }
@@ -341,10 +387,14 @@ impl Model for Kitchen {
     }
     fn action_name(&self, a: ActionId) -> String {
         match KitchenAction::from_id(a) {
-            Some(KitchenAction::Go { right }) => format!("GO {}", if right { "right" } else { "left" }),
+            Some(KitchenAction::Go { right }) => {
+                format!("GO {}", if right { "right" } else { "left" })
+            }
             Some(KitchenAction::PickUp(o)) => format!("PICK-UP {}", OBJECTS[o]),
             Some(KitchenAction::PutDown(o)) => format!("PUT-DOWN {}", OBJECTS[o]),
-            Some(KitchenAction::Use { held, on }) => format!("USE {} on {}", OBJECTS[held], OBJECTS[on]),
+            Some(KitchenAction::Use { held, on }) => {
+                format!("USE {} on {}", OBJECTS[held], OBJECTS[on])
+            }
             None => format!("action {}", a.0),
         }
     }
@@ -364,7 +414,11 @@ mod tests {
         let outs = actions
             .iter()
             .map(|&a| {
-                assert!(s.actions().contains(&a), "{a:?} not available in {}", s.render());
+                assert!(
+                    s.actions().contains(&a),
+                    "{a:?} not available in {}",
+                    s.render()
+                );
                 s.apply(a)
             })
             .collect();
@@ -401,41 +455,84 @@ mod tests {
     fn the_paper_recipe_bakes_the_cake() {
         let (s, outs) = run(&[
             PickUp(FLOUR),
-            Use { held: FLOUR, on: BOWL },
+            Use {
+                held: FLOUR,
+                on: BOWL,
+            },
             PutDown(FLOUR),
             PickUp(EGGS),
-            Use { held: EGGS, on: BOWL },
+            Use {
+                held: EGGS,
+                on: BOWL,
+            },
             PutDown(EGGS),
             PickUp(SPOON),
-            Use { held: SPOON, on: BOWL },
+            Use {
+                held: SPOON,
+                on: BOWL,
+            },
             PutDown(SPOON),
             PickUp(BOWL),
-            Use { held: BOWL, on: TRAY },
+            Use {
+                held: BOWL,
+                on: TRAY,
+            },
             PutDown(BOWL),
             PickUp(TRAY),
             Go { right: false },
             PutDown(TRAY),
         ]);
         assert_eq!(*outs.last().unwrap(), Outcome::Goal);
-        assert!(outs[..outs.len() - 1].iter().all(|o| *o == Outcome::Continue));
+        assert!(outs[..outs.len() - 1]
+            .iter()
+            .all(|o| *o == Outcome::Continue));
         assert_eq!(s.tray, Tray::Baked);
     }
 
     #[test]
     fn ingredients_fill_the_bowl_and_the_spoon_stirs_only_both() {
-        let (s, _) = run(&[PickUp(SPOON), Use { held: SPOON, on: BOWL }]);
+        let (s, _) = run(&[
+            PickUp(SPOON),
+            Use {
+                held: SPOON,
+                on: BOWL,
+            },
+        ]);
         assert_eq!(s.bowl, Bowl::Empty, "stirring an empty bowl does nothing");
-        let (s, _) = run(&[PickUp(EGGS), Use { held: EGGS, on: BOWL }, Use { held: EGGS, on: BOWL }]);
-        assert_eq!((s.bowl, s.held()), (Bowl::Eggs, Some(EGGS)), "the box of eggs stays in hand");
         let (s, _) = run(&[
             PickUp(EGGS),
-            Use { held: EGGS, on: BOWL },
+            Use {
+                held: EGGS,
+                on: BOWL,
+            },
+            Use {
+                held: EGGS,
+                on: BOWL,
+            },
+        ]);
+        assert_eq!(
+            (s.bowl, s.held()),
+            (Bowl::Eggs, Some(EGGS)),
+            "the box of eggs stays in hand"
+        );
+        let (s, _) = run(&[
+            PickUp(EGGS),
+            Use {
+                held: EGGS,
+                on: BOWL,
+            },
             PutDown(EGGS),
             PickUp(FLOUR),
-            Use { held: FLOUR, on: BOWL },
+            Use {
+                held: FLOUR,
+                on: BOWL,
+            },
             PutDown(FLOUR),
             PickUp(SPOON),
-            Use { held: SPOON, on: BOWL },
+            Use {
+                held: SPOON,
+                on: BOWL,
+            },
         ]);
         assert_eq!(s.bowl, Bowl::Mixed);
     }
@@ -447,14 +544,45 @@ mod tests {
             assert_eq!(outs[2], Outcome::Disaster, "{} in the oven", OBJECTS[o]);
         }
         let (_, outs) = run(&[PickUp(TRAY), Go { right: false }, PutDown(TRAY)]);
-        assert_eq!(outs[2], Outcome::Continue, "an empty tray may stand in the oven");
-        let (_, outs) = run(&[PickUp(FLOUR), Use { held: FLOUR, on: TRAY }]);
+        assert_eq!(
+            outs[2],
+            Outcome::Continue,
+            "an empty tray may stand in the oven"
+        );
+        let (_, outs) = run(&[
+            PickUp(FLOUR),
+            Use {
+                held: FLOUR,
+                on: TRAY,
+            },
+        ]);
         assert_eq!(outs[1], Outcome::Disaster, "raw flour in the tray");
-        let (_, outs) =
-            run(&[PickUp(FLOUR), Use { held: FLOUR, on: BOWL }, PutDown(FLOUR), PickUp(BOWL), Use { held: BOWL, on: TRAY }]);
+        let (_, outs) = run(&[
+            PickUp(FLOUR),
+            Use {
+                held: FLOUR,
+                on: BOWL,
+            },
+            PutDown(FLOUR),
+            PickUp(BOWL),
+            Use {
+                held: BOWL,
+                on: TRAY,
+            },
+        ]);
         assert_eq!(outs[4], Outcome::Disaster, "pouring before stirring");
-        let (s, outs) = run(&[PickUp(BOWL), Use { held: BOWL, on: TRAY }]);
-        assert_eq!((outs[1], s.tray), (Outcome::Continue, Tray::Empty), "pouring an empty bowl");
+        let (s, outs) = run(&[
+            PickUp(BOWL),
+            Use {
+                held: BOWL,
+                on: TRAY,
+            },
+        ]);
+        assert_eq!(
+            (outs[1], s.tray),
+            (Outcome::Continue, Tray::Empty),
+            "pouring an empty bowl"
+        );
     }
 
     #[test]
@@ -463,7 +591,14 @@ mod tests {
         let s = Kitchen::initial();
         let mut t = s;
         t.apply(PickUp(FLOUR));
-        let (_, o, r) = k.transition(t.encode(), Use { held: FLOUR, on: TRAY }.id());
+        let (_, o, r) = k.transition(
+            t.encode(),
+            Use {
+                held: FLOUR,
+                on: TRAY,
+            }
+            .id(),
+        );
         assert_eq!((o, r), (Outcome::Disaster, -0.5));
         assert!(Kitchen::from_params(&Params::new().with("goal_reward", 2.0)).is_err());
         assert!(Kitchen::from_params(&Params::new().with("goal", 1.0)).is_err());
@@ -476,11 +611,24 @@ mod tests {
         // The figures docs/kitchen.md gives.
         assert_eq!(k.state_space(), 46_080);
         assert_eq!(g.states.len(), 4_080);
-        assert_eq!((g.terminal_states(Outcome::Goal), g.terminal_states(Outcome::Disaster)), (88, 1_240));
+        assert_eq!(
+            (
+                g.terminal_states(Outcome::Goal),
+                g.terminal_states(Outcome::Disaster)
+            ),
+            (88, 1_240)
+        );
         for s in &g.states {
             let n = k.available(*s).len();
             assert!((2..=7).contains(&n), "{n} actions in {}", k.render(*s));
-            assert!(KitchenState::decode(*s).place.iter().filter(|p| **p == Place::Held).count() <= 1);
+            assert!(
+                KitchenState::decode(*s)
+                    .place
+                    .iter()
+                    .filter(|p| **p == Place::Held)
+                    .count()
+                    <= 1
+            );
         }
     }
 
@@ -495,9 +643,18 @@ mod tests {
                 match k.undo(*a) {
                     Some(u) => {
                         let s1 = g.states[j];
-                        assert!(k.available(s1).contains(&u), "undo of {} unavailable", k.action_name(*a));
+                        assert!(
+                            k.available(s1).contains(&u),
+                            "undo of {} unavailable",
+                            k.action_name(*a)
+                        );
                         let (back, o, _) = k.transition(s1, u);
-                        assert_eq!((back, o), (g.states[i], Outcome::Continue), "undo of {}", k.action_name(*a));
+                        assert_eq!(
+                            (back, o),
+                            (g.states[i], Outcome::Continue),
+                            "undo of {}",
+                            k.action_name(*a)
+                        );
                         checked += 1;
                     }
                     None => assert!(matches!(KitchenAction::from_id(*a), Some(Use { .. }))),
@@ -510,7 +667,9 @@ mod tests {
     #[test]
     fn shortest_solution_is_fifteen_actions_and_bakes() {
         let k = Kitchen::default();
-        let path = StateGraph::explore(&k).shortest_path(Outcome::Goal).unwrap();
+        let path = StateGraph::explore(&k)
+            .shortest_path(Outcome::Goal)
+            .unwrap();
         assert_eq!(path.len(), 15);
         let mut s = k.initial_state(0);
         let mut last = Outcome::Continue;

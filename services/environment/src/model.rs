@@ -34,12 +34,21 @@ pub trait Model: Send + Sync {
 
     /// The available actions with their objects, as observations carry them.
     fn available_actions(&self, s: StateIndex) -> Vec<AvailableAction> {
-        self.available(s).into_iter().map(|id| AvailableAction { id, objects: self.action_objects(id) }).collect()
+        self.available(s)
+            .into_iter()
+            .map(|id| AvailableAction {
+                id,
+                objects: self.action_objects(id),
+            })
+            .collect()
     }
 
     /// The object named `name`, if the world has one.
     fn object(&self, name: &str) -> Option<ObjectId> {
-        self.object_names().iter().position(|n| *n == name).map(|i| ObjectId(i as u8))
+        self.object_names()
+            .iter()
+            .position(|n| *n == name)
+            .map(|i| ObjectId(i as u8))
     }
 }
 
@@ -76,7 +85,12 @@ pub struct Simulator {
 impl Simulator {
     pub fn new(model: Arc<dyn Model>, max_episode_steps: Option<u32>) -> Self {
         let state = model.initial_state(0);
-        Simulator { model, state, steps: 0, max_episode_steps }
+        Simulator {
+            model,
+            state,
+            steps: 0,
+            max_episode_steps,
+        }
     }
 }
 
@@ -89,7 +103,10 @@ impl Environment for Simulator {
 
     fn step(&mut self, a: ActionId) -> Result<Step, EnvError> {
         if !self.model.available(self.state).contains(&a) {
-            return Err(EnvError::Unavailable { action: a.0, state: self.state.0 });
+            return Err(EnvError::Unavailable {
+                action: a.0,
+                state: self.state.0,
+            });
         }
         let (next, mut outcome, reward) = self.model.transition(self.state, a);
         self.state = next;

@@ -12,6 +12,10 @@ pub const MODELS: &[&str] = &["kitchen"];
 pub fn make_model(spec: &PluginSpec) -> Result<Arc<dyn Model>, ParamError> {
     match spec.name.as_str() {
         "kitchen" => Ok(Arc::new(Kitchen::from_params(&spec.params)?)),
-        other => Err(ParamError::UnknownPlugin { kind: "environment", name: other.to_owned(), known: MODELS.join(", ") }),
+        other => Err(ParamError::UnknownPlugin {
+            kind: "environment",
+            name: other.to_owned(),
+            known: MODELS.join(", "),
+        }),
     }
 }

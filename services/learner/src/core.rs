@@ -17,8 +17,8 @@ use std::collections::VecDeque;
 use tutelage_schemas::seed::derive;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::{
-    ActionId, ChosenBy, Command, Credit, Decision, Feedback, Observation, Phase, RunId, RunSpec, SessionStatus,
-    StrategyChanged,
+    ActionId, ChosenBy, Command, Credit, Decision, Feedback, Observation, Phase, RunId, RunSpec,
+    SessionStatus, StrategyChanged,
 };
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -111,7 +111,10 @@ impl LearnerCore {
         now_us: u64,
     ) -> Result<(Option<Decision>, Option<StrategyChanged>), LearnerError> {
         if obs.step != self.next_step {
-            return Err(LearnerError::OutOfOrder { expected: self.next_step, got: obs.step });
+            return Err(LearnerError::OutOfOrder {
+                expected: self.next_step,
+                got: obs.step,
+            });
         }
         self.next_step += 1;
         for f in feedback {
@@ -127,7 +130,9 @@ impl LearnerCore {
             if self.recent.is_empty() {
                 continue;
             }
-            let step = self.credit.assign(f.received_us, self.recent.make_contiguous());
+            let step = self
+                .credit
+                .assign(f.received_us, self.recent.make_contiguous());
             if Some(step) == latest {
                 teacher += r;
             } else if let Some((_, u)) = self.transitions.iter().find(|(k, _)| *k == step) {
@@ -136,7 +141,12 @@ impl LearnerCore {
             } else {
                 continue;
             }
-            credits.push(Credit { source: f.feedback.source, feedback_seq: f.feedback.seq, step, reward: r });
+            credits.push(Credit {
+                source: f.feedback.source,
+                feedback_seq: f.feedback.seq,
+                step,
+                reward: r,
+            });
         }
         let mut credited = None;
         if let (Some(t), Some(k)) = (training, latest) {
@@ -144,7 +154,13 @@ impl LearnerCore {
             if !t.outcome.ends_episode() {
                 self.q.ensure(obs.state, &obs.actions);
             }
-            let u = Update { from: t.from, action: t.action, reward, to: t.to, terminal: t.outcome.terminated() };
+            let u = Update {
+                from: t.from,
+                action: t.action,
+                reward,
+                to: t.to,
+                terminal: t.outcome.terminated(),
+            };
             self.strategy.update(&mut self.q, &u, &self.params);
             self.transitions.push_back((k, Update { reward: 0.0, ..u }));
             if self.transitions.len() > HISTORY {
@@ -179,19 +195,40 @@ impl LearnerCore {
                 return Err(LearnerError::NoAction(obs.step));
             }
             let (action, chosen_by) = if obs.phase == Phase::Test {
-                (self.q.greedy(obs.state, &ids, &mut self.rng), ChosenBy::Greedy)
+                (
+                    self.q.greedy(obs.state, &ids, &mut self.rng),
+                    ChosenBy::Greedy,
+                )
             } else {
                 self.q.ensure(obs.state, &obs.actions);
                 let guided: Vec<ActionId> = guidance
-                    .map(|o| obs.actions.iter().filter(|a| a.involves(o)).map(|a| a.id).collect())
+                    .map(|o| {
+                        obs.actions
+                            .iter()
+                            .filter(|a| a.involves(o))
+                            .map(|a| a.id)
+                            .collect()
+                    })
                     .unwrap_or_default();
-                let cycle = Cycle { obs, last_reward: credited, last_action };
+                let cycle = Cycle {
+                    obs,
+                    last_reward: credited,
+                    last_action,
+                };
                 if !guided.is_empty() {
-                    (self.q.softmax(obs.state, &guided, self.params.temperature, &mut self.rng), ChosenBy::Guidance)
+                    (
+                        self.q
+                            .softmax(obs.state, &guided, self.params.temperature, &mut self.rng),
+                        ChosenBy::Guidance,
+                    )
                 } else if let Some(choice) = self.strategy.choose(&cycle) {
                     choice
                 } else {
-                    (self.q.softmax(obs.state, &ids, self.params.temperature, &mut self.rng), ChosenBy::Policy)
+                    (
+                        self.q
+                            .softmax(obs.state, &ids, self.params.temperature, &mut self.rng),
+                        ChosenBy::Policy,
+                    )
                 }
             };
             self.last_action = Some(action);
@@ -250,7 +287,10 @@ mod tests {
             phase: Phase::Training,
             episode: 0,
             state: StateIndex(10 + step as u32),
-            actions: [OTHER, A, UNDO_A].iter().map(|&id| AvailableAction { id, objects: 0 }).collect(),
+            actions: [OTHER, A, UNDO_A]
+                .iter()
+                .map(|&id| AvailableAction { id, objects: 0 })
+                .collect(),
             undo,
             transition,
             status: SessionStatus::Running,
@@ -258,7 +298,10 @@ mod tests {
     }
 
     fn inb(feedback: Feedback) -> Inbound {
-        Inbound { feedback, received_us: 0 }
+        Inbound {
+            feedback,
+            received_us: 0,
+        }
     }
 
     fn reward(step: u64, r: Option<f64>) -> Feedback {
@@ -275,13 +318,29 @@ mod tests {
     }
 
     /// Plays decision 0, then answers observation 1 (the result of `action`) with `r`.
-    fn second_choice(strategy: &str, action_outcome: Outcome, undo: Option<ActionId>, r: Option<f64>) -> Command {
+    fn second_choice(
+        strategy: &str,
+        action_outcome: Outcome,
+        undo: Option<ActionId>,
+        r: Option<f64>,
+    ) -> Command {
         let mut l = LearnerCore::new(&spec(PluginSpec::named(strategy))).unwrap();
         let o0 = obs(0, None, None);
         let (d0, _) = l.decide(&o0, &[inb(reward(0, None))], 0).unwrap();
-        let Command::Act { action, .. } = d0.unwrap().command else { panic!() };
-        let t = Transition { phase: Phase::Training, from: o0.state, action, to: StateIndex(11), env_reward: 0.0, outcome: action_outcome };
-        let (d1, _) = l.decide(&obs(1, Some(t), undo), &[inb(reward(1, r))], 0).unwrap();
+        let Command::Act { action, .. } = d0.unwrap().command else {
+            panic!()
+        };
+        let t = Transition {
+            phase: Phase::Training,
+            from: o0.state,
+            action,
+            to: StateIndex(11),
+            env_reward: 0.0,
+            outcome: action_outcome,
+        };
+        let (d1, _) = l
+            .decide(&obs(1, Some(t), undo), &[inb(reward(1, r))], 0)
+            .unwrap();
         d1.unwrap().command
     }
 
@@ -290,32 +349,102 @@ mod tests {
         for _ in 0..20 {
             assert_eq!(
                 second_choice("undo", Outcome::Continue, Some(UNDO_A), Some(-0.5)),
-                Command::Act { action: UNDO_A, chosen_by: ChosenBy::Undo }
+                Command::Act {
+                    action: UNDO_A,
+                    chosen_by: ChosenBy::Undo
+                }
             );
         }
     }
 
     #[test]
     fn algorithm_1_does_not_undo_otherwise() {
-        let not_undo = |c: Command| matches!(c, Command::Act { chosen_by: ChosenBy::Policy, .. });
+        let not_undo = |c: Command| {
+            matches!(
+                c,
+                Command::Act {
+                    chosen_by: ChosenBy::Policy,
+                    ..
+                }
+            )
+        };
         // At the threshold or above it, the policy chooses.
-        assert!(not_undo(second_choice("undo", Outcome::Continue, Some(UNDO_A), Some(-0.25))));
-        assert!(not_undo(second_choice("undo", Outcome::Continue, Some(UNDO_A), Some(0.8))));
-        assert!(not_undo(second_choice("undo", Outcome::Continue, Some(UNDO_A), None)));
+        assert!(not_undo(second_choice(
+            "undo",
+            Outcome::Continue,
+            Some(UNDO_A),
+            Some(-0.25)
+        )));
+        assert!(not_undo(second_choice(
+            "undo",
+            Outcome::Continue,
+            Some(UNDO_A),
+            Some(0.8)
+        )));
+        assert!(not_undo(second_choice(
+            "undo",
+            Outcome::Continue,
+            Some(UNDO_A),
+            None
+        )));
         // After USE the environment offers no undo.
-        assert!(not_undo(second_choice("undo", Outcome::Continue, None, Some(-1.0))));
+        assert!(not_undo(second_choice(
+            "undo",
+            Outcome::Continue,
+            None,
+            Some(-1.0)
+        )));
         // The symmetric baseline never overrides.
-        assert!(not_undo(second_choice("symmetric", Outcome::Continue, Some(UNDO_A), Some(-1.0))));
+        assert!(not_undo(second_choice(
+            "symmetric",
+            Outcome::Continue,
+            Some(UNDO_A),
+            Some(-1.0)
+        )));
     }
 
     #[test]
     fn the_undo_threshold_is_a_parameter() {
-        let mut l = LearnerCore::new(&spec(PluginSpec::named("undo").with("threshold", -0.9))).unwrap();
+        let mut l =
+            LearnerCore::new(&spec(PluginSpec::named("undo").with("threshold", -0.9))).unwrap();
         let o0 = obs(0, None, None);
-        let Command::Act { action, .. } = l.decide(&o0, &[inb(reward(0, None))], 0).unwrap().0.unwrap().command else { panic!() };
-        let t = Transition { phase: Phase::Training, from: o0.state, action, to: StateIndex(11), env_reward: 0.0, outcome: Outcome::Continue };
-        let c = l.decide(&obs(1, Some(t), Some(UNDO_A)), &[inb(reward(1, Some(-0.5)))], 0).unwrap().0.unwrap().command;
-        assert!(matches!(c, Command::Act { chosen_by: ChosenBy::Policy, .. }), "-0.5 is above -0.9");
+        let Command::Act { action, .. } = l
+            .decide(&o0, &[inb(reward(0, None))], 0)
+            .unwrap()
+            .0
+            .unwrap()
+            .command
+        else {
+            panic!()
+        };
+        let t = Transition {
+            phase: Phase::Training,
+            from: o0.state,
+            action,
+            to: StateIndex(11),
+            env_reward: 0.0,
+            outcome: Outcome::Continue,
+        };
+        let c = l
+            .decide(
+                &obs(1, Some(t), Some(UNDO_A)),
+                &[inb(reward(1, Some(-0.5)))],
+                0,
+            )
+            .unwrap()
+            .0
+            .unwrap()
+            .command;
+        assert!(
+            matches!(
+                c,
+                Command::Act {
+                    chosen_by: ChosenBy::Policy,
+                    ..
+                }
+            ),
+            "-0.5 is above -0.9"
+        );
         assert!(LearnerCore::new(&spec(PluginSpec::named("undo").with("treshold", -0.9))).is_err());
     }
 
@@ -323,11 +452,30 @@ mod tests {
     fn feedback_is_credited_with_the_environment_reward_and_clamped() {
         let mut l = LearnerCore::new(&spec(PluginSpec::named("symmetric"))).unwrap();
         let o0 = obs(0, None, None);
-        let Command::Act { action, .. } = l.decide(&o0, &[inb(reward(0, None))], 0).unwrap().0.unwrap().command else { panic!() };
-        let t = Transition { phase: Phase::Training, from: o0.state, action, to: StateIndex(11), env_reward: -1.0, outcome: Outcome::Disaster };
+        let Command::Act { action, .. } = l
+            .decide(&o0, &[inb(reward(0, None))], 0)
+            .unwrap()
+            .0
+            .unwrap()
+            .command
+        else {
+            panic!()
+        };
+        let t = Transition {
+            phase: Phase::Training,
+            from: o0.state,
+            action,
+            to: StateIndex(11),
+            env_reward: -1.0,
+            outcome: Outcome::Disaster,
+        };
         let mut o1 = obs(1, Some(t), None);
         o1.state = StateIndex(10);
-        let d = l.decide(&o1, &[inb(reward(1, Some(-0.7)))], 0).unwrap().0.unwrap();
+        let d = l
+            .decide(&o1, &[inb(reward(1, Some(-0.7)))], 0)
+            .unwrap()
+            .0
+            .unwrap();
         assert_eq!(d.credited, Some(-1.0));
         // Terminal: Q = 0 + 0.3 * (-1 - 0), no bootstrap.
         assert!((l.q().get(o0.state, action) + 0.3).abs() < 1e-12);
@@ -337,18 +485,50 @@ mod tests {
     fn replacing_the_strategy_keeps_q_and_takes_effect_at_the_next_decision() {
         let mut l = LearnerCore::new(&spec(PluginSpec::named("symmetric"))).unwrap();
         let o0 = obs(0, None, None);
-        let Command::Act { action, .. } = l.decide(&o0, &[inb(reward(0, None))], 0).unwrap().0.unwrap().command else { panic!() };
-        let t = Transition { phase: Phase::Training, from: o0.state, action, to: StateIndex(11), env_reward: 0.0, outcome: Outcome::Continue };
+        let Command::Act { action, .. } = l
+            .decide(&o0, &[inb(reward(0, None))], 0)
+            .unwrap()
+            .0
+            .unwrap()
+            .command
+        else {
+            panic!()
+        };
+        let t = Transition {
+            phase: Phase::Training,
+            from: o0.state,
+            action,
+            to: StateIndex(11),
+            env_reward: 0.0,
+            outcome: Outcome::Continue,
+        };
         let o1 = obs(1, Some(t), Some(UNDO_A));
         assert!(l.set_strategy(&PluginSpec::named("nope")).is_err());
         l.set_strategy(&PluginSpec::named("undo")).unwrap();
-        assert_eq!(l.strategy_name(), "symmetric", "not before the step boundary");
+        assert_eq!(
+            l.strategy_name(),
+            "symmetric",
+            "not before the step boundary"
+        );
         let (d, changed) = l.decide(&o1, &[inb(reward(1, Some(-0.9)))], 0).unwrap();
         let changed = changed.expect("the change is reported");
-        assert_eq!((changed.step, changed.from.as_str(), changed.to.name.as_str()), (1, "symmetric", "undo"));
+        assert_eq!(
+            (
+                changed.step,
+                changed.from.as_str(),
+                changed.to.name.as_str()
+            ),
+            (1, "symmetric", "undo")
+        );
         let d = d.unwrap();
         assert_eq!(d.strategy, "undo");
-        assert_eq!(d.command, Command::Act { action: UNDO_A, chosen_by: ChosenBy::Undo });
+        assert_eq!(
+            d.command,
+            Command::Act {
+                action: UNDO_A,
+                chosen_by: ChosenBy::Undo
+            }
+        );
         // The update of the step before the swap is in the table.
         assert!((l.q().get(o0.state, action) + 0.27).abs() < 1e-12);
     }
@@ -360,45 +540,110 @@ mod tests {
         let mut l = LearnerCore::new(&s).unwrap();
         let o0 = obs(0, None, None);
         // Action 0 at t = 0 s, action 1 at t = 1 s.
-        let Command::Act { action: a0, .. } = l.decide(&o0, &[], 0).unwrap().0.unwrap().command else { panic!() };
-        let t0 = Transition { phase: Phase::Training, from: o0.state, action: a0, to: StateIndex(11), env_reward: 0.0, outcome: Outcome::Continue };
+        let Command::Act { action: a0, .. } = l.decide(&o0, &[], 0).unwrap().0.unwrap().command
+        else {
+            panic!()
+        };
+        let t0 = Transition {
+            phase: Phase::Training,
+            from: o0.state,
+            action: a0,
+            to: StateIndex(11),
+            env_reward: 0.0,
+            outcome: Outcome::Continue,
+        };
         let o1 = obs(1, Some(t0), None);
-        let Command::Act { action: a1, .. } = l.decide(&o1, &[], 1_000_000).unwrap().0.unwrap().command else { panic!() };
-        let t1 = Transition { phase: Phase::Training, from: o1.state, action: a1, to: StateIndex(12), env_reward: 0.0, outcome: Outcome::Continue };
+        let Command::Act { action: a1, .. } =
+            l.decide(&o1, &[], 1_000_000).unwrap().0.unwrap().command
+        else {
+            panic!()
+        };
+        let t1 = Transition {
+            phase: Phase::Training,
+            from: o1.state,
+            action: a1,
+            to: StateIndex(12),
+            env_reward: 0.0,
+            outcome: Outcome::Continue,
+        };
         // A reward arriving at 1.1 s is 1.1 s after action 0 and 0.1 s after action 1: with the
         // 0.2-0.8 s window neither fits, so the latest action gets it.
-        let late = Inbound { feedback: reward(2, Some(-0.5)), received_us: 1_100_000 };
-        let d = l.decide(&obs(2, Some(t1), None), &[late], 1_200_000).unwrap().0.unwrap();
+        let late = Inbound {
+            feedback: reward(2, Some(-0.5)),
+            received_us: 1_100_000,
+        };
+        let d = l
+            .decide(&obs(2, Some(t1), None), &[late], 1_200_000)
+            .unwrap()
+            .0
+            .unwrap();
         assert_eq!(d.credits[0].step, 1);
         assert_eq!(d.credited, Some(-0.5));
         // A reward arriving at 1.6 s is 0.6 s after action 1... and 0.4 s after action 2 (at 1.2 s):
         // the latest action in the window is action 2; at 1.9 s, 0.7 s after... action 2 only.
-        let Command::Act { action: a2, .. } = d.command else { panic!() };
-        let t2 = Transition { phase: Phase::Training, from: StateIndex(12), action: a2, to: StateIndex(13), env_reward: 0.0, outcome: Outcome::Continue };
+        let Command::Act { action: a2, .. } = d.command else {
+            panic!()
+        };
+        let t2 = Transition {
+            phase: Phase::Training,
+            from: StateIndex(12),
+            action: a2,
+            to: StateIndex(13),
+            env_reward: 0.0,
+            outcome: Outcome::Continue,
+        };
         let before = l.q().get(o1.state, a1);
-        let about_1 = Inbound { feedback: reward(3, Some(1.0)), received_us: 1_750_000 };
+        let about_1 = Inbound {
+            feedback: reward(3, Some(1.0)),
+            received_us: 1_750_000,
+        };
         let mut o3 = obs(3, Some(t2), None);
         o3.state = StateIndex(13);
         let d = l.decide(&o3, &[about_1], 1_900_000).unwrap().0.unwrap();
         // 0.75 s after action 1, 0.55 s after action 2: the latest in the window is action 2.
         assert_eq!(d.credits[0].step, 2);
         assert_eq!(l.q().get(o1.state, a1), before);
-        let about_1 = Inbound { feedback: reward(4, Some(1.0)), received_us: 2_650_000 };
+        let about_1 = Inbound {
+            feedback: reward(4, Some(1.0)),
+            received_us: 2_650_000,
+        };
         // 0.75 s after action 3 (1.9 s)... make action 3 at 1.9 s the only one in the window.
-        let Command::Act { action: a3, .. } = d.command else { panic!() };
-        let t3 = Transition { phase: Phase::Training, from: StateIndex(13), action: a3, to: StateIndex(14), env_reward: 0.0, outcome: Outcome::Continue };
+        let Command::Act { action: a3, .. } = d.command else {
+            panic!()
+        };
+        let t3 = Transition {
+            phase: Phase::Training,
+            from: StateIndex(13),
+            action: a3,
+            to: StateIndex(14),
+            env_reward: 0.0,
+            outcome: Outcome::Continue,
+        };
         let mut o4 = obs(4, Some(t3), None);
         o4.state = StateIndex(14);
         let (d, _) = l.decide(&o4, &[], 2_500_000).unwrap();
-        let Command::Act { action: a4, .. } = d.unwrap().command else { panic!() };
-        let t4 = Transition { phase: Phase::Training, from: StateIndex(14), action: a4, to: StateIndex(15), env_reward: 0.0, outcome: Outcome::Continue };
+        let Command::Act { action: a4, .. } = d.unwrap().command else {
+            panic!()
+        };
+        let t4 = Transition {
+            phase: Phase::Training,
+            from: StateIndex(14),
+            action: a4,
+            to: StateIndex(15),
+            env_reward: 0.0,
+            outcome: Outcome::Continue,
+        };
         let before = l.q().get(StateIndex(13), a3);
         let mut o5 = obs(5, Some(t4), None);
         o5.state = StateIndex(15);
         let d = l.decide(&o5, &[about_1], 2_700_000).unwrap().0.unwrap();
         // 0.75 s after action 3, 0.15 s after action 4: action 3, an older one, gets a late update.
         assert_eq!(d.credits[0].step, 3);
-        assert_eq!(d.credited, Some(0.0), "the latest action got no teacher reward");
+        assert_eq!(
+            d.credited,
+            Some(0.0),
+            "the latest action got no teacher reward"
+        );
         assert!(l.q().get(StateIndex(13), a3) > before);
     }
 
@@ -410,6 +655,12 @@ mod tests {
         let mut f = reward(0, None);
         f.guidance = Some(tutelage_schemas::ObjectId(2));
         let d = l.decide(&o0, &[inb(f)], 0).unwrap().0.unwrap();
-        assert_eq!(d.command, Command::Act { action: A, chosen_by: ChosenBy::Guidance });
+        assert_eq!(
+            d.command,
+            Command::Act {
+                action: A,
+                chosen_by: ChosenBy::Guidance
+            }
+        );
     }
 }

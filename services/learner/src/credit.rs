@@ -62,7 +62,11 @@ pub fn make_credit(spec: &PluginSpec) -> Result<Box<dyn CreditAssignment>, Param
             Box::new(DelayWindow { min_s, max_s })
         }
         other => {
-            return Err(ParamError::UnknownPlugin { kind: "credit", name: other.into(), known: CREDIT_RULES.join(", ") })
+            return Err(ParamError::UnknownPlugin {
+                kind: "credit",
+                name: other.into(),
+                known: CREDIT_RULES.join(", "),
+            })
         }
     };
     r.finish()?;
@@ -77,14 +81,22 @@ mod tests {
     fn rules() {
         let recent = [(3, 1_000_000), (4, 1_500_000), (5, 2_000_000)];
         assert_eq!(LastAction.assign(2_100_000, &recent), 5);
-        let w = DelayWindow { min_s: 0.2, max_s: 0.8 };
+        let w = DelayWindow {
+            min_s: 0.2,
+            max_s: 0.8,
+        };
         // 0.65 s after step 4 and 0.15 s after step 5: step 4 is in the window.
         assert_eq!(w.assign(2_150_000, &recent), 4);
         // 0.2 s after step 5: the latest action in the window.
         assert_eq!(w.assign(2_200_000, &recent), 5);
         // Nothing in the window: the latest action.
         assert_eq!(w.assign(2_050_000, &recent[2..]), 5);
-        assert!(make_credit(&PluginSpec::named("delay-window").with("min_s", 1.0).with("max_s", 0.5)).is_err());
+        assert!(make_credit(
+            &PluginSpec::named("delay-window")
+                .with("min_s", 1.0)
+                .with("max_s", 0.5)
+        )
+        .is_err());
         assert!(make_credit(&PluginSpec::named("psychic")).is_err());
     }
 }

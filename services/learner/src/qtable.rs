@@ -18,7 +18,11 @@ pub struct QParams {
 
 impl Default for QParams {
     fn default() -> Self {
-        QParams { alpha: 0.3, gamma: 0.75, temperature: 0.1 }
+        QParams {
+            alpha: 0.3,
+            gamma: 0.75,
+            temperature: 0.1,
+        }
     }
 }
 
@@ -28,7 +32,11 @@ pub const LEARNERS: &[&str] = &["q-learning"];
 impl QParams {
     pub fn from_spec(spec: &PluginSpec) -> Result<Self, ParamError> {
         if spec.name != "q-learning" {
-            return Err(ParamError::UnknownPlugin { kind: "learner", name: spec.name.clone(), known: LEARNERS.join(", ") });
+            return Err(ParamError::UnknownPlugin {
+                kind: "learner",
+                name: spec.name.clone(),
+                known: LEARNERS.join(", "),
+            });
         }
         let d = QParams::default();
         let mut r = spec.params.reader("q-learning");
@@ -64,11 +72,16 @@ pub struct QTable {
 impl QTable {
     /// Makes sure `s` has a row with these actions.
     pub fn ensure(&mut self, s: StateIndex, actions: &[AvailableAction]) {
-        self.rows.entry(s).or_insert_with(|| actions.iter().map(|a| (a.id, 0.0)).collect());
+        self.rows
+            .entry(s)
+            .or_insert_with(|| actions.iter().map(|a| (a.id, 0.0)).collect());
     }
 
     pub fn get(&self, s: StateIndex, a: ActionId) -> f64 {
-        self.rows.get(&s).and_then(|r| r.iter().find(|(id, _)| *id == a)).map_or(0.0, |(_, q)| *q)
+        self.rows
+            .get(&s)
+            .and_then(|r| r.iter().find(|(id, _)| *id == a))
+            .map_or(0.0, |(_, q)| *q)
     }
 
     pub fn set(&mut self, s: StateIndex, a: ActionId, q: f64) {
@@ -81,7 +94,10 @@ impl QTable {
 
     /// max over a' of Q(s, a'); 0 for a state never seen.
     pub fn max(&self, s: StateIndex) -> f64 {
-        self.rows.get(&s).and_then(|r| r.iter().map(|(_, q)| *q).reduce(f64::max)).unwrap_or(0.0)
+        self.rows
+            .get(&s)
+            .and_then(|r| r.iter().map(|(_, q)| *q).reduce(f64::max))
+            .unwrap_or(0.0)
     }
 
     /// The number of states with a row.
@@ -97,14 +113,25 @@ impl QTable {
     /// without the bootstrap term after a terminal state. Returns the new value.
     pub fn q_learning(&mut self, u: &Update, p: &QParams) -> f64 {
         let q = self.get(u.from, u.action);
-        let target = u.reward + if u.terminal { 0.0 } else { p.gamma * self.max(u.to) };
+        let target = u.reward
+            + if u.terminal {
+                0.0
+            } else {
+                p.gamma * self.max(u.to)
+            };
         let new = q + p.alpha * (target - q);
         self.set(u.from, u.action, new);
         new
     }
 
     /// "Random select weighted by Q[s, a] values": a softmax with temperature τ over `among`.
-    pub fn softmax(&self, s: StateIndex, among: &[ActionId], tau: f64, rng: &mut impl Rng) -> ActionId {
+    pub fn softmax(
+        &self,
+        s: StateIndex,
+        among: &[ActionId],
+        tau: f64,
+        rng: &mut impl Rng,
+    ) -> ActionId {
         debug_assert!(!among.is_empty());
         let qs: Vec<f64> = among.iter().map(|a| self.get(s, *a)).collect();
         let m = qs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -121,8 +148,15 @@ impl QTable {
 
     /// The greedy action, ties broken at random.
     pub fn greedy(&self, s: StateIndex, among: &[ActionId], rng: &mut impl Rng) -> ActionId {
-        let m = among.iter().map(|a| self.get(s, *a)).fold(f64::NEG_INFINITY, f64::max);
-        let best: Vec<ActionId> = among.iter().copied().filter(|a| self.get(s, *a) == m).collect();
+        let m = among
+            .iter()
+            .map(|a| self.get(s, *a))
+            .fold(f64::NEG_INFINITY, f64::max);
+        let best: Vec<ActionId> = among
+            .iter()
+            .copied()
+            .filter(|a| self.get(s, *a) == m)
+            .collect();
         best[rng.gen_range(0..best.len())]
     }
 }
@@ -146,10 +180,28 @@ mod tests {
         q.set(T, B, -0.2);
         q.set(S, A, 0.1);
         // 0.1 + 0.3 * (0.5 + 0.75 * 0.4 - 0.1) = 0.1 + 0.3 * 0.7 = 0.31
-        let v = q.q_learning(&Update { from: S, action: A, reward: 0.5, to: T, terminal: false }, &p);
+        let v = q.q_learning(
+            &Update {
+                from: S,
+                action: A,
+                reward: 0.5,
+                to: T,
+                terminal: false,
+            },
+            &p,
+        );
         assert!((v - 0.31).abs() < 1e-12, "{v}");
         // Terminal: no bootstrap. 0.31 + 0.3 * (-1 - 0.31) = -0.083
-        let v = q.q_learning(&Update { from: S, action: A, reward: -1.0, to: T, terminal: true }, &p);
+        let v = q.q_learning(
+            &Update {
+                from: S,
+                action: A,
+                reward: -1.0,
+                to: T,
+                terminal: true,
+            },
+            &p,
+        );
         assert!((v + 0.083).abs() < 1e-12, "{v}");
         assert_eq!(q.max(StateIndex(99)), 0.0);
     }
@@ -161,9 +213,15 @@ mod tests {
         q.set(S, B, 0.0);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let n = 20_000;
-        let picked_a = (0..n).filter(|_| q.softmax(S, &[A, B], 0.25, &mut rng) == A).count() as f64 / n as f64;
+        let picked_a = (0..n)
+            .filter(|_| q.softmax(S, &[A, B], 0.25, &mut rng) == A)
+            .count() as f64
+            / n as f64;
         let expected = 1.0 / (1.0 + (-2.0f64).exp()); // exp(0.5/0.25) vs exp(0)
-        assert!((picked_a - expected).abs() < 0.01, "{picked_a} vs {expected}");
+        assert!(
+            (picked_a - expected).abs() < 0.01,
+            "{picked_a} vs {expected}"
+        );
         assert_eq!(q.greedy(S, &[A, B], &mut rng), A);
     }
 

@@ -67,7 +67,8 @@ impl FeedbackStrategy for Undo {
         let r = c.last_reward?;
         c.last_action?;
         let u = c.obs.undo?;
-        (r < self.threshold && c.obs.actions.iter().any(|a| a.id == u)).then_some((u, ChosenBy::Undo))
+        (r < self.threshold && c.obs.actions.iter().any(|a| a.id == u))
+            .then_some((u, ChosenBy::Undo))
     }
 }
 
@@ -79,9 +80,15 @@ pub fn make_strategy(spec: &PluginSpec) -> Result<Box<dyn FeedbackStrategy>, Par
     let mut r = spec.params.reader(&spec.name);
     let s: Box<dyn FeedbackStrategy> = match spec.name.as_str() {
         "symmetric" => Box::new(Symmetric),
-        "undo" => Box::new(Undo { threshold: r.take("threshold", -0.25, -1.0, 1.0)? }),
+        "undo" => Box::new(Undo {
+            threshold: r.take("threshold", -0.25, -1.0, 1.0)?,
+        }),
         other => {
-            return Err(ParamError::UnknownPlugin { kind: "strategy", name: other.to_owned(), known: STRATEGIES.join(", ") })
+            return Err(ParamError::UnknownPlugin {
+                kind: "strategy",
+                name: other.to_owned(),
+                known: STRATEGIES.join(", "),
+            })
         }
     };
     r.finish()?;

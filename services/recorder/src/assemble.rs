@@ -8,8 +8,8 @@
 
 use std::collections::BTreeMap;
 use tutelage_schemas::{
-    ActionId, ChosenBy, Command, Decision, Feedback, FeedbackSource, ObjectId, Observation, Outcome, Phase, SessionStatus,
-    StateIndex, StrategyChanged,
+    ActionId, ChosenBy, Command, Decision, Feedback, FeedbackSource, ObjectId, Observation,
+    Outcome, Phase, SessionStatus, StateIndex, StrategyChanged,
 };
 
 /// One decision of a session.
@@ -111,7 +111,11 @@ impl RunRecord {
             prev.outcome = Some(t.outcome);
             prev.env_reward = Some(t.env_reward);
         }
-        if let SessionStatus::Finished { test_success, test_actions } = o.status {
+        if let SessionStatus::Finished {
+            test_success,
+            test_actions,
+        } = o.status
+        {
             self.finished = Some((test_success, test_actions));
             self.final_step = Some(o.step);
         }
@@ -162,11 +166,17 @@ impl RunRecord {
     /// Whether every message of the finished session has arrived: the final observation is
     /// in, every decision before it is in, and no publisher's sequence has a gap.
     pub fn is_complete(&self) -> bool {
-        let Some(last) = self.final_step else { return false };
+        let Some(last) = self.final_step else {
+            return false;
+        };
         self.environment_seq.gaps().is_empty()
             && self.learner_seq.gaps().is_empty()
             && self.teacher_seq.gaps().is_empty()
-            && (0..last).all(|k| self.rows.get(&k).is_some_and(|r| r.command.is_some() && r.state.is_some()))
+            && (0..last).all(|k| {
+                self.rows
+                    .get(&k)
+                    .is_some_and(|r| r.command.is_some() && r.state.is_some())
+            })
     }
 
     /// The number of leading steps whose rows are final: decision `k`'s row is final once
@@ -176,8 +186,13 @@ impl RunRecord {
     pub fn final_prefix(&self, known: u64) -> u64 {
         let mut k = known;
         loop {
-            let here = self.rows.get(&k).is_some_and(|r| r.command.is_some() && r.state.is_some());
-            let next = self.rows.get(&(k + 1)).is_some_and(|r| r.state.is_some() && (r.command.is_some() || self.final_step == Some(k + 1)));
+            let here = self
+                .rows
+                .get(&k)
+                .is_some_and(|r| r.command.is_some() && r.state.is_some());
+            let next = self.rows.get(&(k + 1)).is_some_and(|r| {
+                r.state.is_some() && (r.command.is_some() || self.final_step == Some(k + 1))
+            });
             if !(here && next) {
                 return k;
             }
@@ -193,14 +208,25 @@ impl RunRecord {
     /// What is missing for the run to be complete, in words.
     pub fn missing(&self) -> String {
         let mut parts = Vec::new();
-        for (name, t) in [("environment", &self.environment_seq), ("learner", &self.learner_seq), ("teacher", &self.teacher_seq)] {
+        for (name, t) in [
+            ("environment", &self.environment_seq),
+            ("learner", &self.learner_seq),
+            ("teacher", &self.teacher_seq),
+        ] {
             let g = t.gaps();
             if !g.is_empty() {
                 parts.push(format!("{name} seq {g:?}"));
             }
         }
         if let Some(last) = self.final_step {
-            let absent: Vec<u64> = (0..last).filter(|k| !self.rows.get(k).is_some_and(|r| r.command.is_some() && r.state.is_some())).collect();
+            let absent: Vec<u64> = (0..last)
+                .filter(|k| {
+                    !self
+                        .rows
+                        .get(k)
+                        .is_some_and(|r| r.command.is_some() && r.state.is_some())
+                })
+                .collect();
             if !absent.is_empty() {
                 parts.push(format!("steps {absent:?}"));
             }

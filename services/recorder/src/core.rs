@@ -12,7 +12,8 @@ use std::sync::Arc;
 use tutelage_environment::{make_model, Model};
 use tutelage_schemas::spec::ParamError;
 use tutelage_schemas::{
-    Credit, Decision, Feedback, Observation, Outcome, Phase, RunId, RunSpec, RunState, RunStatus, StrategyChanged,
+    Credit, Decision, Feedback, Observation, Outcome, Phase, RunId, RunSpec, RunState, RunStatus,
+    StrategyChanged,
 };
 
 /// How long a finished session may wait for stragglers before a gap is reported.
@@ -21,15 +22,53 @@ pub const GAP_GRACE_US: u64 = 3_000_000;
 /// One row for the store to write.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Row {
-    Experiment { name: String, at_us: u64 },
-    Run { spec: RunSpec, started_us: u64 },
-    Step { run: RunId, step: StepRow, action_name: Option<String> },
-    Episode { run: RunId, episode: u32, phase: Phase, outcome: String, first_step: u64, last_step: u64, actions: u64 },
-    Feedback { run: RunId, feedback: FeedbackRow, received_us: u64 },
-    Credit { run: RunId, credit: Credit, credited_at: u64 },
-    StrategyChange { run: RunId, change: StrategyChanged, received_us: u64 },
-    Finished { run: RunId, state: RunState, finished_us: u64 },
-    Rejected { key: String, reason: String, received_us: u64 },
+    Experiment {
+        name: String,
+        at_us: u64,
+    },
+    Run {
+        spec: RunSpec,
+        started_us: u64,
+    },
+    Step {
+        run: RunId,
+        step: StepRow,
+        action_name: Option<String>,
+    },
+    Episode {
+        run: RunId,
+        episode: u32,
+        phase: Phase,
+        outcome: String,
+        first_step: u64,
+        last_step: u64,
+        actions: u64,
+    },
+    Feedback {
+        run: RunId,
+        feedback: FeedbackRow,
+        received_us: u64,
+    },
+    Credit {
+        run: RunId,
+        credit: Credit,
+        credited_at: u64,
+    },
+    StrategyChange {
+        run: RunId,
+        change: StrategyChanged,
+        received_us: u64,
+    },
+    Finished {
+        run: RunId,
+        state: RunState,
+        finished_us: u64,
+    },
+    Rejected {
+        key: String,
+        reason: String,
+        received_us: u64,
+    },
 }
 
 struct Live {
@@ -55,7 +94,11 @@ impl Default for RecorderCore {
 
 impl RecorderCore {
     pub fn new() -> Self {
-        RecorderCore { live: HashMap::new(), done: HashMap::new(), experiments: HashSet::new() }
+        RecorderCore {
+            live: HashMap::new(),
+            done: HashMap::new(),
+            experiments: HashSet::new(),
+        }
     }
 
     pub fn is_live(&self, run: &RunId) -> bool {
@@ -75,19 +118,33 @@ impl RecorderCore {
         let model = make_model(&spec.environment)?;
         let mut rows = Vec::new();
         if self.experiments.insert(spec.experiment.clone()) {
-            rows.push(Row::Experiment { name: spec.experiment.clone(), at_us: now_us });
+            rows.push(Row::Experiment {
+                name: spec.experiment.clone(),
+                at_us: now_us,
+            });
         }
-        rows.push(Row::Run { spec: spec.clone(), started_us: now_us });
+        rows.push(Row::Run {
+            spec: spec.clone(),
+            started_us: now_us,
+        });
         self.done.remove(&spec.run);
         self.live.insert(
             spec.run.clone(),
-            Live { record: RunRecord::default(), model, written: 0, finished_seen_us: None, gap_reported: false },
+            Live {
+                record: RunRecord::default(),
+                model,
+                written: 0,
+                finished_seen_us: None,
+                gap_reported: false,
+            },
         );
         Ok(rows)
     }
 
     pub fn observation(&mut self, o: &Observation, now_us: u64) -> Vec<Row> {
-        let Some(live) = self.live.get_mut(&o.run) else { return Vec::new() };
+        let Some(live) = self.live.get_mut(&o.run) else {
+            return Vec::new();
+        };
         live.record.observation(o);
         if live.record.finished.is_some() && live.finished_seen_us.is_none() {
             live.finished_seen_us = Some(now_us);
@@ -96,25 +153,46 @@ impl RecorderCore {
     }
 
     pub fn decision(&mut self, d: &Decision) -> Vec<Row> {
-        let Some(live) = self.live.get_mut(&d.run) else { return Vec::new() };
+        let Some(live) = self.live.get_mut(&d.run) else {
+            return Vec::new();
+        };
         live.record.decision(d);
-        let mut rows: Vec<Row> =
-            d.credits.iter().map(|c| Row::Credit { run: d.run.clone(), credit: *c, credited_at: d.step }).collect();
+        let mut rows: Vec<Row> = d
+            .credits
+            .iter()
+            .map(|c| Row::Credit {
+                run: d.run.clone(),
+                credit: *c,
+                credited_at: d.step,
+            })
+            .collect();
         rows.extend(Self::ready_steps(&d.run, live));
         rows
     }
 
     pub fn feedback(&mut self, f: &Feedback, now_us: u64) -> Vec<Row> {
-        let Some(live) = self.live.get_mut(&f.run) else { return Vec::new() };
+        let Some(live) = self.live.get_mut(&f.run) else {
+            return Vec::new();
+        };
         live.record.feedback(f);
         let row = live.record.feedback.last().expect("just pushed").clone();
-        vec![Row::Feedback { run: f.run.clone(), feedback: row, received_us: now_us }]
+        vec![Row::Feedback {
+            run: f.run.clone(),
+            feedback: row,
+            received_us: now_us,
+        }]
     }
 
     pub fn strategy_changed(&mut self, s: &StrategyChanged, now_us: u64) -> Vec<Row> {
-        let Some(live) = self.live.get_mut(&s.run) else { return Vec::new() };
+        let Some(live) = self.live.get_mut(&s.run) else {
+            return Vec::new();
+        };
         live.record.strategy_changed(s);
-        vec![Row::StrategyChange { run: s.run.clone(), change: s.clone(), received_us: now_us }]
+        vec![Row::StrategyChange {
+            run: s.run.clone(),
+            change: s.clone(),
+            received_us: now_us,
+        }]
     }
 
     fn ready_steps(run: &RunId, live: &mut Live) -> Vec<Row> {
@@ -147,20 +225,45 @@ impl RecorderCore {
         let mut completed = Vec::new();
         for (run, live) in self.live.iter_mut() {
             if live.record.is_complete() {
-                let last = live.record.final_step().expect("complete runs are finished");
+                let last = live
+                    .record
+                    .final_step()
+                    .expect("complete runs are finished");
                 rows.extend(Self::step_rows(run, live, live.written, last));
                 live.written = last;
                 rows.extend(episodes(run, &live.record));
                 let m = measures(&live.record).expect("complete runs are finished");
                 let state = RunState::Complete { measures: m };
-                rows.push(Row::Finished { run: run.clone(), state: state.clone(), finished_us: now_us });
-                statuses.push(RunStatus { run: run.clone(), state, steps: last });
+                rows.push(Row::Finished {
+                    run: run.clone(),
+                    state: state.clone(),
+                    finished_us: now_us,
+                });
+                statuses.push(RunStatus {
+                    run: run.clone(),
+                    state,
+                    steps: last,
+                });
                 completed.push(run.clone());
-            } else if !live.gap_reported && live.finished_seen_us.is_some_and(|t| now_us.saturating_sub(t) > GAP_GRACE_US) {
+            } else if !live.gap_reported
+                && live
+                    .finished_seen_us
+                    .is_some_and(|t| now_us.saturating_sub(t) > GAP_GRACE_US)
+            {
                 live.gap_reported = true;
-                let state = RunState::Gap { missing: live.record.missing() };
-                rows.push(Row::Finished { run: run.clone(), state: state.clone(), finished_us: now_us });
-                statuses.push(RunStatus { run: run.clone(), state, steps: live.written });
+                let state = RunState::Gap {
+                    missing: live.record.missing(),
+                };
+                rows.push(Row::Finished {
+                    run: run.clone(),
+                    state: state.clone(),
+                    finished_us: now_us,
+                });
+                statuses.push(RunStatus {
+                    run: run.clone(),
+                    state,
+                    steps: live.written,
+                });
             }
         }
         for run in completed {
@@ -177,8 +280,16 @@ impl RecorderCore {
             return s.clone();
         }
         match self.live.get(run) {
-            Some(l) => RunStatus { run: run.clone(), state: RunState::Running, steps: l.written },
-            None => RunStatus { run: run.clone(), state: RunState::Unknown, steps: 0 },
+            Some(l) => RunStatus {
+                run: run.clone(),
+                state: RunState::Running,
+                steps: l.written,
+            },
+            None => RunStatus {
+                run: run.clone(),
+                state: RunState::Unknown,
+                steps: 0,
+            },
         }
     }
 }
@@ -190,7 +301,10 @@ fn episodes(run: &RunId, record: &RunRecord) -> Vec<Row> {
     let mut i = 0;
     while i < steps.len() {
         let ep = steps[i].episode;
-        let j = steps[i..].iter().position(|s| s.episode != ep).map_or(steps.len(), |p| i + p);
+        let j = steps[i..]
+            .iter()
+            .position(|s| s.episode != ep)
+            .map_or(steps.len(), |p| i + p);
         let last = &steps[j - 1];
         let outcome = match last.outcome {
             Some(Outcome::Goal) => "goal",
@@ -240,10 +354,17 @@ mod tests {
             learner: PluginSpec::named("q-learning"),
             strategy: PluginSpec::named("undo"),
             teacher: PluginSpec::named("oracle"),
-            protocol: SessionProtocol { max_training_actions: 120, max_test_actions: 20, ..Default::default() },
+            protocol: SessionProtocol {
+                max_training_actions: 120,
+                max_test_actions: 20,
+                ..Default::default()
+            },
         };
-        let (mut env, mut learner, mut teacher) =
-            (EnvironmentCore::new(&spec).unwrap(), LearnerCore::new(&spec).unwrap(), TeacherCore::new(&spec).unwrap());
+        let (mut env, mut learner, mut teacher) = (
+            EnvironmentCore::new(&spec).unwrap(),
+            LearnerCore::new(&spec).unwrap(),
+            TeacherCore::new(&spec).unwrap(),
+        );
         let mut msgs = Vec::new();
         let mut obs = env.start();
         loop {
@@ -252,8 +373,16 @@ mod tests {
             if let Some(f) = &fb {
                 msgs.push(Msg::F(f.clone()));
             }
-            let inbound: Vec<Inbound> = fb.into_iter().map(|feedback| Inbound { feedback, received_us: 0 }).collect();
-            let Some(d) = learner.decide(&obs, &inbound, 0).unwrap().0 else { break };
+            let inbound: Vec<Inbound> = fb
+                .into_iter()
+                .map(|feedback| Inbound {
+                    feedback,
+                    received_us: 0,
+                })
+                .collect();
+            let Some(d) = learner.decide(&obs, &inbound, 0).unwrap().0 else {
+                break;
+            };
             msgs.push(Msg::D(d.clone()));
             obs = env.on_decision(&d).unwrap();
         }
@@ -273,7 +402,16 @@ mod tests {
     }
 
     fn step_rows(rows: &[Row]) -> Vec<StepRow> {
-        let mut v: Vec<StepRow> = rows.iter().filter_map(|r| if let Row::Step { step, .. } = r { Some(step.clone()) } else { None }).collect();
+        let mut v: Vec<StepRow> = rows
+            .iter()
+            .filter_map(|r| {
+                if let Row::Step { step, .. } = r {
+                    Some(step.clone())
+                } else {
+                    None
+                }
+            })
+            .collect();
         v.sort_by_key(|s| s.step);
         v
     }
@@ -307,17 +445,34 @@ mod tests {
     #[test]
     fn a_missing_message_is_reported_as_a_gap_never_as_complete() {
         let (spec, mut msgs) = session();
-        let i = msgs.iter().position(|m| matches!(m, Msg::D(d) if d.step == 30)).unwrap();
+        let i = msgs
+            .iter()
+            .position(|m| matches!(m, Msg::D(d) if d.step == 30))
+            .unwrap();
         msgs.remove(i);
         let mut core = RecorderCore::new();
         core.start(&spec, 0).unwrap();
         feed(&mut core, &msgs);
         let (_, statuses) = core.poll(10);
-        assert!(statuses.is_empty(), "not complete, and the grace period is not over");
+        assert!(
+            statuses.is_empty(),
+            "not complete, and the grace period is not over"
+        );
         let (rows, statuses) = core.poll(10 + GAP_GRACE_US + 1);
-        let RunState::Gap { missing } = &statuses[0].state else { panic!("{:?}", statuses[0]) };
-        assert!(missing.contains("learner seq") && missing.contains("steps [30]"), "{missing}");
-        assert!(rows.iter().any(|r| matches!(r, Row::Finished { state: RunState::Gap { .. }, .. })));
+        let RunState::Gap { missing } = &statuses[0].state else {
+            panic!("{:?}", statuses[0])
+        };
+        assert!(
+            missing.contains("learner seq") && missing.contains("steps [30]"),
+            "{missing}"
+        );
+        assert!(rows.iter().any(|r| matches!(
+            r,
+            Row::Finished {
+                state: RunState::Gap { .. },
+                ..
+            }
+        )));
         assert!(matches!(core.status(&spec.run).state, RunState::Gap { .. }));
     }
 }

@@ -8,10 +8,10 @@
 
 pub mod assemble;
 pub mod core;
-pub mod store;
 pub mod measures;
+pub mod store;
 
+pub use crate::core::{RecorderCore, Row};
 pub use assemble::{FeedbackRow, RunRecord, StepRow};
 pub use measures::measures;
-pub use crate::core::{RecorderCore, Row};
 pub use store::{SqliteStore, Store, StoreError};

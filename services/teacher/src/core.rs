@@ -50,14 +50,21 @@ impl TeacherCore {
         if !obs.expects_feedback() {
             return None;
         }
-        let reward = obs.transition.filter(|t| t.phase == Phase::Training).and_then(|t| {
-            if t.outcome == Outcome::Goal {
-                self.goals += 1;
-            }
-            self.teacher.reward(&t, &mut self.rng)
-        });
+        let reward = obs
+            .transition
+            .filter(|t| t.phase == Phase::Training)
+            .and_then(|t| {
+                if t.outcome == Outcome::Goal {
+                    self.goals += 1;
+                }
+                self.teacher.reward(&t, &mut self.rng)
+            });
         let end_training = self.goals >= self.teacher.params.goals_to_finish;
-        let guidance = if end_training { None } else { self.teacher.guidance(obs, &mut self.rng) };
+        let guidance = if end_training {
+            None
+        } else {
+            self.teacher.guidance(obs, &mut self.rng)
+        };
         let delay = self.teacher.delay(&mut self.rng);
         self.seq += 1;
         Some(Answer {

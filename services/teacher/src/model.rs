@@ -66,18 +66,32 @@ impl Default for TeacherParams {
 impl TeacherParams {
     pub fn from_spec(spec: &PluginSpec) -> Result<Self, ParamError> {
         if spec.name != "oracle" {
-            return Err(ParamError::UnknownPlugin { kind: "teacher", name: spec.name.clone(), known: TEACHERS.join(", ") });
+            return Err(ParamError::UnknownPlugin {
+                kind: "teacher",
+                name: spec.name.clone(),
+                known: TEACHERS.join(", "),
+            });
         }
         let d = TeacherParams::default();
         let mut r = spec.params.reader("oracle");
         let p = TeacherParams {
-            feedback_probability: r.take("feedback_probability", d.feedback_probability, 0.0, 1.0)?,
+            feedback_probability: r.take(
+                "feedback_probability",
+                d.feedback_probability,
+                0.0,
+                1.0,
+            )?,
             error_rate: r.take("error_rate", d.error_rate, 0.0, 1.0)?,
             positive_bias: r.take("positive_bias", d.positive_bias, 0.0, 1.0)?,
             magnitude_mean: r.take("magnitude_mean", d.magnitude_mean, 0.0, 1.0)?,
             magnitude_spread: r.take("magnitude_spread", d.magnitude_spread, 0.0, 1.0)?,
             strong_negative: r.take("strong_negative", d.strong_negative, 0.0, 1.0)?,
-            guidance_probability: r.take("guidance_probability", d.guidance_probability, 0.0, 1.0)?,
+            guidance_probability: r.take(
+                "guidance_probability",
+                d.guidance_probability,
+                0.0,
+                1.0,
+            )?,
             delay_mean_s: r.take("delay_mean_s", d.delay_mean_s, 0.0, 60.0)?,
             delay_sd_s: r.take("delay_sd_s", d.delay_sd_s, 0.0, 60.0)?,
             reversal_approval: r.take("reversal_approval", d.reversal_approval, 0.0, 1.0)?,
@@ -130,7 +144,11 @@ pub struct OracleTeacher {
 
 impl OracleTeacher {
     pub fn new(params: TeacherParams, knowledge: Arc<Knowledge>) -> Self {
-        OracleTeacher { params, knowledge, punished: None }
+        OracleTeacher {
+            params,
+            knowledge,
+            punished: None,
+        }
     }
 
     /// The verdict on `t`, without distortion. `reversal` says whether a return to the state
@@ -184,8 +202,8 @@ impl OracleTeacher {
         if matches!(v, Verdict::Disaster | Verdict::Danger) {
             return Some(-p.strong_negative);
         }
-        let deserved =
-            matches!(v, Verdict::Goal | Verdict::Progress | Verdict::Reversal) || rng.gen_bool(p.positive_bias);
+        let deserved = matches!(v, Verdict::Goal | Verdict::Progress | Verdict::Reversal)
+            || rng.gen_bool(p.positive_bias);
         let positive = deserved != rng.gen_bool(p.error_rate);
         let m = self.magnitude(rng);
         Some(if positive { m } else { -m })
@@ -210,7 +228,11 @@ impl OracleTeacher {
             .actions
             .iter()
             .filter(|a| a.objects != 0 && dist(a.id) == best)
-            .flat_map(|a| (0..32u8).filter(move |i| a.objects & (1 << i) != 0).map(ObjectId))
+            .flat_map(|a| {
+                (0..32u8)
+                    .filter(move |i| a.objects & (1 << i) != 0)
+                    .map(ObjectId)
+            })
             .collect();
         (!objects.is_empty()).then(|| objects[rng.gen_range(0..objects.len())])
     }
@@ -240,62 +262,122 @@ mod tests {
 
     fn step(from: StateIndex, a: KitchenAction) -> Transition {
         let (to, outcome, env_reward) = Kitchen::default().transition(from, a.id());
-        Transition { phase: Phase::Training, from, action: a.id(), to, env_reward, outcome }
+        Transition {
+            phase: Phase::Training,
+            from,
+            action: a.id(),
+            to,
+            env_reward,
+            outcome,
+        }
     }
 
     #[test]
     fn verdicts_follow_the_true_distances() {
         let t = teacher(TeacherParams::default());
         let s0 = Kitchen::initial().encode();
-        assert_eq!(t.verdict(&step(s0, KitchenAction::PickUp(FLOUR)), true), Verdict::Progress);
-        assert_eq!(t.verdict(&step(s0, KitchenAction::Go { right: true }), true), Verdict::NoProgress);
+        assert_eq!(
+            t.verdict(&step(s0, KitchenAction::PickUp(FLOUR)), true),
+            Verdict::Progress
+        );
+        assert_eq!(
+            t.verdict(&step(s0, KitchenAction::Go { right: true }), true),
+            Verdict::NoProgress
+        );
         let spoon = step(s0, KitchenAction::PickUp(SPOON)).to;
         // Carrying the spoon to the oven puts a disaster one action away.
-        assert_eq!(t.verdict(&step(spoon, KitchenAction::Go { right: false }), true), Verdict::Danger);
+        assert_eq!(
+            t.verdict(&step(spoon, KitchenAction::Go { right: false }), true),
+            Verdict::Danger
+        );
         let at_oven = step(spoon, KitchenAction::Go { right: false }).to;
-        assert_eq!(t.verdict(&step(at_oven, KitchenAction::PutDown(SPOON)), true), Verdict::Disaster);
+        assert_eq!(
+            t.verdict(&step(at_oven, KitchenAction::PutDown(SPOON)), true),
+            Verdict::Disaster
+        );
     }
 
     #[test]
     fn a_perfect_teacher_rewards_progress_and_punishes_the_rest() {
-        let p = TeacherParams { feedback_probability: 1.0, error_rate: 0.0, positive_bias: 0.0, ..Default::default() };
+        let p = TeacherParams {
+            feedback_probability: 1.0,
+            error_rate: 0.0,
+            positive_bias: 0.0,
+            ..Default::default()
+        };
         let mut t = teacher(p);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let s0 = Kitchen::initial().encode();
-        assert!(t.reward(&step(s0, KitchenAction::PickUp(FLOUR)), &mut rng).unwrap() > 0.0);
+        assert!(
+            t.reward(&step(s0, KitchenAction::PickUp(FLOUR)), &mut rng)
+                .unwrap()
+                > 0.0
+        );
         let away = step(s0, KitchenAction::Go { right: true });
         assert!(t.reward(&away, &mut rng).unwrap() < 0.0);
         // Going back after the punished move is what the negative asked for.
-        assert!(t.reward(&step(away.to, KitchenAction::Go { right: false }), &mut rng).unwrap() > 0.0);
+        assert!(
+            t.reward(&step(away.to, KitchenAction::Go { right: false }), &mut rng)
+                .unwrap()
+                > 0.0
+        );
         let spoon = step(s0, KitchenAction::PickUp(SPOON)).to;
-        assert_eq!(t.reward(&step(spoon, KitchenAction::Go { right: false }), &mut rng), Some(-1.0));
+        assert_eq!(
+            t.reward(&step(spoon, KitchenAction::Go { right: false }), &mut rng),
+            Some(-1.0)
+        );
         // Picking up the tray first neither helps nor harms (15 actions to go either way), nor
         // does putting it back: without reversal approval, both are punished.
         let tray = step(s0, KitchenAction::PickUp(TRAY));
         assert_eq!(t.verdict(&tray, false), Verdict::NoProgress);
         let back = step(tray.to, KitchenAction::PutDown(TRAY));
-        let mut t = teacher(TeacherParams { reversal_approval: 0.0, ..p });
+        let mut t = teacher(TeacherParams {
+            reversal_approval: 0.0,
+            ..p
+        });
         assert!(t.reward(&tray, &mut rng).unwrap() < 0.0);
         assert!(t.reward(&back, &mut rng).unwrap() < 0.0);
         let mut t = teacher(p);
         assert!(t.reward(&tray, &mut rng).unwrap() < 0.0);
-        assert!(t.reward(&back, &mut rng).unwrap() > 0.0, "with approval the reversal is rewarded");
+        assert!(
+            t.reward(&back, &mut rng).unwrap() > 0.0,
+            "with approval the reversal is rewarded"
+        );
     }
 
     #[test]
     fn silence_errors_and_bias_happen_at_their_rates() {
-        let p = TeacherParams { feedback_probability: 0.6, error_rate: 0.1, positive_bias: 0.5, ..Default::default() };
+        let p = TeacherParams {
+            feedback_probability: 0.6,
+            error_rate: 0.1,
+            positive_bias: 0.5,
+            ..Default::default()
+        };
         let mut t = teacher(p);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let s0 = Kitchen::initial().encode();
-        let (good, idle) = (step(s0, KitchenAction::PickUp(FLOUR)), step(s0, KitchenAction::Go { right: true }));
+        let (good, idle) = (
+            step(s0, KitchenAction::PickUp(FLOUR)),
+            step(s0, KitchenAction::Go { right: true }),
+        );
         let n = 20_000;
         let rate = |t: &mut OracleTeacher, tr: &Transition, rng: &mut ChaCha8Rng| {
-            let rs: Vec<f64> = (0..n).filter_map(|_| { t.punished = None; t.reward(tr, rng) }).collect();
-            (rs.len() as f64 / n as f64, rs.iter().filter(|r| **r > 0.0).count() as f64 / rs.len() as f64)
+            let rs: Vec<f64> = (0..n)
+                .filter_map(|_| {
+                    t.punished = None;
+                    t.reward(tr, rng)
+                })
+                .collect();
+            (
+                rs.len() as f64 / n as f64,
+                rs.iter().filter(|r| **r > 0.0).count() as f64 / rs.len() as f64,
+            )
         };
         let (given, pos) = rate(&mut t, &good, &mut rng);
-        assert!((given - 0.6).abs() < 0.02 && (pos - 0.9).abs() < 0.02, "{given} {pos}");
+        assert!(
+            (given - 0.6).abs() < 0.02 && (pos - 0.9).abs() < 0.02,
+            "{given} {pos}"
+        );
         // No progress: positive with the bias, then flipped by errors: 0.5 * 0.9 + 0.5 * 0.1.
         let (_, pos) = rate(&mut t, &idle, &mut rng);
         assert!((pos - 0.5).abs() < 0.02, "{pos}");
@@ -307,7 +389,10 @@ mod tests {
 
     #[test]
     fn guidance_points_at_an_object_of_a_right_next_action() {
-        let t = teacher(TeacherParams { guidance_probability: 1.0, ..Default::default() });
+        let t = teacher(TeacherParams {
+            guidance_probability: 1.0,
+            ..Default::default()
+        });
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let k = Kitchen::default();
         let s0 = k.initial_state(0);
@@ -326,7 +411,10 @@ mod tests {
         for _ in 0..50 {
             let o = t.guidance(&obs, &mut rng).unwrap();
             // From the start, the right first actions pick up the flour or the eggs.
-            assert!(["flour", "eggs"].contains(&k.object_names()[o.0 as usize]), "{o:?}");
+            assert!(
+                ["flour", "eggs"].contains(&k.object_names()[o.0 as usize]),
+                "{o:?}"
+            );
         }
     }
 }

@@ -22,14 +22,22 @@ impl Knowledge {
         let graph = StateGraph::explore(&*model);
         let to_goal = graph.distances(Outcome::Goal);
         let to_disaster = graph.distances(Outcome::Disaster);
-        Knowledge { model, graph, to_goal, to_disaster }
+        Knowledge {
+            model,
+            graph,
+            to_goal,
+            to_disaster,
+        }
     }
 
     /// The knowledge of the world `spec` names, built on first use and then shared.
     pub fn of(spec: &PluginSpec) -> Result<Arc<Knowledge>, ParamError> {
         static CACHE: OnceLock<Mutex<HashMap<String, Arc<Knowledge>>>> = OnceLock::new();
         let key = format!("{}:{:?}", spec.name, spec.params.0);
-        let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
+        let mut cache = CACHE
+            .get_or_init(Default::default)
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         if let Some(k) = cache.get(&key) {
             return Ok(k.clone());
         }
@@ -40,11 +48,15 @@ impl Knowledge {
 
     /// Actions to the goal from `s` (`UNREACHABLE` for a state outside the graph).
     pub fn goal_distance(&self, s: StateIndex) -> u32 {
-        self.graph.position(s).map_or(UNREACHABLE, |i| self.to_goal[i])
+        self.graph
+            .position(s)
+            .map_or(UNREACHABLE, |i| self.to_goal[i])
     }
 
     pub fn disaster_distance(&self, s: StateIndex) -> u32 {
-        self.graph.position(s).map_or(UNREACHABLE, |i| self.to_disaster[i])
+        self.graph
+            .position(s)
+            .map_or(UNREACHABLE, |i| self.to_disaster[i])
     }
 }
 
@@ -65,7 +77,11 @@ mod tests {
         let mut s = start;
         s.apply(KitchenAction::PickUp(FLOUR));
         assert_eq!(k.disaster_distance(s.encode()), 1);
-        assert_eq!(k.goal_distance(s.encode()), 14, "picking up the flour was progress");
+        assert_eq!(
+            k.goal_distance(s.encode()),
+            14,
+            "picking up the flour was progress"
+        );
         // Holding the spoon at the oven: putting it down is a disaster.
         let mut s = start;
         s.apply(KitchenAction::PickUp(SPOON));

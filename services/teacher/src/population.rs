@@ -36,7 +36,9 @@ impl Default for Population {
             ("reversal_approval", (0.7, 1.0)),
             ("goals_to_finish", (1.0, 3.0)),
         ];
-        Population { ranges: ranges.into_iter().map(|(k, v)| (k.to_owned(), v)).collect() }
+        Population {
+            ranges: ranges.into_iter().map(|(k, v)| (k.to_owned(), v)).collect(),
+        }
     }
 }
 
@@ -48,7 +50,13 @@ impl Population {
             return Err(ParamError::Unknown {
                 plugin: "population".into(),
                 name: name.into(),
-                known: known.params.0.keys().cloned().collect::<Vec<_>>().join(", "),
+                known: known
+                    .params
+                    .0
+                    .keys()
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", "),
             });
         }
         if !(lo <= hi) {

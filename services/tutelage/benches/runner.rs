@@ -8,7 +8,10 @@ use tutelage::{plan, runner};
 use tutelage_schemas::experiment::Experiment;
 
 fn main() {
-    let teachers = std::env::var("TEACHERS").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
+    let teachers = std::env::var("TEACHERS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(40);
     let mut e = Experiment::parse(plan::TABLE1).expect("table1.toml parses");
     e.teachers = teachers;
     let runs = plan::plan(&e).expect("table1.toml plans");

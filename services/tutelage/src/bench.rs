@@ -35,9 +35,22 @@ fn bench_experiment(name: &str, teachers: u32, actions: u32) -> String {
 
 /// The echo side of the ping-pong, in its own process.
 pub async fn pong(connect: String) -> Result<()> {
-    let bus = Bus::open(&BusOptions { connect: vec![connect], listen: vec![free_loopback_endpoint()?], ..Default::default() }, "pong").await?;
+    let bus = Bus::open(
+        &BusOptions {
+            connect: vec![connect],
+            listen: vec![free_loopback_endpoint()?],
+            ..Default::default()
+        },
+        "pong",
+    )
+    .await?;
     let (_s, mut rx) = bus.subscribe(PING).await?;
-    let _token = bus.session.liveliness().declare_token("tutelage/bench/pong-ready").await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let _token = bus
+        .session
+        .liveliness()
+        .declare_token("tutelage/bench/pong-ready")
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     while let Some(raw) = rx.recv().await {
         bus.session
             .put(PONG, raw.payload)
@@ -51,16 +64,35 @@ pub async fn pong(connect: String) -> Result<()> {
 
 async fn ping_pong(rounds: usize) -> Result<Duration> {
     let hub = free_loopback_endpoint()?;
-    let bus = Bus::open(&BusOptions { listen: vec![hub.clone()], ..Default::default() }, "ping").await?;
-    let mut child = Command::new(exe()).args(["bench", "pong", "--connect", &hub]).kill_on_drop(true).spawn()?;
+    let bus = Bus::open(
+        &BusOptions {
+            listen: vec![hub.clone()],
+            ..Default::default()
+        },
+        "ping",
+    )
+    .await?;
+    let mut child = Command::new(exe())
+        .args(["bench", "pong", "--connect", &hub])
+        .kill_on_drop(true)
+        .spawn()?;
     let (_s, mut rx) = bus.subscribe(PONG).await?;
     let t0 = Instant::now();
     loop {
-        let r = bus.session.liveliness().get("tutelage/bench/pong-ready").timeout(Duration::from_millis(300)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        let r = bus
+            .session
+            .liveliness()
+            .get("tutelage/bench/pong-ready")
+            .timeout(Duration::from_millis(300))
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         if r.recv_async().await.is_ok() {
             break;
         }
-        anyhow::ensure!(t0.elapsed() < Duration::from_secs(20), "the pong process did not come up");
+        anyhow::ensure!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the pong process did not come up"
+        );
     }
     let payload = vec![7u8; 64];
     let mut rtts = Vec::with_capacity(rounds);
@@ -72,7 +104,9 @@ async fn ping_pong(rounds: usize) -> Result<Duration> {
             .express(true)
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        tokio::time::timeout(Duration::from_secs(5), rx.recv()).await.context("no pong")?;
+        tokio::time::timeout(Duration::from_secs(5), rx.recv())
+            .await
+            .context("no pong")?;
         if i >= 200 {
             rtts.push(t.elapsed());
         }
@@ -87,8 +121,18 @@ async fn services_run(actions: u32, dir: &Path) -> Result<(u64, f64)> {
     let text = bench_experiment("benchbus", 1, actions);
     let (_, runs) = plan::load(&text)?;
     let services = Services::spawn(None, &dir.join("bench-bus.db")).await?;
-    let bus = Bus::open(&BusOptions { connect: vec![services.hub.clone()], listen: vec![free_loopback_endpoint()?], ..Default::default() }, "bench").await?;
-    services.wait_ready(&bus.session, Duration::from_secs(30)).await?;
+    let bus = Bus::open(
+        &BusOptions {
+            connect: vec![services.hub.clone()],
+            listen: vec![free_loopback_endpoint()?],
+            ..Default::default()
+        },
+        "bench",
+    )
+    .await?;
+    services
+        .wait_ready(&bus.session, Duration::from_secs(30))
+        .await?;
     // A warm-up run, then the measured one.
     crate::submit::run_all(&bus, &runs, 1, false, Duration::from_secs(60)).await?;
     let mut again = runs[0].clone();
@@ -116,11 +160,25 @@ pub async fn bus(actions: u32) -> Result<()> {
     // learner, decision to the environment: 1.5 round trips.
     let floor = 1.5 * rtt.as_secs_f64();
     println!("bench bus (one run, {actions} training actions, lockstep)");
-    println!("  zenoh ping-pong, 2 processes, 64 B, express:  round trip {:.1} µs", rtt.as_secs_f64() * 1e6);
-    println!("  transport limit for a step (1.5 round trips): {:.1} µs = {:.0} steps/s", floor * 1e6, 1.0 / floor);
+    println!(
+        "  zenoh ping-pong, 2 processes, 64 B, express:  round trip {:.1} µs",
+        rtt.as_secs_f64() * 1e6
+    );
+    println!(
+        "  transport limit for a step (1.5 round trips): {:.1} µs = {:.0} steps/s",
+        floor * 1e6,
+        1.0 / floor
+    );
     println!("  four service processes over zenoh:            {:.1} µs per step = {:.0} steps/s ({steps} steps in {secs:.2} s)", per_step * 1e6, steps as f64 / secs);
-    println!("  in-memory runner:                             {:.2} µs per step = {:.0} steps/s", mem_secs / mem_steps * 1e6, mem_steps / mem_secs);
-    println!("  services' overhead on the transport's round trips: {:+.0}% (target: at most +25%)", (per_step / floor - 1.0) * 100.0);
+    println!(
+        "  in-memory runner:                             {:.2} µs per step = {:.0} steps/s",
+        mem_secs / mem_steps * 1e6,
+        mem_steps / mem_secs
+    );
+    println!(
+        "  services' overhead on the transport's round trips: {:+.0}% (target: at most +25%)",
+        (per_step / floor - 1.0) * 100.0
+    );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
@@ -133,14 +191,31 @@ fn session_messages(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>)>> {
     let mut out = Vec::new();
     let mut obs = env.start();
     loop {
-        out.push((keys::run(&spec.run, Topic::Obs), tutelage_schemas::codec::encode(&obs)));
+        out.push((
+            keys::run(&spec.run, Topic::Obs),
+            tutelage_schemas::codec::encode(&obs),
+        ));
         let fb = teacher.on_observation(&obs).map(|a| a.feedback);
         if let Some(f) = &fb {
-            out.push((keys::run(&spec.run, Topic::Feedback), tutelage_schemas::codec::encode(f)));
+            out.push((
+                keys::run(&spec.run, Topic::Feedback),
+                tutelage_schemas::codec::encode(f),
+            ));
         }
-        let inbound: Vec<Inbound> = fb.into_iter().map(|feedback| Inbound { feedback, received_us: 0 }).collect();
-        let Some(d) = learner.decide(&obs, &inbound, 0)?.0 else { break };
-        out.push((keys::run(&spec.run, Topic::Decision), tutelage_schemas::codec::encode(&d)));
+        let inbound: Vec<Inbound> = fb
+            .into_iter()
+            .map(|feedback| Inbound {
+                feedback,
+                received_us: 0,
+            })
+            .collect();
+        let Some(d) = learner.decide(&obs, &inbound, 0)?.0 else {
+            break;
+        };
+        out.push((
+            keys::run(&spec.run, Topic::Decision),
+            tutelage_schemas::codec::encode(&d),
+        ));
         obs = env.on_decision(&d)?;
     }
     Ok(out)
@@ -166,9 +241,19 @@ async fn plain_insert(path: &Path, n: usize) -> Result<f64> {
     for chunk in (0..n).collect::<Vec<_>>().chunks(100) {
         let mut q = QueryBuilder::<Sqlite>::new("INSERT INTO t ");
         q.push_values(chunk, |mut b, i| {
-            b.push_bind(format!("run{}", i % 64)).push_bind(*i as i64).push_bind("training").push_bind(0i64)
-                .push_bind(*i as i64 % 4000).push_bind(3i64).push_bind("PICK-UP flour").push_bind("policy")
-                .push_bind("undo").push_bind(*i as i64 % 4000).push_bind("continue").push_bind(0.0f64).push_bind(0.5f64);
+            b.push_bind(format!("run{}", i % 64))
+                .push_bind(*i as i64)
+                .push_bind("training")
+                .push_bind(0i64)
+                .push_bind(*i as i64 % 4000)
+                .push_bind(3i64)
+                .push_bind("PICK-UP flour")
+                .push_bind("policy")
+                .push_bind("undo")
+                .push_bind(*i as i64 % 4000)
+                .push_bind("continue")
+                .push_bind(0.0f64)
+                .push_bind(0.5f64);
         });
         q.build().execute(&mut conn).await?;
     }
@@ -181,7 +266,8 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     std::fs::create_dir_all(&dir)?;
     let db = dir.join("bench-recorder.db");
     let (_, runs) = plan::load(&bench_experiment("benchrec", runs_n, actions))?;
-    let per_run: Vec<Vec<(String, Vec<u8>)>> = runs.iter().map(session_messages).collect::<Result<_>>()?;
+    let per_run: Vec<Vec<(String, Vec<u8>)>> =
+        runs.iter().map(session_messages).collect::<Result<_>>()?;
     let messages: usize = per_run.iter().map(Vec::len).sum();
 
     let hub = free_loopback_endpoint()?;
@@ -193,7 +279,15 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
         .kill_on_drop(true)
         .spawn()?;
     crate::up::wait_listening(&hub, Duration::from_secs(20)).await;
-    let bus = Bus::open(&BusOptions { connect: vec![hub], listen: vec![free_loopback_endpoint()?], ..Default::default() }, "bench").await?;
+    let bus = Bus::open(
+        &BusOptions {
+            connect: vec![hub],
+            listen: vec![free_loopback_endpoint()?],
+            ..Default::default()
+        },
+        "bench",
+    )
+    .await?;
     let recorder = loop {
         let found = crate::bus::discover(&bus.session, Duration::from_millis(500)).await?;
         if let Some(r) = found.get(&Service::Recorder).and_then(|v| v.first()) {
@@ -203,12 +297,26 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     let (_s, mut statuses) = bus.subscribe(&keys::all_runs(Topic::Status)).await?;
     let (_r, mut ready) = bus.subscribe(&keys::all_runs(Topic::Ready)).await?;
     for spec in &runs {
-        let assignment = Assignment { environment: "none".into(), learner: "none".into(), teacher: "none".into(), recorder: recorder.clone() };
-        let msg = ControlMsg { run: spec.run.clone(), seq: 1, control: Control::Start { spec: spec.clone(), assignment } };
+        let assignment = Assignment {
+            environment: "none".into(),
+            learner: "none".into(),
+            teacher: "none".into(),
+            recorder: recorder.clone(),
+        };
+        let msg = ControlMsg {
+            run: spec.run.clone(),
+            seq: 1,
+            control: Control::Start {
+                spec: spec.clone(),
+                assignment,
+            },
+        };
         bus.put(&keys::run(&spec.run, Topic::Control), &msg).await?;
     }
     for _ in 0..runs.len() {
-        tokio::time::timeout(Duration::from_secs(20), ready.recv()).await.context("the recorder did not take the runs")?;
+        tokio::time::timeout(Duration::from_secs(20), ready.recv())
+            .await
+            .context("the recorder did not take the runs")?;
     }
     // Interleave the 64 sessions' messages, one from each in turn, as fast as the bus takes them.
     let t0 = Instant::now();
@@ -231,9 +339,19 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     let sent_secs = t0.elapsed().as_secs_f64();
     let mut lags = Vec::new();
     while lags.len() < runs.len() {
-        let raw = tokio::time::timeout(Duration::from_secs(60), statuses.recv()).await.context("the recorder stalled")?.context("closed")?;
-        let Some(s) = bus.decode::<RunStatus>(&raw) else { continue };
-        anyhow::ensure!(matches!(s.state, RunState::Complete { .. }), "run {} ended {:?}", s.run, s.state);
+        let raw = tokio::time::timeout(Duration::from_secs(60), statuses.recv())
+            .await
+            .context("the recorder stalled")?
+            .context("closed")?;
+        let Some(s) = bus.decode::<RunStatus>(&raw) else {
+            continue;
+        };
+        anyhow::ensure!(
+            matches!(s.state, RunState::Complete { .. }),
+            "run {} ended {:?}",
+            s.run,
+            s.state
+        );
         if let Some(t) = last_sent.get(s.run.as_str()) {
             lags.push(t.elapsed().as_secs_f64());
         }
@@ -243,20 +361,40 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
         libc::kill(child.id().unwrap_or(0) as i32, libc::SIGTERM);
     }
     let _ = child.wait().await;
-    let mut conn = sqlx::ConnectOptions::connect(&sqlx::sqlite::SqliteConnectOptions::new().filename(&db)).await?;
+    let mut conn =
+        sqlx::ConnectOptions::connect(&sqlx::sqlite::SqliteConnectOptions::new().filename(&db))
+            .await?;
     let mut rows = 0i64;
     for t in ["steps", "feedback", "credits", "episodes", "runs"] {
-        let n: i64 = sqlx::query_scalar(&format!("SELECT COUNT(*) FROM {t}")).fetch_one(&mut conn).await?;
+        let n: i64 = sqlx::query_scalar(&format!("SELECT COUNT(*) FROM {t}"))
+            .fetch_one(&mut conn)
+            .await?;
         rows += n;
     }
     let plain = plain_insert(&dir.join("plain.db"), rows as usize).await?;
     lags.sort_by(f64::total_cmp);
-    println!("bench recorder ({} concurrent sessions, {messages} messages, {rows} rows)", runs.len());
-    println!("  published in {sent_secs:.2} s ({:.0} messages/s)", messages as f64 / sent_secs);
-    println!("  recorded and complete in {all_secs:.2} s: {:.0} rows/s", rows as f64 / all_secs);
-    println!("  lag from a session's last message to its 'complete': median {:.0} ms, max {:.0} ms", lags[lags.len() / 2] * 1e3, lags.last().unwrap_or(&0.0) * 1e3);
+    println!(
+        "bench recorder ({} concurrent sessions, {messages} messages, {rows} rows)",
+        runs.len()
+    );
+    println!(
+        "  published in {sent_secs:.2} s ({:.0} messages/s)",
+        messages as f64 / sent_secs
+    );
+    println!(
+        "  recorded and complete in {all_secs:.2} s: {:.0} rows/s",
+        rows as f64 / all_secs
+    );
+    println!(
+        "  lag from a session's last message to its 'complete': median {:.0} ms, max {:.0} ms",
+        lags[lags.len() / 2] * 1e3,
+        lags.last().unwrap_or(&0.0) * 1e3
+    );
     println!("  plain multi-row INSERT (100 rows a statement, one transaction), same rows: {plain:.0} rows/s");
-    println!("  recorder / plain insert: {:.2} (target: within a factor of two)", rows as f64 / all_secs / plain);
+    println!(
+        "  recorder / plain insert: {:.2} (target: within a factor of two)",
+        rows as f64 / all_secs / plain
+    );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }

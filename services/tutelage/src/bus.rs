@@ -24,7 +24,11 @@ pub enum BusError {
     #[error("zenoh: {0}")]
     Zenoh(#[from] zenoh::Error),
     #[error("zenoh configuration {key} = {value}: {error}")]
-    Config { key: String, value: String, error: String },
+    Config {
+        key: String,
+        value: String,
+        error: String,
+    },
     #[error("could not find a free loopback port: {0}")]
     Port(std::io::Error),
 }
@@ -61,7 +65,13 @@ pub fn free_loopback_endpoint() -> Result<String, BusError> {
 }
 
 fn set(config: &mut zenoh::Config, key: &str, value: String) -> Result<(), BusError> {
-    config.insert_json5(key, &value).map_err(|e| BusError::Config { key: key.into(), value, error: e.to_string() })
+    config
+        .insert_json5(key, &value)
+        .map_err(|e| BusError::Config {
+            key: key.into(),
+            value,
+            error: e.to_string(),
+        })
 }
 
 fn list(v: &[String]) -> String {
@@ -73,7 +83,15 @@ pub async fn open_session(opts: &BusOptions) -> Result<Session, BusError> {
         Some(p) => zenoh::Config::from_file(p)?,
         None => zenoh::Config::default(),
     };
-    set(&mut config, "mode", if opts.client { "\"client\"".into() } else { "\"peer\"".into() })?;
+    set(
+        &mut config,
+        "mode",
+        if opts.client {
+            "\"client\"".into()
+        } else {
+            "\"peer\"".into()
+        },
+    )?;
     set(&mut config, "scouting/multicast/enabled", "false".into())?;
     if !opts.listen.is_empty() {
         set(&mut config, "listen/endpoints", list(&opts.listen))?;
@@ -136,7 +154,11 @@ impl Bus {
             .session
             .declare_subscriber(key_expr.to_owned())
             .callback(move |sample| {
-                let format = if sample.encoding().to_string().starts_with("application/json") {
+                let format = if sample
+                    .encoding()
+                    .to_string()
+                    .starts_with("application/json")
+                {
                     Format::Json
                 } else {
                     Format::Bincode
@@ -152,8 +174,15 @@ impl Bus {
     }
 
     /// Announces this instance with a liveliness token (kept alive as long as it is held).
-    pub async fn announce(&self, service: Service) -> Result<zenoh::liveliness::LivelinessToken, BusError> {
-        Ok(self.session.liveliness().declare_token(keys::alive(service, &self.instance)).await?)
+    pub async fn announce(
+        &self,
+        service: Service,
+    ) -> Result<zenoh::liveliness::LivelinessToken, BusError> {
+        Ok(self
+            .session
+            .liveliness()
+            .declare_token(keys::alive(service, &self.instance))
+            .await?)
     }
 
     /// Decodes a binary message of a per-run key, checking that it belongs to that run.
@@ -188,7 +217,12 @@ impl Bus {
     /// Counts and logs a rejected message.
     pub fn reject(&self, key: &str, why: &Invalid) {
         let n = self.rejected.fetch_add(1, Ordering::Relaxed) + 1;
-        let kind = why.to_string().split(':').next().unwrap_or_default().to_owned();
+        let kind = why
+            .to_string()
+            .split(':')
+            .next()
+            .unwrap_or_default()
+            .to_owned();
         *self.by_reason.lock().unwrap().entry(kind).or_default() += 1;
         tracing::warn!(service = self.service, key, reason = %why, rejected_total = n, "rejected message");
     }
@@ -205,7 +239,8 @@ impl Bus {
 
 /// Resolves when the process is asked to stop (SIGINT or SIGTERM).
 pub async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .expect("SIGTERM handler");
     tokio::select! {
         _ = tokio::signal::ctrl_c() => {}
         _ = term.recv() => {}
@@ -213,8 +248,15 @@ pub async fn shutdown_signal() {
 }
 
 /// The live instances of each service, from their liveliness tokens.
-pub async fn discover(session: &Session, wait: Duration) -> Result<HashMap<Service, Vec<String>>, BusError> {
-    let replies = session.liveliness().get(keys::all_alive()).timeout(wait).await?;
+pub async fn discover(
+    session: &Session,
+    wait: Duration,
+) -> Result<HashMap<Service, Vec<String>>, BusError> {
+    let replies = session
+        .liveliness()
+        .get(keys::all_alive())
+        .timeout(wait)
+        .await?;
     let mut found: HashMap<Service, Vec<String>> = HashMap::new();
     while let Ok(reply) = replies.recv_async().await {
         if let Ok(sample) = reply.result() {
@@ -232,5 +274,7 @@ pub async fn discover(session: &Session, wait: Duration) -> Result<HashMap<Servi
 
 /// Microseconds since the Unix epoch.
 pub fn now_us() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
 }

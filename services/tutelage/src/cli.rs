@@ -18,7 +18,11 @@ use tutelage_schemas::experiment::Experiment;
 use tutelage_schemas::{Outcome, PluginSpec, RunId};
 
 #[derive(Parser)]
-#[command(name = "tutelage", version, about = "Interactive reinforcement-learning experiments with human and simulated teachers")]
+#[command(
+    name = "tutelage",
+    version,
+    about = "Interactive reinforcement-learning experiments with human and simulated teachers"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -180,27 +184,62 @@ pub fn main() -> Result<()> {
         .with_target(false)
         .init();
     match cli.command {
-        Command::Environment { bus } => service(bus, "environment", |b| async move { Ok(serve::environment::run(b).await?) }),
-        Command::Learner { bus } => service(bus, "learner", |b| async move { Ok(serve::learner::run(b).await?) }),
-        Command::Teacher { bus } => service(bus, "teacher", |b| async move { Ok(serve::teacher::run(b).await?) }),
-        Command::Recorder { bus, db } => service(bus, "recorder", |b| async move { Ok(serve::recorder::run(b, db).await?) }),
+        Command::Environment { bus } => service(bus, "environment", |b| async move {
+            Ok(serve::environment::run(b).await?)
+        }),
+        Command::Learner { bus } => service(bus, "learner", |b| async move {
+            Ok(serve::learner::run(b).await?)
+        }),
+        Command::Teacher { bus } => service(bus, "teacher", |b| async move {
+            Ok(serve::teacher::run(b).await?)
+        }),
+        Command::Recorder { bus, db } => service(bus, "recorder", |b| async move {
+            Ok(serve::recorder::run(b, db).await?)
+        }),
         Command::Up { listen, db } => runtime()?.block_on(up(listen, db)),
-        Command::Experiment { file, connect, db, window, teachers } => {
-            runtime()?.block_on(experiment(file, connect, db, window, teachers))
-        }
+        Command::Experiment {
+            file,
+            connect,
+            db,
+            window,
+            teachers,
+        } => runtime()?.block_on(experiment(file, connect, db, window, teachers)),
         Command::Bench { what } => runtime()?.block_on(async move {
             match what {
                 BenchCommand::Bus { actions } => crate::bench::bus(actions).await,
-                BenchCommand::Recorder { runs, actions } => crate::bench::recorder(runs, actions).await,
+                BenchCommand::Recorder { runs, actions } => {
+                    crate::bench::recorder(runs, actions).await
+                }
                 BenchCommand::Pong { connect } => crate::bench::pong(connect).await,
             }
         }),
-        Command::Strategy { what: StrategyCommand::Set { run, experiment, condition, strategy, params, connect } } => {
-            runtime()?.block_on(strategy_set(run, experiment, condition, strategy, params, connect))
-        }
-        Command::Kitchen { what: KitchenCommand::Stats } => kitchen_stats(),
-        Command::Simulate { teachers, seed, experiment, threads } => simulate(teachers, seed, experiment, threads),
-        Command::Trace { experiment, run, limit } => trace(experiment, &run, limit),
+        Command::Strategy {
+            what:
+                StrategyCommand::Set {
+                    run,
+                    experiment,
+                    condition,
+                    strategy,
+                    params,
+                    connect,
+                },
+        } => runtime()?.block_on(strategy_set(
+            run, experiment, condition, strategy, params, connect,
+        )),
+        Command::Kitchen {
+            what: KitchenCommand::Stats,
+        } => kitchen_stats(),
+        Command::Simulate {
+            teachers,
+            seed,
+            experiment,
+            threads,
+        } => simulate(teachers, seed, experiment, threads),
+        Command::Trace {
+            experiment,
+            run,
+            limit,
+        } => trace(experiment, &run, limit),
     }
 }
 
@@ -208,16 +247,34 @@ fn kitchen_stats() -> Result<()> {
     let k = Kitchen::default();
     let g = StateGraph::explore(&k);
     let counts: Vec<usize> = g.states.iter().map(|s| k.available(*s).len()).collect();
-    let path = g.shortest_path(Outcome::Goal).context("the goal is unreachable")?;
+    let path = g
+        .shortest_path(Outcome::Goal)
+        .context("the goal is unreachable")?;
     println!("Sophie's Kitchen");
     println!("  state variables: agent location (3), flour (4), eggs (4), bowl (4), spoon (4), tray (4),");
     println!("                   bowl contents (5), tray contents (3)");
-    println!("  product of the variables' domains:          {}", k.state_space());
-    println!("  reachable from the initial state (BFS):     {} non-terminal states", g.states.len());
-    println!("  terminal states reached by one more action: {} goal, {} disaster",
-        g.terminal_states(Outcome::Goal), g.terminal_states(Outcome::Disaster));
-    println!("  actions per reachable state:                {} to {}", counts.iter().min().unwrap(), counts.iter().max().unwrap());
-    println!("  shortest successful sequence:               {} actions", path.len());
+    println!(
+        "  product of the variables' domains:          {}",
+        k.state_space()
+    );
+    println!(
+        "  reachable from the initial state (BFS):     {} non-terminal states",
+        g.states.len()
+    );
+    println!(
+        "  terminal states reached by one more action: {} goal, {} disaster",
+        g.terminal_states(Outcome::Goal),
+        g.terminal_states(Outcome::Disaster)
+    );
+    println!(
+        "  actions per reachable state:                {} to {}",
+        counts.iter().min().unwrap(),
+        counts.iter().max().unwrap()
+    );
+    println!(
+        "  shortest successful sequence:               {} actions",
+        path.len()
+    );
     for (i, a) in path.iter().enumerate() {
         println!("    {:>2}. {}", i + 1, k.action_name(*a));
     }
@@ -226,12 +283,23 @@ fn kitchen_stats() -> Result<()> {
 
 fn read_experiment(path: &Option<PathBuf>) -> Result<(String, String)> {
     match path {
-        Some(p) => Ok((p.display().to_string(), std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)),
-        None => Ok(("deploy/experiments/table1.toml (built in)".into(), plan::TABLE1.to_owned())),
+        Some(p) => Ok((
+            p.display().to_string(),
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )),
+        None => Ok((
+            "deploy/experiments/table1.toml (built in)".into(),
+            plan::TABLE1.to_owned(),
+        )),
     }
 }
 
-fn simulate(teachers: Option<u32>, seed: Option<u64>, experiment: Option<PathBuf>, threads: usize) -> Result<()> {
+fn simulate(
+    teachers: Option<u32>,
+    seed: Option<u64>,
+    experiment: Option<PathBuf>,
+    threads: usize,
+) -> Result<()> {
     let (name, text) = read_experiment(&experiment)?;
     let mut e = Experiment::parse(&text).with_context(|| format!("{name} is refused"))?;
     if let Some(t) = teachers {
@@ -242,15 +310,28 @@ fn simulate(teachers: Option<u32>, seed: Option<u64>, experiment: Option<PathBuf
         e.seed = s;
     }
     let runs = plan::plan(&e).with_context(|| format!("{name} is refused"))?;
-    eprintln!("{}: {} conditions x {} teachers x {} replicates = {} sessions, seed {}", e.name,
-        e.conditions.len(), e.teachers, e.replicates, runs.len(), e.seed);
+    eprintln!(
+        "{}: {} conditions x {} teachers x {} replicates = {} sessions, seed {}",
+        e.name,
+        e.conditions.len(),
+        e.teachers,
+        e.replicates,
+        runs.len(),
+        e.seed
+    );
     let t0 = Instant::now();
     let results = runner::run_all(&runs, threads, true)?;
     let steps: usize = results.iter().map(|r| r.record.steps().len()).sum();
     let secs = t0.elapsed().as_secs_f64();
-    eprintln!("  {steps} steps in {secs:.2} s ({:.0} steps/s)", steps as f64 / secs);
+    eprintln!(
+        "  {steps} steps in {secs:.2} s ({:.0} steps/s)",
+        steps as f64 / secs
+    );
     let conditions: Vec<String> = e.conditions.iter().map(|c| c.name.clone()).collect();
-    let sessions: Vec<_> = results.iter().map(|r| (r.spec.condition.clone(), r.measures)).collect();
+    let sessions: Vec<_> = results
+        .iter()
+        .map(|r| (r.spec.condition.clone(), r.measures))
+        .collect();
     print!("{}", report::summary(&sessions, &conditions));
     Ok(())
 }
@@ -258,11 +339,16 @@ fn simulate(teachers: Option<u32>, seed: Option<u64>, experiment: Option<PathBuf
 fn trace(experiment: Option<PathBuf>, run: &str, limit: usize) -> Result<()> {
     let (name, text) = read_experiment(&experiment)?;
     let (_, runs) = plan::load(&text).with_context(|| format!("{name} is refused"))?;
-    let spec = runs.iter().find(|r| r.run.as_str() == run).with_context(|| format!("{name} has no run {run}"))?;
+    let spec = runs
+        .iter()
+        .find(|r| r.run.as_str() == run)
+        .with_context(|| format!("{name} has no run {run}"))?;
     let result = runner::run_session(spec)?;
     let model = tutelage_environment::make_model(&spec.environment)?;
     for s in result.record.steps().iter().take(limit) {
-        let action = s.action.map_or("END TRAINING".to_owned(), |a| model.action_name(a));
+        let action = s
+            .action
+            .map_or("END TRAINING".to_owned(), |a| model.action_name(a));
         println!(
             "{:>5} {:?} ep{:<3} {:<28} {:<9} teacher {:>6} credited {:>6} {:?}  | {}",
             s.step,
@@ -281,7 +367,9 @@ fn trace(experiment: Option<PathBuf>, run: &str, limit: usize) -> Result<()> {
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
 }
 
 /// Runs one service until it is asked to stop. A service started without endpoints listens on
@@ -304,11 +392,26 @@ where
 }
 
 async fn up(listen: String, db: PathBuf) -> Result<()> {
-    anyhow::ensure!(!is_listening(&listen), "something already listens on {listen}: are the services up already?");
+    anyhow::ensure!(
+        !is_listening(&listen),
+        "something already listens on {listen}: are the services up already?"
+    );
     let mut services = Services::spawn(Some(listen.clone()), &db).await?;
-    let bus = Bus::open(&BusOptions { connect: vec![listen.clone()], ..Default::default() }, "up").await?;
-    services.wait_ready(&bus.session, std::time::Duration::from_secs(30)).await?;
-    eprintln!("tutelage: the four services are up; the hub is {listen}, the database {}", db.display());
+    let bus = Bus::open(
+        &BusOptions {
+            connect: vec![listen.clone()],
+            ..Default::default()
+        },
+        "up",
+    )
+    .await?;
+    services
+        .wait_ready(&bus.session, std::time::Duration::from_secs(30))
+        .await?;
+    eprintln!(
+        "tutelage: the four services are up; the hub is {listen}, the database {}",
+        db.display()
+    );
     eprintln!("tutelage: run an experiment with `tutelage experiment FILE`; stop with Ctrl-C");
     tokio::select! {
         _ = shutdown_signal() => {}
@@ -319,9 +422,17 @@ async fn up(listen: String, db: PathBuf) -> Result<()> {
     Ok(())
 }
 
-async fn experiment(file: PathBuf, connect: String, db: PathBuf, window: usize, teachers: Option<u32>) -> Result<()> {
-    let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
-    let mut e = Experiment::parse(&text).with_context(|| format!("{} is refused", file.display()))?;
+async fn experiment(
+    file: PathBuf,
+    connect: String,
+    db: PathBuf,
+    window: usize,
+    teachers: Option<u32>,
+) -> Result<()> {
+    let text =
+        std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    let mut e =
+        Experiment::parse(&text).with_context(|| format!("{} is refused", file.display()))?;
     if let Some(t) = teachers {
         anyhow::ensure!(t >= 1, "--teachers must be at least 1");
         e.teachers = t;
@@ -331,23 +442,56 @@ async fn experiment(file: PathBuf, connect: String, db: PathBuf, window: usize, 
         eprintln!("tutelage: using the services at {connect}");
         (None, connect)
     } else {
-        eprintln!("tutelage: no services at {connect}; starting four for this experiment (database {})", db.display());
+        eprintln!(
+            "tutelage: no services at {connect}; starting four for this experiment (database {})",
+            db.display()
+        );
         let s = Services::spawn(None, &db).await?;
         let hub = s.hub.clone();
         (Some(s), hub)
     };
-    let bus = Bus::open(&BusOptions { connect: vec![hub], listen: vec![crate::bus::free_loopback_endpoint()?], ..Default::default() }, "experiment").await?;
+    let bus = Bus::open(
+        &BusOptions {
+            connect: vec![hub],
+            listen: vec![crate::bus::free_loopback_endpoint()?],
+            ..Default::default()
+        },
+        "experiment",
+    )
+    .await?;
     let result = async {
         if let Some(s) = &services {
-            s.wait_ready(&bus.session, std::time::Duration::from_secs(30)).await?;
+            s.wait_ready(&bus.session, std::time::Duration::from_secs(30))
+                .await?;
         } else {
             wait_for_instances(&bus).await?;
         }
-        eprintln!("{}: {} conditions x {} teachers x {} replicates = {} sessions", e.name, e.conditions.len(), e.teachers, e.replicates, runs.len());
+        eprintln!(
+            "{}: {} conditions x {} teachers x {} replicates = {} sessions",
+            e.name,
+            e.conditions.len(),
+            e.teachers,
+            e.replicates,
+            runs.len()
+        );
         let t0 = Instant::now();
-        let results = submit::run_all(&bus, &runs, window, true, std::time::Duration::from_secs(120)).await?;
-        let steps: u64 = results.iter().map(|(_, m)| u64::from(m.actions + m.test_actions)).sum();
-        eprintln!("  {} sessions, {steps} actions recorded in {:.1} s", results.len(), t0.elapsed().as_secs_f64());
+        let results = submit::run_all(
+            &bus,
+            &runs,
+            window,
+            true,
+            std::time::Duration::from_secs(120),
+        )
+        .await?;
+        let steps: u64 = results
+            .iter()
+            .map(|(_, m)| u64::from(m.actions + m.test_actions))
+            .sum();
+        eprintln!(
+            "  {} sessions, {steps} actions recorded in {:.1} s",
+            results.len(),
+            t0.elapsed().as_secs_f64()
+        );
         anyhow::Ok(results)
     }
     .await;
@@ -356,7 +500,10 @@ async fn experiment(file: PathBuf, connect: String, db: PathBuf, window: usize, 
     }
     let results = result?;
     let conditions: Vec<String> = e.conditions.iter().map(|c| c.name.clone()).collect();
-    let sessions: Vec<_> = results.iter().map(|(s, m)| (s.condition.clone(), *m)).collect();
+    let sessions: Vec<_> = results
+        .iter()
+        .map(|(s, m)| (s.condition.clone(), *m))
+        .collect();
     print!("{}", report::summary(&sessions, &conditions));
     Ok(())
 }
@@ -388,15 +535,29 @@ async fn strategy_set(
     tutelage_learner::make_strategy(&spec).context("the strategy is refused")?;
     let target = match (run, experiment, condition) {
         (Some(r), _, _) => StrategyTarget::Run(RunId::new(r)?),
-        (None, Some(experiment), Some(condition)) => StrategyTarget::Condition { experiment, condition },
+        (None, Some(experiment), Some(condition)) => StrategyTarget::Condition {
+            experiment,
+            condition,
+        },
         _ => anyhow::bail!("name a run (--run) or a condition (--experiment and --condition)"),
     };
-    let bus = Bus::open(&BusOptions { connect: vec![connect], listen: vec![crate::bus::free_loopback_endpoint()?], ..Default::default() }, "cli").await?;
+    let bus = Bus::open(
+        &BusOptions {
+            connect: vec![connect],
+            listen: vec![crate::bus::free_loopback_endpoint()?],
+            ..Default::default()
+        },
+        "cli",
+    )
+    .await?;
     wait_for_instances(&bus).await?;
     submit::set_strategy(&bus, target, spec).await?;
     // Give the message time to leave before the session closes.
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-    bus.session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+    bus.session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
     eprintln!("tutelage: strategy change sent");
     Ok(())
 }

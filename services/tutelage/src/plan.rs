@@ -16,18 +16,31 @@ pub const TABLE1: &str = include_str!("../../../deploy/experiments/table1.toml")
 
 /// Every run of `e`: conditions × teachers × replicates, conditions outermost.
 pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
-    let at = |line: usize| move |err: ParamError| ExperimentError { line, reason: err.to_string() };
+    let at = |line: usize| {
+        move |err: ParamError| ExperimentError {
+            line,
+            reason: err.to_string(),
+        }
+    };
     if e.teacher_model != "oracle" {
         return Err(ExperimentError {
             line: e.lines.teacher,
-            reason: format!("unknown teacher model {:?} (known: {})", e.teacher_model, tutelage_teacher::TEACHERS.join(", ")),
+            reason: format!(
+                "unknown teacher model {:?} (known: {})",
+                e.teacher_model,
+                tutelage_teacher::TEACHERS.join(", ")
+            ),
         });
     }
     let mut population = Population::default();
     for (name, (lo, hi)) in &e.population {
-        population.set(name, *lo, *hi).map_err(at(e.lines.teacher))?;
+        population
+            .set(name, *lo, *hi)
+            .map_err(at(e.lines.teacher))?;
     }
-    let teachers = population.draw(e.teachers, e.seed).map_err(at(e.lines.teacher))?;
+    let teachers = population
+        .draw(e.teachers, e.seed)
+        .map_err(at(e.lines.teacher))?;
     let mut runs = Vec::new();
     for c in &e.conditions {
         for (i, teacher) in teachers.iter().enumerate() {
@@ -48,11 +61,21 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
         }
         // Each plugin checks its parameters once per condition, before anything runs.
         let spec = runs.last().expect("teachers >= 1");
-        EnvironmentCore::new(spec).map_err(|err| ExperimentError { line: e.lines.environment, reason: err.to_string() })?;
+        EnvironmentCore::new(spec).map_err(|err| ExperimentError {
+            line: e.lines.environment,
+            reason: err.to_string(),
+        })?;
         QParams::from_spec(&spec.learner).map_err(at(e.lines.learner))?;
         make_strategy(&spec.strategy).map_err(|err| {
-            let line = if matches!(err, ParamError::UnknownPlugin { .. }) { c.strategy_line } else { c.params_line };
-            ExperimentError { line, reason: err.to_string() }
+            let line = if matches!(err, ParamError::UnknownPlugin { .. }) {
+                c.strategy_line
+            } else {
+                c.params_line
+            };
+            ExperimentError {
+                line,
+                reason: err.to_string(),
+            }
         })?;
         TeacherCore::new(spec).map_err(at(e.lines.teacher))?;
     }

@@ -10,7 +10,11 @@ pub fn mean_sd(xs: &[f64]) -> (f64, f64) {
         return (f64::NAN, f64::NAN);
     }
     let m = xs.iter().sum::<f64>() / n;
-    let var = if xs.len() > 1 { xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    let var = if xs.len() > 1 {
+        xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
     (m, var.sqrt())
 }
 
@@ -21,15 +25,31 @@ pub fn summary(sessions: &[(String, Measures)], conditions: &[String]) -> String
     let _ = writeln!(
         out,
         "{:<12} {:>4} {:>13} {:>12} {:>13} {:>17} {:>15} {:>8} {:>12} {:>8}",
-        "condition", "n", "# states", "# F", "# F before G", "# actions to G", "# actions", "test ok", "test acts", "+ in Q1"
+        "condition",
+        "n",
+        "# states",
+        "# F",
+        "# F before G",
+        "# actions to G",
+        "# actions",
+        "test ok",
+        "test acts",
+        "+ in Q1"
     );
     for c in conditions {
-        let ms: Vec<&Measures> = sessions.iter().filter(|(k, _)| k == c).map(|(_, m)| m).collect();
+        let ms: Vec<&Measures> = sessions
+            .iter()
+            .filter(|(k, _)| k == c)
+            .map(|(_, m)| m)
+            .collect();
         let col = |f: &dyn Fn(&Measures) -> f64| {
             let (m, sd) = mean_sd(&ms.iter().map(|r| f(r)).collect::<Vec<_>>());
             format!("{m:.2} ±{sd:.1}")
         };
-        let reached: Vec<f64> = ms.iter().filter_map(|m| m.actions_to_goal.map(f64::from)).collect();
+        let reached: Vec<f64> = ms
+            .iter()
+            .filter_map(|m| m.actions_to_goal.map(f64::from))
+            .collect();
         let (g, gsd) = mean_sd(&reached);
         let ok = ms.iter().filter(|m| m.test_success).count();
         let pos: Vec<f64> = ms.iter().filter_map(|m| m.first_quarter_positive).collect();

@@ -9,8 +9,8 @@ use std::sync::Mutex;
 use tutelage_environment::{EnvError, EnvironmentCore};
 use tutelage_learner::{Inbound, LearnerCore, LearnerError};
 use tutelage_recorder::{measures, RunRecord};
-use tutelage_schemas::Measures;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::Measures;
 use tutelage_schemas::{Observation, RunSpec};
 use tutelage_teacher::TeacherCore;
 
@@ -40,9 +40,12 @@ pub fn run_session_with(
     mut swap: impl FnMut(&Observation) -> Option<PluginSpec>,
 ) -> Result<RunResult, RunError> {
     let run = || spec.run.to_string();
-    let mut env = EnvironmentCore::new(spec).map_err(|source| RunError::Environment { run: run(), source })?;
-    let mut learner = LearnerCore::new(spec).map_err(|source| RunError::Learner { run: run(), source })?;
-    let mut teacher = TeacherCore::new(spec).map_err(|source| RunError::Teacher { run: run(), source })?;
+    let mut env = EnvironmentCore::new(spec)
+        .map_err(|source| RunError::Environment { run: run(), source })?;
+    let mut learner =
+        LearnerCore::new(spec).map_err(|source| RunError::Learner { run: run(), source })?;
+    let mut teacher =
+        TeacherCore::new(spec).map_err(|source| RunError::Teacher { run: run(), source })?;
     let mut record = RunRecord::default();
     let mut obs = env.start();
     loop {
@@ -52,20 +55,35 @@ pub fn run_session_with(
             record.feedback(f);
         }
         if let Some(s) = swap(&obs) {
-            learner.set_strategy(&s).map_err(|source| RunError::Learner { run: run(), source })?;
+            learner
+                .set_strategy(&s)
+                .map_err(|source| RunError::Learner { run: run(), source })?;
         }
-        let inbound: Vec<Inbound> = feedback.into_iter().map(|feedback| Inbound { feedback, received_us: 0 }).collect();
-        let (decision, changed) =
-            learner.decide(&obs, &inbound, 0).map_err(|source| RunError::Learner { run: run(), source })?;
+        let inbound: Vec<Inbound> = feedback
+            .into_iter()
+            .map(|feedback| Inbound {
+                feedback,
+                received_us: 0,
+            })
+            .collect();
+        let (decision, changed) = learner
+            .decide(&obs, &inbound, 0)
+            .map_err(|source| RunError::Learner { run: run(), source })?;
         if let Some(c) = changed {
             record.strategy_changed(&c);
         }
         let Some(d) = decision else { break };
         record.decision(&d);
-        obs = env.on_decision(&d).map_err(|source| RunError::Environment { run: run(), source })?;
+        obs = env
+            .on_decision(&d)
+            .map_err(|source| RunError::Environment { run: run(), source })?;
     }
     let measures = measures(&record).ok_or_else(|| RunError::Unfinished(run()))?;
-    Ok(RunResult { spec: spec.clone(), record, measures })
+    Ok(RunResult {
+        spec: spec.clone(),
+        record,
+        measures,
+    })
 }
 
 pub fn run_session(spec: &RunSpec) -> Result<RunResult, RunError> {
@@ -74,10 +92,15 @@ pub fn run_session(spec: &RunSpec) -> Result<RunResult, RunError> {
 
 /// Plays every run on `threads` threads, reporting progress on standard error when
 /// `progress` is set. Results come back in the order of `runs`, whatever the threads did.
-pub fn run_all(runs: &[RunSpec], threads: usize, progress: bool) -> Result<Vec<RunResult>, RunError> {
+pub fn run_all(
+    runs: &[RunSpec],
+    threads: usize,
+    progress: bool,
+) -> Result<Vec<RunResult>, RunError> {
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<RunResult, RunError>>>> = Mutex::new((0..runs.len()).map(|_| None).collect());
+    let results: Mutex<Vec<Option<Result<RunResult, RunError>>>> =
+        Mutex::new((0..runs.len()).map(|_| None).collect());
     std::thread::scope(|s| {
         for _ in 0..threads.max(1) {
             s.spawn(|| loop {
@@ -94,7 +117,12 @@ pub fn run_all(runs: &[RunSpec], threads: usize, progress: bool) -> Result<Vec<R
             });
         }
     });
-    results.into_inner().unwrap().into_iter().map(|r| r.expect("every run was played")).collect()
+    results
+        .into_inner()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.expect("every run was played"))
+        .collect()
 }
 
 #[cfg(test)]
@@ -117,14 +145,26 @@ mod tests {
         let b = table1(3, 7);
         let c = table1(3, 8);
         for i in 0..a.len() {
-            let (x, y, z) = (run_session(&a[i]).unwrap(), run_session(&b[i]).unwrap(), run_session(&c[i]).unwrap());
+            let (x, y, z) = (
+                run_session(&a[i]).unwrap(),
+                run_session(&b[i]).unwrap(),
+                run_session(&c[i]).unwrap(),
+            );
             assert_eq!(x.record.steps(), y.record.steps());
             assert_eq!(x.record.feedback, y.record.feedback);
             assert_ne!(x.record.steps(), z.record.steps());
         }
         // Threads do not change results.
-        let one: Vec<_> = run_all(&a, 1, false).unwrap().into_iter().map(|r| r.record.steps()).collect();
-        let two: Vec<_> = run_all(&a, 2, false).unwrap().into_iter().map(|r| r.record.steps()).collect();
+        let one: Vec<_> = run_all(&a, 1, false)
+            .unwrap()
+            .into_iter()
+            .map(|r| r.record.steps())
+            .collect();
+        let two: Vec<_> = run_all(&a, 2, false)
+            .unwrap()
+            .into_iter()
+            .map(|r| r.record.steps())
+            .collect();
         assert_eq!(one, two);
     }
 
@@ -135,9 +175,14 @@ mod tests {
             let m = &r.measures;
             assert!(m.actions <= 2000);
             assert!(m.test_actions >= 1 && m.test_actions <= 100);
-            let test: Vec<_> = steps.iter().filter(|s| s.phase == tutelage_schemas::Phase::Test).collect();
+            let test: Vec<_> = steps
+                .iter()
+                .filter(|s| s.phase == tutelage_schemas::Phase::Test)
+                .collect();
             assert_eq!(test.len() as u32, m.test_actions);
-            assert!(test.iter().all(|s| s.chosen_by == Some(ChosenBy::Greedy) && s.teacher_reward.is_none()));
+            assert!(test
+                .iter()
+                .all(|s| s.chosen_by == Some(ChosenBy::Greedy) && s.teacher_reward.is_none()));
             // Training ends at the teacher's word (after enough goals) or at the cap.
             let goals_to_finish = r.spec.teacher.params.0["goals_to_finish"] as u32;
             assert!(m.goals == goals_to_finish || m.actions == 2000, "{m:?}");
@@ -149,24 +194,48 @@ mod tests {
 
     #[test]
     fn the_default_population_gives_about_seventy_percent_positive_rewards_in_the_first_quarter() {
-        let runs: Vec<RunSpec> = table1(97, 7).into_iter().filter(|r| r.condition == "baseline").collect();
+        let runs: Vec<RunSpec> = table1(97, 7)
+            .into_iter()
+            .filter(|r| r.condition == "baseline")
+            .collect();
         let results = run_all(&runs, 2, false).unwrap();
-        let shares: Vec<f64> = results.iter().filter_map(|r| r.measures.first_quarter_positive).collect();
+        let shares: Vec<f64> = results
+            .iter()
+            .filter_map(|r| r.measures.first_quarter_positive)
+            .collect();
         let (mean, sd) = crate::report::mean_sd(&shares);
-        assert!((mean - 0.698).abs() <= 0.05, "mean positive share {mean:.3} (sd {sd:.3})");
+        assert!(
+            (mean - 0.698).abs() <= 0.05,
+            "mean positive share {mean:.3} (sd {sd:.3})"
+        );
     }
 
     #[test]
     fn a_strategy_swapped_in_mid_run_takes_over_and_keeps_learning() {
-        let spec = table1(1, 3).into_iter().find(|r| r.condition == "baseline").unwrap();
-        let r = run_session_with(&spec, |o| (o.step == 50).then(|| PluginSpec::named("undo"))).unwrap();
+        let spec = table1(1, 3)
+            .into_iter()
+            .find(|r| r.condition == "baseline")
+            .unwrap();
+        let r =
+            run_session_with(&spec, |o| (o.step == 50).then(|| PluginSpec::named("undo"))).unwrap();
         let changes = &r.record.strategy_changes;
         assert_eq!(changes.len(), 1);
-        assert_eq!((changes[0].step, changes[0].from.as_str(), changes[0].to.name.as_str()), (50, "symmetric", "undo"));
+        assert_eq!(
+            (
+                changes[0].step,
+                changes[0].from.as_str(),
+                changes[0].to.name.as_str()
+            ),
+            (50, "symmetric", "undo")
+        );
         let steps = r.record.steps();
-        assert!(steps[..50].iter().all(|s| s.strategy == "symmetric" && s.chosen_by != Some(ChosenBy::Undo)));
+        assert!(steps[..50]
+            .iter()
+            .all(|s| s.strategy == "symmetric" && s.chosen_by != Some(ChosenBy::Undo)));
         assert!(steps[50..].iter().all(|s| s.strategy == "undo"));
-        assert!(steps[50..].iter().any(|s| s.chosen_by == Some(ChosenBy::Undo)));
+        assert!(steps[50..]
+            .iter()
+            .any(|s| s.chosen_by == Some(ChosenBy::Undo)));
         // Identical to the unswapped run up to the swap: nothing else changed.
         let plain = run_session(&spec).unwrap();
         assert_eq!(plain.record.steps()[..50], steps[..50]);

@@ -8,7 +8,9 @@ use crate::bus::{discover, Bus, BusError};
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 use tutelage_schemas::keys::{self, Topic};
-use tutelage_schemas::{Assignment, Control, ControlMsg, Measures, RunId, RunSpec, RunState, RunStatus, Service};
+use tutelage_schemas::{
+    Assignment, Control, ControlMsg, Measures, RunId, RunSpec, RunState, RunStatus, Service,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SubmitError {
@@ -63,7 +65,14 @@ pub async fn run_all(
                 teacher: pick(Service::Teacher, next),
                 recorder: pick(Service::Recorder, next),
             };
-            let msg = ControlMsg { run: spec.run.clone(), seq: next as u64 + 1, control: Control::Start { spec: spec.clone(), assignment } };
+            let msg = ControlMsg {
+                run: spec.run.clone(),
+                seq: next as u64 + 1,
+                control: Control::Start {
+                    spec: spec.clone(),
+                    assignment,
+                },
+            };
             bus.put(&keys::run(&spec.run, Topic::Control), &msg).await?;
             pending.insert(spec.run.clone(), next);
             next += 1;
@@ -75,13 +84,20 @@ pub async fn run_all(
                 if last_progress.elapsed() > stall {
                     let mut waiting: Vec<String> = pending.keys().map(|r| r.to_string()).collect();
                     waiting.sort();
-                    return Err(SubmitError::Stalled { secs: stall.as_secs(), runs: waiting.join(", ") });
+                    return Err(SubmitError::Stalled {
+                        secs: stall.as_secs(),
+                        runs: waiting.join(", "),
+                    });
                 }
                 continue;
             }
         };
-        let Some(status) = bus.decode::<RunStatus>(&raw) else { continue };
-        let Some(i) = pending.remove(&status.run) else { continue };
+        let Some(status) = bus.decode::<RunStatus>(&raw) else {
+            continue;
+        };
+        let Some(i) = pending.remove(&status.run) else {
+            continue;
+        };
         match status.state {
             RunState::Complete { measures } => results[i] = Some(measures),
             RunState::Gap { missing } => gaps.push(format!("{} ({missing})", status.run)),
@@ -93,30 +109,57 @@ pub async fn run_all(
         done += 1;
         last_progress = Instant::now();
         if progress && (done % 10 == 0 || done == runs.len()) {
-            eprintln!("  {done}/{} sessions recorded ({:.1} s)", runs.len(), t0.elapsed().as_secs_f64());
+            eprintln!(
+                "  {done}/{} sessions recorded ({:.1} s)",
+                runs.len(),
+                t0.elapsed().as_secs_f64()
+            );
         }
     }
     if !gaps.is_empty() {
         return Err(SubmitError::Gaps(gaps.len(), gaps.join("; ")));
     }
-    Ok(runs.iter().cloned().zip(results).filter_map(|(s, m)| m.map(|m| (s, m))).collect())
+    Ok(runs
+        .iter()
+        .cloned()
+        .zip(results)
+        .filter_map(|(s, m)| m.map(|m| (s, m)))
+        .collect())
 }
 
 /// Sends a strategy change to one run, or to every run of a condition.
-pub async fn set_strategy(bus: &Bus, target: StrategyTarget, strategy: tutelage_schemas::PluginSpec) -> Result<(), SubmitError> {
+pub async fn set_strategy(
+    bus: &Bus,
+    target: StrategyTarget,
+    strategy: tutelage_schemas::PluginSpec,
+) -> Result<(), SubmitError> {
     let (key, run) = match &target {
         StrategyTarget::Run(r) => (keys::run(r, Topic::Control), r.clone()),
-        StrategyTarget::Condition { experiment, condition } => (
+        StrategyTarget::Condition {
+            experiment,
+            condition,
+        } => (
             keys::condition_control(experiment, condition),
-            RunId::new(format!("{experiment}.{condition}")).map_err(|e| BusError::Config { key: "run".into(), value: e.0, error: "not a valid name".into() })?,
+            RunId::new(format!("{experiment}.{condition}")).map_err(|e| BusError::Config {
+                key: "run".into(),
+                value: e.0,
+                error: "not a valid name".into(),
+            })?,
         ),
     };
-    let msg = ControlMsg { run, seq: 1, control: Control::SetStrategy { strategy } };
+    let msg = ControlMsg {
+        run,
+        seq: 1,
+        control: Control::SetStrategy { strategy },
+    };
     bus.put(&key, &msg).await?;
     Ok(())
 }
 
 pub enum StrategyTarget {
     Run(RunId),
-    Condition { experiment: String, condition: String },
+    Condition {
+        experiment: String,
+        condition: String,
+    },
 }

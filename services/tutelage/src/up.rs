@@ -44,7 +44,12 @@ impl Services {
             None => free_loopback_endpoint()?,
         };
         let mut children = Vec::new();
-        for service in [Service::Recorder, Service::Environment, Service::Learner, Service::Teacher] {
+        for service in [
+            Service::Recorder,
+            Service::Environment,
+            Service::Learner,
+            Service::Teacher,
+        ] {
             let name = service.as_str();
             let mut cmd = Command::new(exe());
             cmd.arg(name);
@@ -53,7 +58,10 @@ impl Services {
             } else {
                 cmd.args(["--connect", &hub, "--listen", &free_loopback_endpoint()?]);
             }
-            cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).kill_on_drop(true);
+            cmd.stdin(Stdio::null())
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .kill_on_drop(true);
             // SAFETY: prctl(2) in the child between fork and exec, touching no memory: the child
             // is sent SIGTERM when this process dies, however it dies, so no service outlives it.
             unsafe {
@@ -63,7 +71,16 @@ impl Services {
                 });
             }
             let mut child = cmd.spawn().map_err(|e| UpError::Spawn(name, e))?;
-            for stream in [child.stdout.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>), child.stderr.take().map(|s| Box::new(s) as _)].into_iter().flatten() {
+            for stream in [
+                child
+                    .stdout
+                    .take()
+                    .map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>),
+                child.stderr.take().map(|s| Box::new(s) as _),
+            ]
+            .into_iter()
+            .flatten()
+            {
                 tokio::spawn(async move {
                     let mut lines = BufReader::new(stream).lines();
                     while let Ok(Some(line)) = lines.next_line().await {
@@ -77,15 +94,26 @@ impl Services {
                 wait_listening(&hub, Duration::from_secs(20)).await;
             }
         }
-        Ok(Services { children, hub, db: db.to_owned() })
+        Ok(Services {
+            children,
+            hub,
+            db: db.to_owned(),
+        })
     }
 
     /// Waits until each of the four has announced itself on the bus.
-    pub async fn wait_ready(&self, session: &zenoh::Session, limit: Duration) -> Result<(), UpError> {
+    pub async fn wait_ready(
+        &self,
+        session: &zenoh::Session,
+        limit: Duration,
+    ) -> Result<(), UpError> {
         let t0 = Instant::now();
         loop {
             let found = discover(session, Duration::from_millis(500)).await?;
-            if Service::ALL.iter().all(|s| found.get(s).is_some_and(|v| !v.is_empty())) {
+            if Service::ALL
+                .iter()
+                .all(|s| found.get(s).is_some_and(|v| !v.is_empty()))
+            {
                 return Ok(());
             }
             if t0.elapsed() > limit {
@@ -107,7 +135,9 @@ impl Services {
         }
         for (name, child) in &mut self.children {
             match tokio::time::timeout(Duration::from_secs(20), child.wait()).await {
-                Ok(Ok(status)) if !status.success() => eprintln!("[{name:<11}] exited with {status}"),
+                Ok(Ok(status)) if !status.success() => {
+                    eprintln!("[{name:<11}] exited with {status}")
+                }
                 Ok(_) => {}
                 Err(_) => {
                     eprintln!("[{name:<11}] did not stop in time; killing it");
@@ -132,7 +162,10 @@ impl Services {
 
 /// Whether something accepts TCP connections at a `tcp/host:port` endpoint.
 pub fn is_listening(endpoint: &str) -> bool {
-    let Some(addr) = endpoint.strip_prefix("tcp/").and_then(|a| a.parse::<std::net::SocketAddr>().ok()) else {
+    let Some(addr) = endpoint
+        .strip_prefix("tcp/")
+        .and_then(|a| a.parse::<std::net::SocketAddr>().ok())
+    else {
         return false;
     };
     std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(300)).is_ok()

@@ -6,7 +6,7 @@
 //! say it is ready before this one has seen the `Start` (they all receive it independently):
 //! such early words are kept until the run starts here.
 
-use super::{unknown, Runs, Whose};
+use super::Runs;
 use crate::bus::{shutdown_signal, Bus, BusError};
 use std::collections::{HashMap, HashSet};
 use tracing::{info, info_span, warn, Instrument};
@@ -76,10 +76,8 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                 }
                 Some(raw) = decisions.recv() => {
                     let Some(d) = bus.decode::<Decision>(&raw) else { continue };
-                    match runs.whose(&d.run, live.contains_key(&d.run)) {
-                        Whose::Mine => {}
-                        Whose::NotMine => continue,
-                        Whose::Unknown => { bus.reject(&raw.key, &unknown(&d.run)); continue }
+                    if !runs.admit(&bus, &raw.key, &d.run, live.contains_key(&d.run)) {
+                        continue;
                     }
                     let l = live.get_mut(&d.run).expect("mine");
                     match l.core.on_decision(&d) {

@@ -6,7 +6,7 @@
 //! the credit-assignment rule decides which action each reward is about. Strategy changes
 //! (per run, or per condition) are queued in the core and take effect at the next decision.
 
-use super::{unknown, Runs, Whose};
+use super::Runs;
 use crate::bus::{now_us, shutdown_signal, Bus, BusError};
 use std::collections::{BTreeMap, HashMap};
 use tokio::time::{Duration, Instant};
@@ -14,7 +14,9 @@ use tracing::{info, info_span, warn, Instrument};
 use tutelage_learner::{Inbound, LearnerCore};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Control, ControlMsg, FeedbackSource, Observation, Pacing, Ready, RunId, Service};
+use tutelage_schemas::{
+    Control, ControlMsg, FeedbackSource, Observation, Pacing, Ready, RunId, Service,
+};
 
 struct Live {
     core: LearnerCore,
@@ -32,14 +34,17 @@ impl Live {
     /// Whether the next decision can be taken now; if it must wait for time, until when.
     fn ready(&self, now: Instant) -> Result<bool, Instant> {
         let k = self.core.next_step();
-        let Some(obs) = self.observations.get(&k) else { return Ok(false) };
+        let Some(obs) = self.observations.get(&k) else {
+            return Ok(false);
+        };
         if !obs.expects_feedback() {
             return Ok(true);
         }
         match self.pacing {
-            Pacing::Lockstep => {
-                Ok(self.feedback.iter().any(|f| f.feedback.source == FeedbackSource::Simulated && f.feedback.step == k))
-            }
+            Pacing::Lockstep => Ok(self
+                .feedback
+                .iter()
+                .any(|f| f.feedback.source == FeedbackSource::Simulated && f.feedback.step == k)),
             Pacing::RealTime { .. } => match self.not_before {
                 Some(t) if t > now => Err(t),
                 _ => Ok(true),
@@ -114,10 +119,8 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                 }
                 Some(raw) = observations.recv() => {
                     let Some(o) = bus.decode::<Observation>(&raw) else { continue };
-                    match runs.whose(&o.run, live.contains_key(&o.run)) {
-                        Whose::Mine => {}
-                        Whose::NotMine => continue,
-                        Whose::Unknown => { bus.reject(&raw.key, &unknown(&o.run)); continue }
+                    if !runs.admit(&bus, &raw.key, &o.run, live.contains_key(&o.run)) {
+                        continue;
                     }
                     let l = live.get_mut(&o.run).expect("mine");
                     if o.step < l.core.next_step() || l.observations.contains_key(&o.step) {
@@ -129,10 +132,8 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                 }
                 Some(raw) = feedback.recv() => {
                     let Some(f) = bus.decode_feedback(&raw) else { continue };
-                    match runs.whose(&f.run, live.contains_key(&f.run)) {
-                        Whose::Mine => {}
-                        Whose::NotMine => continue,
-                        Whose::Unknown => { bus.reject(&raw.key, &unknown(&f.run)); continue }
+                    if !runs.admit(&bus, &raw.key, &f.run, live.contains_key(&f.run)) {
+                        continue;
                     }
                     let l = live.get_mut(&f.run).expect("mine");
                     if l.pacing == Pacing::Lockstep && f.source == FeedbackSource::Simulated
@@ -165,9 +166,16 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
 }
 
 /// Takes every decision of `run` that can be taken now.
-async fn advance(bus: &Bus, live: &mut HashMap<RunId, Live>, runs: &mut Runs, run: &RunId) -> Result<(), BusError> {
+async fn advance(
+    bus: &Bus,
+    live: &mut HashMap<RunId, Live>,
+    runs: &mut Runs,
+    run: &RunId,
+) -> Result<(), BusError> {
     loop {
-        let Some(l) = live.get_mut(run) else { return Ok(()) };
+        let Some(l) = live.get_mut(run) else {
+            return Ok(());
+        };
         let now = Instant::now();
         match l.ready(now) {
             Ok(true) => {}
@@ -184,7 +192,9 @@ async fn advance(bus: &Bus, live: &mut HashMap<RunId, Live>, runs: &mut Runs, ru
             // Lockstep: the answers to this observation and any earlier, unconsumed feedback.
             Pacing::Lockstep => {
                 let (now_due, later): (Vec<Inbound>, Vec<Inbound>) =
-                    std::mem::take(&mut l.feedback).into_iter().partition(|f| f.feedback.step <= k);
+                    std::mem::take(&mut l.feedback)
+                        .into_iter()
+                        .partition(|f| f.feedback.step <= k);
                 l.feedback = later;
                 now_due
             }
@@ -200,7 +210,8 @@ async fn advance(bus: &Bus, live: &mut HashMap<RunId, Live>, runs: &mut Runs, ru
                     Some(d) => {
                         bus.put(&keys::run(run, Topic::Decision), &d).await?;
                         if let Pacing::RealTime { wait_ms } = l.pacing {
-                            l.not_before = Some(Instant::now() + Duration::from_millis(u64::from(wait_ms)));
+                            l.not_before =
+                                Some(Instant::now() + Duration::from_millis(u64::from(wait_ms)));
                         }
                     }
                     None => {

@@ -31,7 +31,13 @@ pub enum Whose {
 
 impl Runs {
     /// Records a started run; whether this instance plays it.
-    pub fn start(&mut self, run: &RunId, assignment: &Assignment, service: Service, instance: &str) -> bool {
+    pub fn start(
+        &mut self,
+        run: &RunId,
+        assignment: &Assignment,
+        service: Service,
+        instance: &str,
+    ) -> bool {
         let who = match service {
             Service::Environment => &assignment.environment,
             Service::Learner => &assignment.learner,
@@ -55,6 +61,19 @@ impl Runs {
 
     pub fn finish(&mut self, run: &RunId) {
         self.finished.insert(run.clone());
+    }
+
+    /// Whether a message about `run` is for this instance; a message for a run nobody started
+    /// is rejected (counted and logged) on the way.
+    pub fn admit(&self, bus: &crate::bus::Bus, key: &str, run: &RunId, live: bool) -> bool {
+        match self.whose(run, live) {
+            Whose::Mine => true,
+            Whose::NotMine => false,
+            Whose::Unknown => {
+                bus.reject(key, &unknown(run));
+                false
+            }
+        }
     }
 
     pub fn whose(&self, run: &RunId, live: bool) -> Whose {

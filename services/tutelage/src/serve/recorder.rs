@@ -17,7 +17,8 @@ use tutelage_recorder::{RecorderCore, Row, SqliteStore, Store, StoreError};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
-    codec, Control, ControlMsg, Decision, Observation, Ready, RunId, RunState, Service, StrategyChanged,
+    codec, Control, ControlMsg, Decision, Observation, Ready, RunId, RunState, Service,
+    StrategyChanged,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -35,7 +36,10 @@ const BATCH: usize = 5_000;
 const GATHER: Duration = Duration::from_millis(20);
 
 /// Writes rows as they come, in batches, until the channel closes; then closes the database.
-pub async fn writer(mut store: SqliteStore, mut rx: mpsc::UnboundedReceiver<Vec<Row>>) -> Result<u64, StoreError> {
+pub async fn writer(
+    mut store: SqliteStore,
+    mut rx: mpsc::UnboundedReceiver<Vec<Row>>,
+) -> Result<u64, StoreError> {
     let mut written = 0u64;
     while let Some(mut batch) = rx.recv().await {
         let deadline = tokio::time::Instant::now() + GATHER;

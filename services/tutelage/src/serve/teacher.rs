@@ -3,13 +3,15 @@
 //! In lockstep each answer is published at once; in real time after the teacher model's
 //! delay, as a person's would arrive.
 
-use super::{unknown, Runs, Whose};
+use super::Runs;
 use crate::bus::{shutdown_signal, Bus, BusError};
 use std::collections::HashMap;
 use tracing::{info, info_span, Instrument};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Control, ControlMsg, Observation, Pacing, Ready, RunId, Service, SessionStatus};
+use tutelage_schemas::{
+    Control, ControlMsg, Observation, Pacing, Ready, RunId, Service, SessionStatus,
+};
 use tutelage_teacher::TeacherCore;
 
 pub async fn run(bus: Bus) -> Result<(), BusError> {
@@ -43,10 +45,8 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                 }
                 Some(raw) = observations.recv() => {
                     let Some(o) = bus.decode::<Observation>(&raw) else { continue };
-                    match runs.whose(&o.run, live.contains_key(&o.run)) {
-                        Whose::Mine => {}
-                        Whose::NotMine => continue,
-                        Whose::Unknown => { bus.reject(&raw.key, &unknown(&o.run)); continue }
+                    if !runs.admit(&bus, &raw.key, &o.run, live.contains_key(&o.run)) {
+                        continue;
                     }
                     let (core, pacing) = live.get_mut(&o.run).expect("mine");
                     if let Some(answer) = core.on_observation(&o) {
