@@ -269,6 +269,25 @@ impl Store for SqliteStore {
                 .bind(run.to_string())
                 .execute(&mut *c)
                 .await?;
+                if let RunState::Complete { measures: m } = state {
+                    sqlx::query(
+                        "INSERT OR REPLACE INTO sessions (run_id, experiment, condition, unique_states, failures, \
+                         failures_before_goal, actions_to_goal, actions, goals, test_success, test_actions, positive_share_q1) \
+                         SELECT run_id, experiment, condition, ?, ?, ?, ?, ?, ?, ?, ?, ? FROM runs WHERE run_id = ?",
+                    )
+                    .bind(i64::from(m.unique_states))
+                    .bind(i64::from(m.failures))
+                    .bind(i64::from(m.failures_before_goal))
+                    .bind(m.actions_to_goal.map(i64::from))
+                    .bind(i64::from(m.actions))
+                    .bind(i64::from(m.goals))
+                    .bind(m.test_success)
+                    .bind(i64::from(m.test_actions))
+                    .bind(m.first_quarter_positive)
+                    .bind(run.to_string())
+                    .execute(&mut *c)
+                    .await?;
+                }
             }
             for chunk in rejected.chunks(CHUNK) {
                 let mut q = QueryBuilder::<Sqlite>::new("INSERT INTO rejected (key, reason, received_us) ");

@@ -102,6 +102,37 @@ enum Command {
         #[command(subcommand)]
         what: StrategyCommand,
     },
+    /// Table I for an experiment in the database: each condition against the baseline.
+    Compare {
+        #[arg(long, default_value = "tutelage.db")]
+        db: PathBuf,
+        /// The experiment (default: the only one in the database).
+        #[arg(long)]
+        experiment: Option<String>,
+        /// The condition the others are compared with.
+        #[arg(long)]
+        baseline: Option<String>,
+        #[arg(long, value_enum, default_value = "table")]
+        format: crate::compare::Format,
+    },
+    /// Write the figures of an experiment as SVG files.
+    Plot {
+        #[arg(long, default_value = "tutelage.db")]
+        db: PathBuf,
+        #[arg(long)]
+        experiment: Option<String>,
+        #[arg(long, default_value = "figures")]
+        out: PathBuf,
+    },
+    /// Write the per-session measures and the raw events of an experiment as CSV files.
+    Export {
+        #[arg(long, default_value = "tutelage.db")]
+        db: PathBuf,
+        #[arg(long)]
+        experiment: Option<String>,
+        #[arg(long, default_value = "export")]
+        out: PathBuf,
+    },
     /// Benchmarks that start real processes and print their figures.
     Bench {
         #[command(subcommand)]
@@ -204,6 +235,28 @@ pub fn main() -> Result<()> {
             window,
             teachers,
         } => runtime()?.block_on(experiment(file, connect, db, window, teachers)),
+        Command::Compare { db, experiment, baseline, format } => runtime()?.block_on(async move {
+            let mut store = open_existing(&db).await?;
+            let c = crate::compare::compare(store.connection(), experiment.as_deref(), baseline.as_deref()).await?;
+            print!("{}", crate::compare::render(&c, format));
+            Ok(())
+        }),
+        Command::Plot { db, experiment, out } => runtime()?.block_on(async move {
+            let mut store = open_existing(&db).await?;
+            let e = only_experiment(store.connection(), experiment).await?;
+            for p in crate::plot::plot(store.connection(), &e, &out).await? {
+                println!("{}", p.display());
+            }
+            Ok(())
+        }),
+        Command::Export { db, experiment, out } => runtime()?.block_on(async move {
+            let mut store = open_existing(&db).await?;
+            let e = only_experiment(store.connection(), experiment).await?;
+            for (p, n) in crate::export::export(store.connection(), &e, &out).await? {
+                println!("{} ({n} rows)", p.display());
+            }
+            Ok(())
+        }),
         Command::Bench { what } => runtime()?.block_on(async move {
             match what {
                 BenchCommand::Bus { actions } => crate::bench::bus(actions).await,
@@ -438,7 +491,8 @@ async fn experiment(
         e.teachers = t;
     }
     let runs = plan::plan(&e).with_context(|| format!("{} is refused", file.display()))?;
-    let (services, hub) = if is_listening(&connect) {
+    let started_here = !is_listening(&connect);
+    let (services, hub) = if !started_here {
         eprintln!("tutelage: using the services at {connect}");
         (None, connect)
     } else {
@@ -505,7 +559,33 @@ async fn experiment(
         .map(|(s, m)| (s.condition.clone(), *m))
         .collect();
     print!("{}", report::summary(&sessions, &conditions));
+    if started_here && conditions.len() > 1 {
+        let mut store = open_existing(&db).await?;
+        let c = crate::compare::compare(store.connection(), Some(&e.name), Some(&e.baseline)).await?;
+        print!("{}", crate::compare::render(&c, crate::compare::Format::Table));
+        println!("\nThe database is {}; `tutelage compare --db {}` prints this again.", db.display(), db.display());
+    } else {
+        println!("\n`tutelage compare --experiment {}` on the services' database prints Table I.", e.name);
+    }
     Ok(())
+}
+
+/// Opens a database that must already exist (applying any newer migrations).
+async fn open_existing(db: &std::path::Path) -> Result<tutelage_recorder::SqliteStore> {
+    anyhow::ensure!(db.exists(), "no database at {}", db.display());
+    Ok(tutelage_recorder::SqliteStore::open(db).await?)
+}
+
+async fn only_experiment(conn: &mut sqlx::SqliteConnection, named: Option<String>) -> Result<String> {
+    if let Some(e) = named {
+        return Ok(e);
+    }
+    let all: Vec<String> = sqlx::query_scalar("SELECT name FROM experiments ORDER BY 1").fetch_all(conn).await?;
+    match all.as_slice() {
+        [one] => Ok(one.clone()),
+        [] => anyhow::bail!("the database holds no experiment"),
+        many => anyhow::bail!("the database holds several experiments ({}): name one with --experiment", many.join(", ")),
+    }
 }
 
 /// Waits a little for the services' liveliness tokens to reach a fresh session.

@@ -5,9 +5,13 @@
 pub mod bench;
 pub mod bus;
 pub mod cli;
+pub mod export;
+pub mod compare;
 pub mod plan;
+pub mod plot;
 pub mod report;
 pub mod runner;
 pub mod serve;
+pub mod stats;
 pub mod submit;
 pub mod up;
