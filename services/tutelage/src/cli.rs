@@ -49,6 +49,9 @@ enum Command {
         /// Worker threads (the result does not depend on it).
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Also write every session to this SQLite file, as the recorder would.
+        #[arg(long)]
+        db: Option<PathBuf>,
     },
     /// Run the environment service.
     Environment {
@@ -164,6 +167,11 @@ enum BenchCommand {
         #[arg(long, default_value_t = 1000)]
         actions: u32,
     },
+    /// `tutelage compare` on a database of many sessions.
+    Compare {
+        #[arg(long, default_value_t = 1000)]
+        sessions: u32,
+    },
     /// The echo side of the ping-pong (started by `bench bus`).
     #[command(hide = true)]
     Pong {
@@ -235,13 +243,27 @@ pub fn main() -> Result<()> {
             window,
             teachers,
         } => runtime()?.block_on(experiment(file, connect, db, window, teachers)),
-        Command::Compare { db, experiment, baseline, format } => runtime()?.block_on(async move {
+        Command::Compare {
+            db,
+            experiment,
+            baseline,
+            format,
+        } => runtime()?.block_on(async move {
             let mut store = open_existing(&db).await?;
-            let c = crate::compare::compare(store.connection(), experiment.as_deref(), baseline.as_deref()).await?;
+            let c = crate::compare::compare(
+                store.connection(),
+                experiment.as_deref(),
+                baseline.as_deref(),
+            )
+            .await?;
             print!("{}", crate::compare::render(&c, format));
             Ok(())
         }),
-        Command::Plot { db, experiment, out } => runtime()?.block_on(async move {
+        Command::Plot {
+            db,
+            experiment,
+            out,
+        } => runtime()?.block_on(async move {
             let mut store = open_existing(&db).await?;
             let e = only_experiment(store.connection(), experiment).await?;
             for p in crate::plot::plot(store.connection(), &e, &out).await? {
@@ -249,7 +271,11 @@ pub fn main() -> Result<()> {
             }
             Ok(())
         }),
-        Command::Export { db, experiment, out } => runtime()?.block_on(async move {
+        Command::Export {
+            db,
+            experiment,
+            out,
+        } => runtime()?.block_on(async move {
             let mut store = open_existing(&db).await?;
             let e = only_experiment(store.connection(), experiment).await?;
             for (p, n) in crate::export::export(store.connection(), &e, &out).await? {
@@ -264,6 +290,7 @@ pub fn main() -> Result<()> {
                     crate::bench::recorder(runs, actions).await
                 }
                 BenchCommand::Pong { connect } => crate::bench::pong(connect).await,
+                BenchCommand::Compare { sessions } => crate::bench::compare(sessions).await,
             }
         }),
         Command::Strategy {
@@ -287,7 +314,8 @@ pub fn main() -> Result<()> {
             seed,
             experiment,
             threads,
-        } => simulate(teachers, seed, experiment, threads),
+            db,
+        } => simulate(teachers, seed, experiment, threads, db),
         Command::Trace {
             experiment,
             run,
@@ -352,6 +380,7 @@ fn simulate(
     seed: Option<u64>,
     experiment: Option<PathBuf>,
     threads: usize,
+    db: Option<PathBuf>,
 ) -> Result<()> {
     let (name, text) = read_experiment(&experiment)?;
     let mut e = Experiment::parse(&text).with_context(|| format!("{name} is refused"))?;
@@ -386,6 +415,15 @@ fn simulate(
         .map(|r| (r.spec.condition.clone(), r.measures))
         .collect();
     print!("{}", report::summary(&sessions, &conditions));
+    if let Some(db) = db {
+        anyhow::ensure!(
+            !db.exists(),
+            "{} exists already: simulate writes a new database",
+            db.display()
+        );
+        runtime()?.block_on(runner::record(&runs, &db))?;
+        eprintln!("  every session written to {}", db.display());
+    }
     Ok(())
 }
 
@@ -561,11 +599,22 @@ async fn experiment(
     print!("{}", report::summary(&sessions, &conditions));
     if started_here && conditions.len() > 1 {
         let mut store = open_existing(&db).await?;
-        let c = crate::compare::compare(store.connection(), Some(&e.name), Some(&e.baseline)).await?;
-        print!("{}", crate::compare::render(&c, crate::compare::Format::Table));
-        println!("\nThe database is {}; `tutelage compare --db {}` prints this again.", db.display(), db.display());
+        let c =
+            crate::compare::compare(store.connection(), Some(&e.name), Some(&e.baseline)).await?;
+        print!(
+            "{}",
+            crate::compare::render(&c, crate::compare::Format::Table)
+        );
+        println!(
+            "\nThe database is {}; `tutelage compare --db {}` prints this again.",
+            db.display(),
+            db.display()
+        );
     } else {
-        println!("\n`tutelage compare --experiment {}` on the services' database prints Table I.", e.name);
+        println!(
+            "\n`tutelage compare --experiment {}` on the services' database prints Table I.",
+            e.name
+        );
     }
     Ok(())
 }
@@ -576,15 +625,23 @@ async fn open_existing(db: &std::path::Path) -> Result<tutelage_recorder::Sqlite
     Ok(tutelage_recorder::SqliteStore::open(db).await?)
 }
 
-async fn only_experiment(conn: &mut sqlx::SqliteConnection, named: Option<String>) -> Result<String> {
+async fn only_experiment(
+    conn: &mut sqlx::SqliteConnection,
+    named: Option<String>,
+) -> Result<String> {
     if let Some(e) = named {
         return Ok(e);
     }
-    let all: Vec<String> = sqlx::query_scalar("SELECT name FROM experiments ORDER BY 1").fetch_all(conn).await?;
+    let all: Vec<String> = sqlx::query_scalar("SELECT name FROM experiments ORDER BY 1")
+        .fetch_all(conn)
+        .await?;
     match all.as_slice() {
         [one] => Ok(one.clone()),
         [] => anyhow::bail!("the database holds no experiment"),
-        many => anyhow::bail!("the database holds several experiments ({}): name one with --experiment", many.join(", ")),
+        many => anyhow::bail!(
+            "the database holds several experiments ({}): name one with --experiment",
+            many.join(", ")
+        ),
     }
 }
 

@@ -71,7 +71,9 @@ pub async fn compare(
         Some(e) => e.to_owned(),
         None => {
             let all: Vec<String> =
-                sqlx::query_scalar("SELECT DISTINCT experiment FROM sessions ORDER BY 1").fetch_all(&mut *db).await?;
+                sqlx::query_scalar("SELECT DISTINCT experiment FROM sessions ORDER BY 1")
+                    .fetch_all(&mut *db)
+                    .await?;
             match all.len() {
                 0 => return Err(CompareError::Empty(String::new())),
                 1 => all[0].clone(),
@@ -89,12 +91,23 @@ pub async fn compare(
     let mut values: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
     for r in rows {
         let v: f64 = r.get::<f64, _>(2);
-        values.entry(r.get(0)).or_default().entry(r.get(1)).or_default().push(v);
+        values
+            .entry(r.get(0))
+            .or_default()
+            .entry(r.get(1))
+            .or_default()
+            .push(v);
     }
     let conditions: Vec<String> = values.keys().cloned().collect();
     let baseline = match baseline {
         Some(b) if values.contains_key(b) => b.to_owned(),
-        Some(b) => return Err(CompareError::NoCondition(experiment, b.into(), conditions.join(", "))),
+        Some(b) => {
+            return Err(CompareError::NoCondition(
+                experiment,
+                b.into(),
+                conditions.join(", "),
+            ))
+        }
         None if values.contains_key("baseline") => "baseline".into(),
         None => {
             let sym: Option<String> = sqlx::query_scalar(
@@ -115,7 +128,13 @@ pub async fn compare(
             if b.is_empty() || x.is_empty() {
                 continue;
             }
-            let sd = |v: &[f64]| if v.len() > 1 { variance(v).sqrt() } else { f64::NAN };
+            let sd = |v: &[f64]| {
+                if v.len() > 1 {
+                    variance(v).sqrt()
+                } else {
+                    f64::NAN
+                }
+            };
             let w = welch(x, b, Tail::Less);
             lines.push(Line {
                 measure: (*measure).into(),
@@ -136,7 +155,11 @@ pub async fn compare(
             });
         }
     }
-    Ok(Comparison { experiment, baseline, lines })
+    Ok(Comparison {
+        experiment,
+        baseline,
+        lines,
+    })
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
@@ -170,8 +193,22 @@ pub fn render(c: &Comparison, format: Format) -> String {
                 let _ = writeln!(
                     out,
                     "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-                    c.experiment, c.baseline, l.condition, l.measure, l.baseline_n, l.baseline_mean, l.baseline_sd, l.n,
-                    l.mean, l.sd, l.change_percent, f(l.t), f(l.df), f(l.p_one_tailed), f(l.cohen_d), f(l.mann_whitney_p)
+                    c.experiment,
+                    c.baseline,
+                    l.condition,
+                    l.measure,
+                    l.baseline_n,
+                    l.baseline_mean,
+                    l.baseline_sd,
+                    l.n,
+                    l.mean,
+                    l.sd,
+                    l.change_percent,
+                    f(l.t),
+                    f(l.df),
+                    f(l.p_one_tailed),
+                    f(l.cohen_d),
+                    f(l.mann_whitney_p)
                 );
             }
         }
@@ -181,15 +218,33 @@ pub fn render(c: &Comparison, format: Format) -> String {
             for l in &c.lines {
                 if l.condition != current {
                     current = &l.condition;
-                    let _ = writeln!(out, "\n{} against {} (experiment {}; one-tailed: is {} lower?)\n", l.condition, c.baseline, c.experiment, l.condition);
+                    let _ = writeln!(
+                        out,
+                        "\n{} against {} (experiment {}; one-tailed: is {} lower?)\n",
+                        l.condition, c.baseline, c.experiment, l.condition
+                    );
                     if md {
                         let _ = writeln!(out, "| Measure | Mean {} (sd) | Mean {} (sd) | chg | t(df) | p | d | MWU p |", c.baseline, l.condition);
                         let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- | --- | --- |");
                     } else {
-                        let _ = writeln!(out, "{:<16} {:>20} {:>20} {:>7} {:>16} {:>8} {:>6} {:>8}", "measure", format!("{} (sd)", c.baseline), format!("{} (sd)", l.condition), "chg", "t(df)", "p", "d", "MWU p");
+                        let _ = writeln!(
+                            out,
+                            "{:<16} {:>20} {:>20} {:>7} {:>16} {:>8} {:>6} {:>8}",
+                            "measure",
+                            format!("{} (sd)", c.baseline),
+                            format!("{} (sd)", l.condition),
+                            "chg",
+                            "t(df)",
+                            "p",
+                            "d",
+                            "MWU p"
+                        );
                     }
                 }
-                let b = format!("{:.2} ({:.1}) n={}", l.baseline_mean, l.baseline_sd, l.baseline_n);
+                let b = format!(
+                    "{:.2} ({:.1}) n={}",
+                    l.baseline_mean, l.baseline_sd, l.baseline_n
+                );
                 let x = format!("{:.2} ({:.1}) n={}", l.mean, l.sd, l.n);
                 let chg = format!("{:+.0}%", l.change_percent);
                 let t = match (l.t, l.df) {
@@ -197,9 +252,23 @@ pub fn render(c: &Comparison, format: Format) -> String {
                     _ => "-".into(),
                 };
                 if md {
-                    let _ = writeln!(out, "| {} | {b} | {x} | {chg} | {t} | {} | {} | {} |", l.label, p(l.p_one_tailed), opt(l.cohen_d, 2), p(l.mann_whitney_p));
+                    let _ = writeln!(
+                        out,
+                        "| {} | {b} | {x} | {chg} | {t} | {} | {} | {} |",
+                        l.label,
+                        p(l.p_one_tailed),
+                        opt(l.cohen_d, 2),
+                        p(l.mann_whitney_p)
+                    );
                 } else {
-                    let _ = writeln!(out, "{:<16} {b:>20} {x:>20} {chg:>7} {t:>16} {:>8} {:>6} {:>8}", l.label, p(l.p_one_tailed), opt(l.cohen_d, 2), p(l.mann_whitney_p));
+                    let _ = writeln!(
+                        out,
+                        "{:<16} {b:>20} {x:>20} {chg:>7} {t:>16} {:>8} {:>6} {:>8}",
+                        l.label,
+                        p(l.p_one_tailed),
+                        opt(l.cohen_d, 2),
+                        p(l.mann_whitney_p)
+                    );
                 }
             }
             if !md {

@@ -38,18 +38,34 @@ fn cell(row: &sqlx::sqlite::SqliteRow, i: usize) -> String {
         return String::new();
     }
     match raw.type_info().name() {
-        "INTEGER" => row.try_get::<i64, _>(i).map(|v| v.to_string()).unwrap_or_default(),
-        "REAL" => row.try_get::<f64, _>(i).map(|v| v.to_string()).unwrap_or_default(),
-        _ => row.try_get::<String, _>(i).map(|v| field(&v)).unwrap_or_default(),
+        "INTEGER" => row
+            .try_get::<i64, _>(i)
+            .map(|v| v.to_string())
+            .unwrap_or_default(),
+        "REAL" => row
+            .try_get::<f64, _>(i)
+            .map(|v| v.to_string())
+            .unwrap_or_default(),
+        _ => row
+            .try_get::<String, _>(i)
+            .map(|v| field(&v))
+            .unwrap_or_default(),
     }
 }
 
 /// Writes the CSV files of `experiment` into `dir`; returns (file, rows) for each.
-pub async fn export(db: &mut SqliteConnection, experiment: &str, dir: &Path) -> Result<Vec<(PathBuf, usize)>, ExportError> {
+pub async fn export(
+    db: &mut SqliteConnection,
+    experiment: &str,
+    dir: &Path,
+) -> Result<Vec<(PathBuf, usize)>, ExportError> {
     std::fs::create_dir_all(dir).map_err(|e| ExportError::Io(dir.to_owned(), e))?;
     let mut written = Vec::new();
     for (name, query) in FILES {
-        let rows = sqlx::query(query).bind(experiment).fetch_all(&mut *db).await?;
+        let rows = sqlx::query(query)
+            .bind(experiment)
+            .fetch_all(&mut *db)
+            .await?;
         let path = dir.join(name);
         let io = |e| ExportError::Io(path.clone(), e);
         let mut out = std::io::BufWriter::new(std::fs::File::create(&path).map_err(io)?);

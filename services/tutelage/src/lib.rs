@@ -5,8 +5,8 @@
 pub mod bench;
 pub mod bus;
 pub mod cli;
-pub mod export;
 pub mod compare;
+pub mod export;
 pub mod plan;
 pub mod plot;
 pub mod report;

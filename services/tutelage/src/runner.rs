@@ -33,11 +33,28 @@ pub struct RunResult {
     pub measures: Measures,
 }
 
+/// A message of a session, as the bus would carry it.
+pub enum Message<'a> {
+    Observation(&'a Observation),
+    Feedback(&'a tutelage_schemas::Feedback),
+    Decision(&'a tutelage_schemas::Decision),
+    StrategyChanged(&'a tutelage_schemas::StrategyChanged),
+}
+
 /// Plays one session. `swap` is asked before every decision and may return a strategy to
 /// hot-swap in, as a control message would.
 pub fn run_session_with(
     spec: &RunSpec,
+    swap: impl FnMut(&Observation) -> Option<PluginSpec>,
+) -> Result<RunResult, RunError> {
+    run_session_observed(spec, swap, |_| {})
+}
+
+/// Like [`run_session_with`], showing every message to `observe` as it is produced.
+pub fn run_session_observed(
+    spec: &RunSpec,
     mut swap: impl FnMut(&Observation) -> Option<PluginSpec>,
+    mut observe: impl FnMut(Message<'_>),
 ) -> Result<RunResult, RunError> {
     let run = || spec.run.to_string();
     let mut env = EnvironmentCore::new(spec)
@@ -50,9 +67,11 @@ pub fn run_session_with(
     let mut obs = env.start();
     loop {
         record.observation(&obs);
+        observe(Message::Observation(&obs));
         let feedback = teacher.on_observation(&obs).map(|a| a.feedback);
         if let Some(f) = &feedback {
             record.feedback(f);
+            observe(Message::Feedback(f));
         }
         if let Some(s) = swap(&obs) {
             learner
@@ -71,9 +90,11 @@ pub fn run_session_with(
             .map_err(|source| RunError::Learner { run: run(), source })?;
         if let Some(c) = changed {
             record.strategy_changed(&c);
+            observe(Message::StrategyChanged(&c));
         }
         let Some(d) = decision else { break };
         record.decision(&d);
+        observe(Message::Decision(&d));
         obs = env
             .on_decision(&d)
             .map_err(|source| RunError::Environment { run: run(), source })?;
@@ -88,6 +109,53 @@ pub fn run_session_with(
 
 pub fn run_session(spec: &RunSpec) -> Result<RunResult, RunError> {
     run_session_with(spec, |_| None)
+}
+
+/// Plays every run in this process and writes them to the database at `db` exactly as the
+/// recorder service would: the same core folds the same messages into the same rows.
+pub async fn record(runs: &[RunSpec], db: &std::path::Path) -> Result<(), RecordError> {
+    record_with(runs, db, |_, _| None).await
+}
+
+/// Like [`record`], with `swap(spec, observation)` as a hot-swap hook.
+pub async fn record_with(
+    runs: &[RunSpec],
+    db: &std::path::Path,
+    swap: impl Fn(&RunSpec, &Observation) -> Option<PluginSpec>,
+) -> Result<(), RecordError> {
+    use tutelage_recorder::{RecorderCore, SqliteStore, Store};
+    let mut store = SqliteStore::open(db).await?;
+    let mut core = RecorderCore::new();
+    for spec in runs {
+        let mut rows = core.start(spec, 0).map_err(|source| RunError::Teacher {
+            run: spec.run.to_string(),
+            source,
+        })?;
+        run_session_observed(
+            spec,
+            |o| swap(spec, o),
+            |m| {
+                rows.extend(match m {
+                    Message::Observation(o) => core.observation(o, 0),
+                    Message::Feedback(f) => core.feedback(f, 0),
+                    Message::Decision(d) => core.decision(d),
+                    Message::StrategyChanged(c) => core.strategy_changed(c, 0),
+                })
+            },
+        )?;
+        rows.extend(core.poll(0).0);
+        store.write(rows).await?;
+    }
+    store.close().await?;
+    Ok(())
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error(transparent)]
+    Run(#[from] RunError),
+    #[error(transparent)]
+    Store(#[from] tutelage_recorder::StoreError),
 }
 
 /// Plays every run on `threads` threads, reporting progress on standard error when

@@ -42,7 +42,8 @@ pub fn welch(x: &[f64], y: &[f64], tail: Tail) -> Option<Welch> {
         return None;
     }
     let t = (mean(x) - mean(y)) / se;
-    let df = (vx + vy).powi(2) / (vx * vx / (x.len() as f64 - 1.0) + vy * vy / (y.len() as f64 - 1.0));
+    let df =
+        (vx + vy).powi(2) / (vx * vx / (x.len() as f64 - 1.0) + vy * vy / (y.len() as f64 - 1.0));
     let dist = StudentsT::new(0.0, 1.0, df).ok()?;
     let p = match tail {
         Tail::Less => dist.cdf(t),
@@ -77,13 +78,19 @@ pub fn mann_whitney(x: &[f64], y: &[f64], tail: Tail) -> Option<MannWhitney> {
     }
     let (n1, n2) = (x.len() as f64, y.len() as f64);
     let n = n1 + n2;
-    let mut all: Vec<(f64, bool)> = x.iter().map(|v| (*v, true)).chain(y.iter().map(|v| (*v, false))).collect();
+    let mut all: Vec<(f64, bool)> = x
+        .iter()
+        .map(|v| (*v, true))
+        .chain(y.iter().map(|v| (*v, false)))
+        .collect();
     all.sort_by(|a, b| a.0.total_cmp(&b.0));
     // Mid-ranks, and the tie term sum(t³ − t).
     let (mut r1, mut ties) = (0.0, 0.0);
     let mut i = 0;
     while i < all.len() {
-        let j = (i..all.len()).find(|&j| all[j].0 != all[i].0).unwrap_or(all.len());
+        let j = (i..all.len())
+            .find(|&j| all[j].0 != all[i].0)
+            .unwrap_or(all.len());
         let rank = (i + j + 1) as f64 / 2.0;
         r1 += rank * all[i..j].iter().filter(|e| e.1).count() as f64;
         let t = (j - i) as f64;
