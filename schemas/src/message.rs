@@ -189,6 +189,8 @@ pub struct Decision {
     pub credited: Option<f64>,
     /// The feedback events whose rewards were credited at this decision, and to which step.
     pub credits: Vec<Credit>,
+    /// When the decision was taken, µs on the learner's clock (0 in memory).
+    pub decided_us: u64,
 }
 
 /// One feedback event's reward, credited to one decision.

@@ -249,6 +249,7 @@ impl LearnerCore {
             strategy: self.strategy.name().to_owned(),
             credited,
             credits,
+            decided_us: now_us,
         };
         Ok((Some(decision), changed))
     }

@@ -30,6 +30,9 @@ pub struct StepRow {
     pub teacher_reward: Option<f64>,
     /// The total reward the learner credited to this action.
     pub credited: Option<f64>,
+    /// When the learner took the decision (µs; 0 in memory). A timestamp: not part of
+    /// what must be identical across runs.
+    pub decided_us: u64,
 }
 
 /// One feedback message, as received.
@@ -57,6 +60,7 @@ struct Partial {
     env_reward: Option<f64>,
     teacher_reward: Option<f64>,
     credited: Option<f64>,
+    decided_us: u64,
 }
 
 /// Sequence numbers seen from one publisher, to prove a run gap-free.
@@ -126,6 +130,7 @@ impl RunRecord {
         let row = self.rows.entry(d.step).or_default();
         row.command = Some(d.command);
         row.strategy = d.strategy.clone();
+        row.decided_us = d.decided_us;
         if d.step > 0 {
             if let Some(c) = d.credited {
                 self.rows.entry(d.step - 1).or_default().credited = Some(c);
@@ -264,6 +269,7 @@ impl RunRecord {
                     env_reward: r.env_reward,
                     teacher_reward: r.teacher_reward,
                     credited: r.credited,
+                    decided_us: r.decided_us,
                 })
             })
             .collect()

@@ -160,7 +160,7 @@ impl Store for SqliteStore {
             for chunk in steps.chunks(CHUNK) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR REPLACE INTO steps (run_id, step, phase, episode, state, action, action_name, chosen_by, \
-                     strategy, next_state, outcome, env_reward, credited) ",
+                     strategy, next_state, outcome, env_reward, credited, decided_us) ",
                 );
                 q.push_values(chunk, |mut b, r| {
                     let Row::Step { run, step: s, action_name } = r else { unreachable!() };
@@ -176,7 +176,8 @@ impl Store for SqliteStore {
                         .push_bind(s.next_state.map(|n| i64::from(n.0)))
                         .push_bind(s.outcome.map(outcome))
                         .push_bind(s.env_reward)
-                        .push_bind(s.credited);
+                        .push_bind(s.credited)
+                        .push_bind(s.decided_us as i64);
                 });
                 q.build().execute(&mut *c).await?;
             }

@@ -100,6 +100,29 @@ enum Command {
         #[arg(long)]
         teachers: Option<u32>,
     },
+    /// Run a study with people: each participant who opens the address consents, then teaches a
+    /// fresh run of a condition chosen by balanced randomization, in real time.
+    Study {
+        file: PathBuf,
+        /// Where the web page is served, e.g. 127.0.0.1:8080 (0.0.0.0:8080 for other machines).
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        listen: String,
+        /// Where running services are found; without any there, four are started.
+        #[arg(long, default_value = DEFAULT_HUB)]
+        connect: String,
+        #[arg(long, default_value = "tutelage.db")]
+        db: PathBuf,
+    },
+    /// Serve the teaching page for one running run (for a remote teacher).
+    Teach {
+        #[arg(long)]
+        run: String,
+        /// Where the web page is served.
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        listen: String,
+        #[command(flatten)]
+        bus: BusOptions,
+    },
     /// Change the feedback strategy of running learners.
     Strategy {
         #[command(subcommand)]
@@ -243,6 +266,13 @@ pub fn main() -> Result<()> {
             window,
             teachers,
         } => runtime()?.block_on(experiment(file, connect, db, window, teachers)),
+        Command::Study {
+            file,
+            listen,
+            connect,
+            db,
+        } => runtime()?.block_on(study(file, listen, connect, db)),
+        Command::Teach { run, listen, bus } => runtime()?.block_on(teach(run, listen, bus)),
         Command::Compare {
             db,
             experiment,
@@ -697,4 +727,62 @@ async fn strategy_set(
         .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
     eprintln!("tutelage: strategy change sent");
     Ok(())
+}
+
+async fn study(file: PathBuf, listen: String, connect: String, db: PathBuf) -> Result<()> {
+    let text =
+        std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    let (e, _) = plan::load(&text).with_context(|| format!("{} is refused", file.display()))?;
+    anyhow::ensure!(
+        e.teacher_model == crate::HUMAN,
+        "{}: a study needs [teacher] model = \"human\"",
+        file.display()
+    );
+    let services = if is_listening(&connect) {
+        None
+    } else {
+        eprintln!(
+            "tutelage: no services at {connect}; starting four for this study (database {})",
+            db.display()
+        );
+        Some(Services::spawn(Some(connect.clone()), &db).await?)
+    };
+    let bus = Bus::open(
+        &BusOptions {
+            connect: vec![connect],
+            listen: vec![crate::bus::free_loopback_endpoint()?],
+            ..Default::default()
+        },
+        "gateway",
+    )
+    .await?;
+    if let Some(s) = &services {
+        s.wait_ready(&bus.session, std::time::Duration::from_secs(30))
+            .await?;
+    } else {
+        wait_for_instances(&bus).await?;
+    }
+    eprintln!(
+        "tutelage: study {} ({} conditions) open at http://{listen}/",
+        e.name,
+        e.conditions.len()
+    );
+    let gateway = crate::gateway::Gateway::new(bus, Some(crate::gateway::Study::new(e)));
+    let served = crate::gateway::serve(gateway, &listen).await;
+    if let Some(s) = services {
+        s.stop().await;
+    }
+    Ok(served?)
+}
+
+async fn teach(run: String, listen: String, mut opts: BusOptions) -> Result<()> {
+    let run = RunId::new(run)?;
+    if opts.listen.is_empty() && !opts.client {
+        opts.listen.push(crate::bus::free_loopback_endpoint()?);
+    }
+    let bus = Bus::open(&opts, "gateway").await?;
+    let gateway = crate::gateway::Gateway::new(bus, None);
+    let token = gateway.serve_run(run.clone(), &PluginSpec::named("kitchen"))?;
+    eprintln!("tutelage: teaching page for {run} at http://{listen}/teach?token={token}");
+    Ok(crate::gateway::serve(gateway, &listen).await?)
 }

@@ -7,6 +7,7 @@ pub mod bus;
 pub mod cli;
 pub mod compare;
 pub mod export;
+pub mod gateway;
 pub mod plan;
 pub mod plot;
 pub mod report;
@@ -15,3 +16,7 @@ pub mod serve;
 pub mod stats;
 pub mod submit;
 pub mod up;
+
+/// The teacher model of a run taught by a person (through the gateway or any client): no
+/// simulated teacher plays it, and the environment does not wait for one.
+pub const HUMAN: &str = "human";

@@ -7,7 +7,7 @@
 use tutelage_environment::EnvironmentCore;
 use tutelage_learner::{make_strategy, QParams};
 use tutelage_schemas::experiment::{Experiment, ExperimentError};
-use tutelage_schemas::spec::ParamError;
+use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::RunSpec;
 use tutelage_teacher::{Population, TeacherCore};
 
@@ -22,7 +22,13 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             reason: err.to_string(),
         }
     };
-    if e.teacher_model != "oracle" {
+    if e.teacher_model == "human" && e.protocol.pacing == tutelage_schemas::Pacing::Lockstep {
+        return Err(ExperimentError {
+            line: e.lines.teacher,
+            reason: "a human teacher needs real-time pacing: set [session] wait_ms".into(),
+        });
+    }
+    if e.teacher_model != "oracle" && e.teacher_model != "human" {
         return Err(ExperimentError {
             line: e.lines.teacher,
             reason: format!(
@@ -38,9 +44,13 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             .set(name, *lo, *hi)
             .map_err(at(e.lines.teacher))?;
     }
-    let teachers = population
-        .draw(e.teachers, e.seed)
-        .map_err(at(e.lines.teacher))?;
+    let teachers = if e.teacher_model == crate::HUMAN {
+        vec![PluginSpec::named(crate::HUMAN); e.teachers as usize]
+    } else {
+        population
+            .draw(e.teachers, e.seed)
+            .map_err(at(e.lines.teacher))?
+    };
     let mut runs = Vec::new();
     for c in &e.conditions {
         for (i, teacher) in teachers.iter().enumerate() {
@@ -77,7 +87,9 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
                 reason: err.to_string(),
             }
         })?;
-        TeacherCore::new(spec).map_err(at(e.lines.teacher))?;
+        if e.teacher_model != "human" {
+            TeacherCore::new(spec).map_err(at(e.lines.teacher))?;
+        }
     }
     Ok(runs)
 }

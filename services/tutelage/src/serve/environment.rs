@@ -43,7 +43,11 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                             match EnvironmentCore::new(&spec) {
                                 Ok(core) => {
                                     info!(run = %spec.run, "run started");
-                                    let mut waiting = HashSet::from([Service::Learner, Service::Teacher, Service::Recorder]);
+                                    // A person may join late: the agent does not wait for one.
+                                    let mut waiting = HashSet::from([Service::Learner, Service::Recorder]);
+                                    if spec.teacher.name != crate::HUMAN {
+                                        waiting.insert(Service::Teacher);
+                                    }
                                     for s in early.remove(&spec.run).unwrap_or_default() {
                                         waiting.remove(&s);
                                     }

@@ -1,0 +1,119 @@
+//! What the teaching page shows of a run: the latest observation, decoded into the kitchen's
+//! terms, the last action, each episode's outcome, and the score once the test is over.
+
+use serde_json::{json, Value};
+use std::sync::Arc;
+use tutelage_environment::kitchen::{KitchenState, Place, OBJECTS};
+use tutelage_environment::{make_model, Model};
+use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::{Feedback, Observation, Outcome, Phase, RunId, SessionStatus};
+
+pub struct RunView {
+    pub run: RunId,
+    model: Arc<dyn Model>,
+    latest: Option<Observation>,
+    last_action: Option<String>,
+    episodes: Vec<(u32, &'static str)>,
+    /// Sequence numbers of this gateway's feedback for the run.
+    pub seq: u64,
+    sent: u64,
+    updated_us: u64,
+}
+
+const STATIONS: [&str; 3] = ["shelf", "table", "oven"];
+
+impl RunView {
+    pub fn new(run: RunId, environment: &PluginSpec) -> Result<Self, ParamError> {
+        Ok(RunView {
+            run,
+            model: make_model(environment)?,
+            latest: None,
+            last_action: None,
+            episodes: Vec::new(),
+            seq: 0,
+            sent: 0,
+            updated_us: 0,
+        })
+    }
+
+    pub fn objects(&self) -> usize {
+        self.model.object_names().len()
+    }
+
+    /// The step of the latest observation (0 before any).
+    pub fn step(&self) -> u64 {
+        self.latest.as_ref().map_or(0, |o| o.step)
+    }
+
+    pub fn observe(&mut self, o: &Observation) {
+        if self.latest.as_ref().is_some_and(|l| l.step >= o.step) {
+            return;
+        }
+        if let Some(t) = o.transition {
+            self.last_action = Some(self.model.action_name(t.action));
+            if t.outcome.ends_episode() || matches!(o.status, SessionStatus::Finished { .. }) {
+                let outcome = match t.outcome {
+                    Outcome::Goal => "cake",
+                    Outcome::Disaster => "disaster",
+                    _ => "ended",
+                };
+                let ep = self.latest.as_ref().map_or(0, |l| l.episode);
+                self.episodes.push((ep, outcome));
+            }
+        }
+        self.latest = Some(o.clone());
+        self.updated_us = crate::bus::now_us();
+    }
+
+    pub fn sent(&mut self, _f: &Feedback) {
+        self.sent += 1;
+    }
+
+    pub fn json(&self) -> Value {
+        let Some(o) = &self.latest else {
+            return json!({ "run": self.run.as_str(), "started": false, "objects": OBJECTS });
+        };
+        let k = KitchenState::decode(o.state);
+        let place = |p: Place| match p {
+            Place::At(l) => STATIONS[l as usize],
+            Place::Held => "held",
+        };
+        let objects: serde_json::Map<String, Value> = OBJECTS
+            .iter()
+            .enumerate()
+            .map(|(i, n)| ((*n).to_owned(), json!(place(k.place[i]))))
+            .collect();
+        let (finished, score) = match o.status {
+            SessionStatus::Finished {
+                test_success,
+                test_actions,
+            } => (
+                true,
+                json!({ "success": test_success, "actions": test_actions }),
+            ),
+            SessionStatus::Running => (false, Value::Null),
+        };
+        let bowl = ["empty", "flour", "eggs", "flour and eggs", "batter"][k.bowl as usize];
+        let tray = ["empty", "batter", "a baked cake"][k.tray as usize];
+        json!({
+            "run": self.run.as_str(),
+            "started": true,
+            "step": o.step,
+            "phase": if o.phase == Phase::Training { "training" } else { "test" },
+            "episode": o.episode,
+            "agent": STATIONS[k.agent as usize],
+            "held": k.held().map(|h| OBJECTS[h]),
+            "objects": objects,
+            "object_names": OBJECTS,
+            "bowl": bowl,
+            "tray": tray,
+            "last_action": self.last_action,
+            "episodes": self.episodes.iter().map(|(e, o)| json!({ "episode": e, "outcome": o })).collect::<Vec<_>>(),
+            "finished": finished,
+            "score": score,
+            "sent": self.sent,
+            "updated_us": self.updated_us,
+            "render": self.model.render(o.state),
+        })
+    }
+}

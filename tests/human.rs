@@ -1,0 +1,245 @@
+//! People's side: the teaching page in a real browser (Debian's chromium driven by
+//! playwright-core), a teacher written in Python, and real-time pacing. `.ci/run` installs
+//! chromium, playwright-core (in tests/browser) and the eclipse-zenoh Python package.
+
+mod common;
+
+use common::*;
+use sqlx::Row;
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+const STUDY: &str = r#"name = "pagetest"
+seed = 3
+teachers = 1
+
+[environment]
+name = "kitchen"
+
+[teacher]
+model = "human"
+
+[session]
+wait_ms = 400
+max_training_actions = 2000
+max_test_actions = 30
+
+[[condition]]
+name = "undo"
+strategy = "undo"
+"#;
+
+async fn wait_complete(db: &Path, limit: Duration) -> Vec<(String, String)> {
+    let t0 = Instant::now();
+    loop {
+        if db.exists() {
+            let mut conn = open_db(db).await;
+            let rows: Vec<(String, String)> = sqlx::query_as("SELECT run_id, status FROM runs")
+                .fetch_all(&mut conn)
+                .await
+                .unwrap_or_default();
+            if !rows.is_empty() && rows.iter().all(|(_, s)| s == "complete") {
+                return rows;
+            }
+        }
+        assert!(t0.elapsed() < limit, "no complete run after {limit:?}");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A person's session through the page: consent, a positive and a negative reward dragged on
+/// the kitchen, a click on an object, "Test Sophie"; then the rows are in SQLite with the right
+/// signs, the guidance, the credited steps and the score, and a screenshot shows the page.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_person_teaches_sophie_in_a_real_browser() {
+    let browser_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/browser");
+    assert!(
+        browser_dir.join("node_modules/playwright-core").exists(),
+        "playwright-core is not installed: run `npm install` in tests/browser (.ci/run does)"
+    );
+    let dir = scratch("browser");
+    let file = write(&dir, "study.toml", STUDY);
+    let db = dir.join("study.db");
+    let port = free_port();
+    let study = Proc::start(&[
+        "study",
+        file.to_str().unwrap(),
+        "--listen",
+        &format!("127.0.0.1:{port}"),
+        "--connect",
+        &free_endpoint(),
+        "--db",
+        db.to_str().unwrap(),
+    ]);
+    study.wait_for("open at http://", 1, Duration::from_secs(60));
+
+    let shot = dir.join("teaching-page.png");
+    let out = Command::new("node")
+        .current_dir(&browser_dir)
+        .arg("teach.mjs")
+        .arg(format!("http://127.0.0.1:{port}"))
+        .arg(&shot)
+        .output()
+        .expect("node runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        study.log()
+    );
+    let seen: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        seen["bar_while_dragging"], "#2ca02c",
+        "dragging up shows a green bar"
+    );
+    assert_eq!(
+        seen["bar_negative"], "#d62728",
+        "dragging down shows a red bar"
+    );
+    assert!(
+        seen["score"].as_str().unwrap().contains("actions"),
+        "{seen}"
+    );
+    assert!(
+        std::fs::metadata(&shot).unwrap().len() > 10_000,
+        "the screenshot is empty"
+    );
+    std::fs::copy(
+        &shot,
+        std::env::temp_dir().join("tutelage-teaching-page.png"),
+    )
+    .unwrap();
+
+    let runs = wait_complete(&db, Duration::from_secs(90)).await;
+    drop(study);
+    let run = &runs[0].0;
+    let mut conn = open_db(&db).await;
+    let rows = sqlx::query("SELECT f.reward, f.guidance, f.end_training, c.step, f.step FROM feedback f LEFT JOIN credits c ON c.run_id = f.run_id AND c.source = f.source AND c.feedback_seq = f.seq WHERE f.run_id = ? AND f.source = 'human' ORDER BY f.seq")
+        .bind(run)
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+    let rewards: Vec<(f64, Option<i64>)> = rows
+        .iter()
+        .filter_map(|r| r.get::<Option<f64>, _>(0).map(|v| (v, r.get(3))))
+        .collect();
+    assert!(
+        rewards.iter().any(|(r, _)| *r > 0.0) && rewards.iter().any(|(r, _)| *r < 0.0),
+        "{rewards:?}"
+    );
+    assert!(
+        rewards.iter().all(|(_, c)| c.is_some()),
+        "every reward is credited to a step: {rewards:?}"
+    );
+    assert!(
+        rows.iter().any(|r| r.get::<Option<i64>, _>(1) == Some(0)),
+        "the click on the flour is guidance about object 0"
+    );
+    assert!(
+        rows.iter().any(|r| r.get::<bool, _>(2)),
+        "Test Sophie ended training"
+    );
+    let (success, actions): (Option<bool>, Option<i64>) =
+        sqlx::query_as("SELECT test_success, test_actions FROM runs WHERE run_id = ?")
+            .bind(run)
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+    assert!(success.is_some() && actions.unwrap() >= 1);
+}
+
+/// The Python teacher of deploy/python sends JSON feedback to a running real-time session: it is
+/// recorded as a person's, each reward sent during the one-second wait is credited to the action
+/// just taken, and actions come about once a second.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_python_teacher_in_real_time() {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/python/teacher.py");
+    let check = Command::new("python3")
+        .args(["-c", "import zenoh"])
+        .output()
+        .expect("python3 runs");
+    assert!(
+        check.status.success(),
+        "the eclipse-zenoh package is missing: pip install eclipse-zenoh==1.10.2 (.ci/run does)"
+    );
+    let dir = scratch("python");
+    let text = STUDY
+        .replace("name = \"pagetest\"", "name = \"py\"")
+        .replace("wait_ms = 400", "wait_ms = 1000")
+        .replace("max_training_actions = 2000", "max_training_actions = 7")
+        .replace("max_test_actions = 30", "max_test_actions = 2");
+    let file = write(&dir, "py.toml", &text);
+    let db = dir.join("py.db");
+    let hub = free_endpoint();
+    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
+    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let run = "py.undo.t000.r0";
+    let mut teacher = Command::new("python3")
+        .arg(&script)
+        .args([
+            "--connect",
+            &hub,
+            "--run",
+            run,
+            "--reward",
+            "0.5",
+            "--every-negative",
+            "3",
+            "--delay",
+            "0.3",
+            "--count",
+            "5",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
+    assert!(exp.wait(Duration::from_secs(60)).success(), "{}", exp.log());
+    let _ = teacher.kill();
+    up.terminate();
+
+    let mut conn = open_db(&db).await;
+    let fb: Vec<(i64, f64, Option<i64>)> = sqlx::query_as(
+        "SELECT f.step, f.reward, c.step FROM feedback f LEFT JOIN credits c ON c.run_id = f.run_id AND c.source = f.source AND c.feedback_seq = f.seq WHERE f.run_id = ? AND f.source = 'human' ORDER BY f.seq",
+    )
+    .bind(run)
+    .fetch_all(&mut conn)
+    .await
+    .unwrap();
+    assert!(
+        fb.len() >= 4,
+        "the Python teacher's feedback was not recorded: {fb:?}"
+    );
+    assert!(fb.iter().any(|f| f.1 < 0.0) && fb.iter().any(|f| f.1 > 0.0));
+    for (step, _, credited) in &fb {
+        assert_eq!(
+            *credited,
+            Some(step - 1),
+            "a reward about observation {step} belongs to the action before it"
+        );
+    }
+    let times: Vec<i64> = sqlx::query_scalar("SELECT decided_us FROM steps WHERE run_id = ? AND phase = 'training' AND action IS NOT NULL ORDER BY step")
+        .bind(run)
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+    assert!(times.len() >= 6);
+    for w in times.windows(2) {
+        let gap = (w[1] - w[0]) as f64 / 1e6;
+        assert!(
+            (0.95..1.6).contains(&gap),
+            "actions {gap:.3} s apart, not about one second: {times:?}"
+        );
+    }
+}
