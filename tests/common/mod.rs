@@ -38,7 +38,13 @@ pub struct Proc {
 
 impl Proc {
     pub fn start(args: &[&str]) -> Proc {
+        Self::start_in(&std::env::temp_dir(), args)
+    }
+
+    /// Starts `tutelage ARGS` in the directory `dir`.
+    pub fn start_in(dir: &Path, args: &[&str]) -> Proc {
         let mut child = Command::new(bin())
+            .current_dir(dir)
             .args(args)
             .env("RUST_LOG", "info,zenoh=warn")
             .stdin(Stdio::null())

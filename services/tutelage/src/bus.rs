@@ -79,19 +79,16 @@ fn list(v: &[String]) -> String {
 }
 
 pub async fn open_session(opts: &BusOptions) -> Result<Session, BusError> {
+    open_as(opts, if opts.client { "client" } else { "peer" }).await
+}
+
+/// Opens a session in `mode` ("peer", "client" or "router").
+pub async fn open_as(opts: &BusOptions, mode: &str) -> Result<Session, BusError> {
     let mut config = match &opts.zenoh_config {
         Some(p) => zenoh::Config::from_file(p)?,
         None => zenoh::Config::default(),
     };
-    set(
-        &mut config,
-        "mode",
-        if opts.client {
-            "\"client\"".into()
-        } else {
-            "\"peer\"".into()
-        },
-    )?;
+    set(&mut config, "mode", format!("\"{mode}\""))?;
     set(&mut config, "scouting/multicast/enabled", "false".into())?;
     if !opts.listen.is_empty() {
         set(&mut config, "listen/endpoints", list(&opts.listen))?;

@@ -83,10 +83,24 @@ enum Command {
         #[arg(long, default_value = "tutelage.db")]
         db: PathBuf,
     },
+    /// Run a Zenoh router from a configuration file (authentication, access control, TLS), for
+    /// machines beyond this one: `deploy/zenoh/router.json5`.
+    Router {
+        #[arg(long)]
+        config: PathBuf,
+        /// Listen here instead of the file's endpoints.
+        #[arg(long)]
+        listen: Vec<String>,
+    },
     /// Run an experiment file on the services: the running ones at --connect, or, when none
     /// answer there, four started for it. Prints each condition's summary.
     Experiment {
         file: PathBuf,
+        /// Join as a client of a router (with --zenoh-config for its credentials).
+        #[arg(long)]
+        client: bool,
+        #[arg(long = "zenoh-config")]
+        zenoh_config: Option<PathBuf>,
         /// Where running services are found.
         #[arg(long, default_value = DEFAULT_HUB)]
         connect: String,
@@ -112,6 +126,11 @@ enum Command {
         connect: String,
         #[arg(long, default_value = "tutelage.db")]
         db: PathBuf,
+        /// Join as a client of a router (with --zenoh-config for its credentials).
+        #[arg(long)]
+        client: bool,
+        #[arg(long = "zenoh-config")]
+        zenoh_config: Option<PathBuf>,
     },
     /// Serve the teaching page for one running run (for a remote teacher).
     Teach {
@@ -261,17 +280,22 @@ pub fn main() -> Result<()> {
         Command::Up { listen, db } => runtime()?.block_on(up(listen, db)),
         Command::Experiment {
             file,
+            client,
+            zenoh_config,
             connect,
             db,
             window,
             teachers,
-        } => runtime()?.block_on(experiment(file, connect, db, window, teachers)),
+        } => runtime()?.block_on(experiment(file, connect, db, window, teachers, client, zenoh_config)),
+        Command::Router { config, listen } => runtime()?.block_on(router(config, listen)),
         Command::Study {
             file,
             listen,
             connect,
             db,
-        } => runtime()?.block_on(study(file, listen, connect, db)),
+            client,
+            zenoh_config,
+        } => runtime()?.block_on(study(file, listen, connect, db, client, zenoh_config)),
         Command::Teach { run, listen, bus } => runtime()?.block_on(teach(run, listen, bus)),
         Command::Compare {
             db,
@@ -549,6 +573,8 @@ async fn experiment(
     db: PathBuf,
     window: usize,
     teachers: Option<u32>,
+    client: bool,
+    zenoh_config: Option<PathBuf>,
 ) -> Result<()> {
     let text =
         std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
@@ -575,8 +601,9 @@ async fn experiment(
     let bus = Bus::open(
         &BusOptions {
             connect: vec![hub],
-            listen: vec![crate::bus::free_loopback_endpoint()?],
-            ..Default::default()
+            listen: if client { vec![] } else { vec![crate::bus::free_loopback_endpoint()?] },
+            client,
+            zenoh_config,
         },
         "experiment",
     )
@@ -729,7 +756,14 @@ async fn strategy_set(
     Ok(())
 }
 
-async fn study(file: PathBuf, listen: String, connect: String, db: PathBuf) -> Result<()> {
+async fn study(
+    file: PathBuf,
+    listen: String,
+    connect: String,
+    db: PathBuf,
+    client: bool,
+    zenoh_config: Option<PathBuf>,
+) -> Result<()> {
     let text =
         std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
     let (e, _) = plan::load(&text).with_context(|| format!("{} is refused", file.display()))?;
@@ -747,12 +781,9 @@ async fn study(file: PathBuf, listen: String, connect: String, db: PathBuf) -> R
         );
         Some(Services::spawn(Some(connect.clone()), &db).await?)
     };
+    let listen_bus = if client { vec![] } else { vec![crate::bus::free_loopback_endpoint()?] };
     let bus = Bus::open(
-        &BusOptions {
-            connect: vec![connect],
-            listen: vec![crate::bus::free_loopback_endpoint()?],
-            ..Default::default()
-        },
+        &BusOptions { connect: vec![connect], listen: listen_bus, client, zenoh_config },
         "gateway",
     )
     .await?;
@@ -785,4 +816,13 @@ async fn teach(run: String, listen: String, mut opts: BusOptions) -> Result<()> 
     let token = gateway.serve_run(run.clone(), &PluginSpec::named("kitchen"))?;
     eprintln!("tutelage: teaching page for {run} at http://{listen}/teach?token={token}");
     Ok(crate::gateway::serve(gateway, &listen).await?)
+}
+
+async fn router(config: PathBuf, listen: Vec<String>) -> Result<()> {
+    let opts = BusOptions { listen, zenoh_config: Some(config.clone()), ..Default::default() };
+    let session = crate::bus::open_as(&opts, "router").await?;
+    eprintln!("tutelage: zenoh router {} up ({})", session.zid(), config.display());
+    shutdown_signal().await;
+    session.close().await.map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
+    Ok(())
 }

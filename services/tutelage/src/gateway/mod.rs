@@ -233,9 +233,14 @@ impl Gateway {
         Ok(())
     }
 
-    /// Follows the observations of the runs served, until the bus closes.
+    /// Follows the observations of the runs served, until the bus closes: of every run in a
+    /// study, of its one run for a remote teacher (whose router allows no wider subscription).
     pub async fn follow(self: Arc<Self>) -> Result<(), BusError> {
-        let (_sub, mut rx) = self.bus.subscribe(&keys::all_runs(Topic::Obs)).await?;
+        let key = match (&self.study, self.by_run.lock().unwrap().keys().next()) {
+            (None, Some(run)) => keys::run(run, Topic::Obs),
+            _ => keys::all_runs(Topic::Obs),
+        };
+        let (_sub, mut rx) = self.bus.subscribe(&key).await?;
         while let Some(raw) = rx.recv().await {
             let Some((run, _)) = keys::parse_run_key(&raw.key) else {
                 continue;
