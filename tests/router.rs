@@ -16,7 +16,12 @@ const RUN: &str = "acl.undo.t000.r0";
 const OTHER: &str = "acl.undo.t001.r0";
 
 fn deploy(name: &str) -> String {
-    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/zenoh").join(name)).unwrap()
+    std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../deploy/zenoh")
+            .join(name),
+    )
+    .unwrap()
 }
 
 async fn client(dir: &Path, config: Option<&str>, router: &str) -> zenoh::Result<zenoh::Session> {
@@ -34,7 +39,9 @@ async fn client(dir: &Path, config: Option<&str>, router: &str) -> zenoh::Result
 async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     let dir = scratch("router");
     // The deployment's files, with this test's run in place of the example participant's.
-    let router_conf = deploy("router.json5").replace("deploy/zenoh/credentials.txt", "credentials.txt").replace("study.undo.p000.r0", RUN);
+    let router_conf = deploy("router.json5")
+        .replace("deploy/zenoh/credentials.txt", "credentials.txt")
+        .replace("study.undo.p000.r0", RUN);
     write(&dir, "router.json5", &router_conf);
     write(&dir, "credentials.txt", &deploy("credentials.txt"));
     write(&dir, "services.json5", &deploy("services.json5"));
@@ -56,11 +63,21 @@ strategy = "undo"
 "#;
     write(&dir, "acl.toml", experiment);
     let router = free_endpoint();
-    let r = Proc::start_in(&dir, &["router", "--config", "router.json5", "--listen", &router]);
+    let r = Proc::start_in(
+        &dir,
+        &["router", "--config", "router.json5", "--listen", &router],
+    );
     r.wait_for("zenoh router", 1, Duration::from_secs(30));
     let mut procs = Vec::new();
     for s in ["recorder", "environment", "learner", "teacher"] {
-        let mut args = vec![s, "--client", "--connect", &router, "--zenoh-config", "services.json5"];
+        let mut args = vec![
+            s,
+            "--client",
+            "--connect",
+            &router,
+            "--zenoh-config",
+            "services.json5",
+        ];
         if s == "recorder" {
             args.extend(["--db", "acl.db"]);
         }
@@ -68,34 +85,72 @@ strategy = "undo"
         p.wait_for("ready", 1, Duration::from_secs(30));
         procs.push(p);
     }
-    let mut exp = Proc::start_in(&dir, &["experiment", "acl.toml", "--client", "--zenoh-config", "services.json5", "--connect", &router]);
+    let mut exp = Proc::start_in(
+        &dir,
+        &[
+            "experiment",
+            "acl.toml",
+            "--client",
+            "--zenoh-config",
+            "services.json5",
+            "--connect",
+            &router,
+        ],
+    );
 
     // A client without credentials is turned away.
     let intruder = client(&dir, None, &router).await;
     if let Ok(s) = &intruder {
-        let _ = s.put(keys::run(&RunId::new(RUN).unwrap(), Topic::Feedback), r#"{"run":"acl.undo.t000.r0","seq":77,"reward":-0.77}"#)
-            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON).await;
+        let _ = s
+            .put(
+                keys::run(&RunId::new(RUN).unwrap(), Topic::Feedback),
+                r#"{"run":"acl.undo.t000.r0","seq":77,"reward":-0.77}"#,
+            )
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .await;
     }
 
     // The teacher reads its run's observations…
-    let teacher = client(&dir, Some("teacher.json5"), &router).await.expect("the teacher's credentials are accepted");
-    let obs = teacher.declare_subscriber(keys::run(&RunId::new(RUN).unwrap(), Topic::Obs)).await.unwrap();
-    tokio::time::timeout(Duration::from_secs(30), obs.recv_async()).await.expect("the teacher sees its run's observations").unwrap();
+    let teacher = client(&dir, Some("teacher.json5"), &router)
+        .await
+        .expect("the teacher's credentials are accepted");
+    let obs = teacher
+        .declare_subscriber(keys::run(&RunId::new(RUN).unwrap(), Topic::Obs))
+        .await
+        .unwrap();
+    tokio::time::timeout(Duration::from_secs(30), obs.recv_async())
+        .await
+        .expect("the teacher sees its run's observations")
+        .unwrap();
     // …publishes feedback for it…
     let run = RunId::new(RUN).unwrap();
     for seq in 1..=3 {
         teacher
-            .put(keys::run(&run, Topic::Feedback), format!(r#"{{"run":"{RUN}","seq":{seq},"reward":0.9}}"#))
+            .put(
+                keys::run(&run, Topic::Feedback),
+                format!(r#"{{"run":"{RUN}","seq":{seq},"reward":0.9}}"#),
+            )
             .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
             .await
             .unwrap();
         tokio::time::sleep(Duration::from_millis(250)).await;
     }
     // …and tries what it may not: control of its run, feedback for another run.
-    let swap = ControlMsg { run: run.clone(), seq: 1, control: Control::SetStrategy { strategy: PluginSpec::named("symmetric") } };
-    let _ = teacher.put(keys::run(&run, Topic::Control), codec::encode(&swap)).await;
+    let swap = ControlMsg {
+        run: run.clone(),
+        seq: 1,
+        control: Control::SetStrategy {
+            strategy: PluginSpec::named("symmetric"),
+        },
+    };
     let _ = teacher
-        .put(keys::run(&RunId::new(OTHER).unwrap(), Topic::Feedback), format!(r#"{{"run":"{OTHER}","seq":101,"reward":-0.9}}"#))
+        .put(keys::run(&run, Topic::Control), codec::encode(&swap))
+        .await;
+    let _ = teacher
+        .put(
+            keys::run(&RunId::new(OTHER).unwrap(), Topic::Feedback),
+            format!(r#"{{"run":"{OTHER}","seq":101,"reward":-0.9}}"#),
+        )
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .await;
 
@@ -108,15 +163,32 @@ strategy = "undo"
     drop(r);
 
     let mut conn = open_db(&dir.join("acl.db")).await;
-    let mine: Vec<(i64, f64)> = sqlx::query_as("SELECT seq, reward FROM feedback WHERE run_id = ? AND source = 'human' ORDER BY seq")
-        .bind(RUN)
-        .fetch_all(&mut conn)
+    let mine: Vec<(i64, f64)> = sqlx::query_as(
+        "SELECT seq, reward FROM feedback WHERE run_id = ? AND source = 'human' ORDER BY seq",
+    )
+    .bind(RUN)
+    .fetch_all(&mut conn)
+    .await
+    .unwrap();
+    assert_eq!(
+        mine,
+        vec![(1, 0.9), (2, 0.9), (3, 0.9)],
+        "the authorized teacher's feedback, and only it"
+    );
+    let other: i64 =
+        sqlx::query_scalar("SELECT COUNT(*) FROM feedback WHERE run_id = ? AND source = 'human'")
+            .bind(OTHER)
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+    assert_eq!(other, 0, "feedback for another run got through");
+    let changes: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM strategy_changes")
+        .fetch_one(&mut conn)
         .await
         .unwrap();
-    assert_eq!(mine, vec![(1, 0.9), (2, 0.9), (3, 0.9)], "the authorized teacher's feedback, and only it");
-    let other: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM feedback WHERE run_id = ? AND source = 'human'").bind(OTHER).fetch_one(&mut conn).await.unwrap();
-    assert_eq!(other, 0, "feedback for another run got through");
-    let changes: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM strategy_changes").fetch_one(&mut conn).await.unwrap();
     assert_eq!(changes, 0, "a teacher's control message got through");
-    assert!(intruder.is_err() || mine.iter().all(|(s, _)| *s != 77), "a client without credentials was heard");
+    assert!(
+        intruder.is_err() || mine.iter().all(|(s, _)| *s != 77),
+        "a client without credentials was heard"
+    );
 }

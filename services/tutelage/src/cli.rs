@@ -286,7 +286,15 @@ pub fn main() -> Result<()> {
             db,
             window,
             teachers,
-        } => runtime()?.block_on(experiment(file, connect, db, window, teachers, client, zenoh_config)),
+        } => runtime()?.block_on(experiment(
+            file,
+            connect,
+            db,
+            window,
+            teachers,
+            client,
+            zenoh_config,
+        )),
         Command::Router { config, listen } => runtime()?.block_on(router(config, listen)),
         Command::Study {
             file,
@@ -601,7 +609,11 @@ async fn experiment(
     let bus = Bus::open(
         &BusOptions {
             connect: vec![hub],
-            listen: if client { vec![] } else { vec![crate::bus::free_loopback_endpoint()?] },
+            listen: if client {
+                vec![]
+            } else {
+                vec![crate::bus::free_loopback_endpoint()?]
+            },
             client,
             zenoh_config,
         },
@@ -781,9 +793,18 @@ async fn study(
         );
         Some(Services::spawn(Some(connect.clone()), &db).await?)
     };
-    let listen_bus = if client { vec![] } else { vec![crate::bus::free_loopback_endpoint()?] };
+    let listen_bus = if client {
+        vec![]
+    } else {
+        vec![crate::bus::free_loopback_endpoint()?]
+    };
     let bus = Bus::open(
-        &BusOptions { connect: vec![connect], listen: listen_bus, client, zenoh_config },
+        &BusOptions {
+            connect: vec![connect],
+            listen: listen_bus,
+            client,
+            zenoh_config,
+        },
         "gateway",
     )
     .await?;
@@ -819,10 +840,21 @@ async fn teach(run: String, listen: String, mut opts: BusOptions) -> Result<()> 
 }
 
 async fn router(config: PathBuf, listen: Vec<String>) -> Result<()> {
-    let opts = BusOptions { listen, zenoh_config: Some(config.clone()), ..Default::default() };
+    let opts = BusOptions {
+        listen,
+        zenoh_config: Some(config.clone()),
+        ..Default::default()
+    };
     let session = crate::bus::open_as(&opts, "router").await?;
-    eprintln!("tutelage: zenoh router {} up ({})", session.zid(), config.display());
+    eprintln!(
+        "tutelage: zenoh router {} up ({})",
+        session.zid(),
+        config.display()
+    );
     shutdown_signal().await;
-    session.close().await.map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
     Ok(())
 }
