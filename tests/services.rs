@@ -15,7 +15,11 @@ use tutelage_schemas::{codec, Feedback, FeedbackSource, PluginSpec, RunId};
 #[tokio::test(flavor = "multi_thread")]
 async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
     let dir = scratch("determinism");
-    let text = small_experiment("det", 3, "");
+    // The three strategies, refine's requests for guidance included.
+    let text = small_experiment("det", 3, "").replace(
+        "[[condition]]\nname = \"undo\"",
+        "[[condition]]\nname = \"refine\"\nstrategy = \"refine\"\n\n[[condition]]\nname = \"undo\"",
+    );
     let file = write(&dir, "det.toml", &text);
     let db = dir.join("det.db");
     let mut p = Proc::start(&[
@@ -27,9 +31,10 @@ async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
         &free_endpoint(),
     ]);
     assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
-    assert!(p.log().contains("6/6 sessions recorded"), "{}", p.log());
-
+    assert!(p.log().contains("9/9 sessions recorded"), "{}", p.log());
     let (_, runs) = plan::load(&text).unwrap();
+    assert!(runs.iter().any(|r| r.strategy.name == "refine"));
+
     let mut conn = open_db(&db).await;
     for spec in &runs {
         let mem = run_session(spec).unwrap();

@@ -127,6 +127,9 @@ pub struct Observation {
     pub undo: Option<ActionId>,
     pub transition: Option<Transition>,
     pub status: SessionStatus,
+    /// The learner asked for guidance at the previous decision and nothing has happened since:
+    /// the teacher may answer with guidance (the `refine` strategy).
+    pub asking: bool,
 }
 
 impl Observation {
@@ -213,6 +216,8 @@ pub enum Command {
     },
     /// The teacher ended training: start the test episode.
     EndTraining,
+    /// Pause and ask the teacher for guidance; the world does not change.
+    AskGuidance,
 }
 
 /// Which instance of each service plays a run: the instance ids of their liveliness tokens.

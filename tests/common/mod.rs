@@ -159,8 +159,8 @@ pub type StepTuple = (
 
 pub async fn steps(db: &mut SqliteConnection, run: &str) -> Vec<StepTuple> {
     sqlx::query(
-        "SELECT step, phase, episode, state, action, chosen_by, strategy, next_state, outcome, env_reward, credited, \
-         teacher_reward FROM step_rewards WHERE run_id = ? ORDER BY step",
+        "SELECT step, phase, episode, state, action, COALESCE(chosen_by, request), strategy, next_state, outcome, \
+         env_reward, credited, teacher_reward FROM step_rewards WHERE run_id = ? ORDER BY step",
     )
     .bind(run)
     .fetch_all(db)
@@ -189,7 +189,9 @@ pub fn memory_steps(record: &tutelage_recorder::RunRecord) -> Vec<StepTuple> {
                 i64::from(s.episode),
                 i64::from(s.state.0),
                 s.action.map(|a| i64::from(a.0)),
-                s.chosen_by.map(|c| c.as_str().to_owned()),
+                s.chosen_by
+                    .map(|c| c.as_str().to_owned())
+                    .or(s.request.map(str::to_owned)),
                 s.strategy.clone(),
                 s.next_state.map(|n| i64::from(n.0)),
                 s.outcome.map(|o| outcome(o).to_owned()),

@@ -28,6 +28,8 @@ pub struct EnvironmentCore {
     training_actions: u32,
     test_actions: u32,
     status: SessionStatus,
+    /// The undo offered by the latest observation, kept while the learner asks for guidance.
+    undo: Option<tutelage_schemas::ActionId>,
 }
 
 impl EnvironmentCore {
@@ -45,6 +47,7 @@ impl EnvironmentCore {
             training_actions: 0,
             test_actions: 0,
             status: SessionStatus::Running,
+            undo: None,
         })
     }
 
@@ -55,7 +58,7 @@ impl EnvironmentCore {
     /// The first observation of the session.
     pub fn start(&mut self) -> Observation {
         self.sim.reset(derive(self.seed, "episode-0"));
-        self.observe(None, None)
+        self.observe(None, None, false)
     }
 
     pub fn status(&self) -> SessionStatus {
@@ -79,7 +82,13 @@ impl EnvironmentCore {
                     self.begin_test();
                 }
                 self.step += 1;
-                Ok(self.observe(None, None))
+                Ok(self.observe(None, None, false))
+            }
+            Command::AskGuidance => {
+                // Nothing moves: the same world again, with the same undo on offer.
+                self.step += 1;
+                let undo = self.undo;
+                Ok(self.observe(None, undo, true))
             }
             Command::Act { action, .. } => {
                 let from = self.sim.state();
@@ -123,7 +132,7 @@ impl EnvironmentCore {
                     }
                 }
                 self.step += 1;
-                Ok(self.observe(Some(transition), undo))
+                Ok(self.observe(Some(transition), undo, false))
             }
         }
     }
@@ -152,8 +161,10 @@ impl EnvironmentCore {
         &mut self,
         transition: Option<Transition>,
         undo: Option<tutelage_schemas::ActionId>,
+        asking: bool,
     ) -> Observation {
         self.seq += 1;
+        self.undo = undo;
         Observation {
             run: self.run.clone(),
             seq: self.seq,
@@ -165,6 +176,7 @@ impl EnvironmentCore {
             undo,
             transition,
             status: self.status,
+            asking,
         }
     }
 }

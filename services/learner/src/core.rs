@@ -10,7 +10,7 @@
 
 use crate::credit::{make_credit, CreditAssignment};
 use crate::qtable::{QParams, QTable, Update};
-use crate::strategy::{make_strategy, Cycle, FeedbackStrategy};
+use crate::strategy::{make_strategy, Choice, Cycle, FeedbackStrategy};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
@@ -194,8 +194,8 @@ impl LearnerCore {
             if ids.is_empty() {
                 return Err(LearnerError::NoAction(obs.step));
             }
-            let (action, chosen_by) = if obs.phase == Phase::Test {
-                (
+            let choice = if obs.phase == Phase::Test {
+                Choice::Act(
                     self.q.greedy(obs.state, &ids, &mut self.rng),
                     ChosenBy::Greedy,
                 )
@@ -216,29 +216,32 @@ impl LearnerCore {
                     last_action,
                 };
                 if !guided.is_empty() {
-                    (
+                    let a =
                         self.q
-                            .softmax(obs.state, &guided, self.params.temperature, &mut self.rng),
-                        ChosenBy::Guidance,
-                    )
+                            .softmax(obs.state, &guided, self.params.temperature, &mut self.rng);
+                    Choice::Act(a, ChosenBy::Guidance)
                 } else if let Some(choice) = self.strategy.choose(&cycle) {
                     choice
                 } else {
-                    (
-                        self.q
-                            .softmax(obs.state, &ids, self.params.temperature, &mut self.rng),
-                        ChosenBy::Policy,
-                    )
+                    let a = self
+                        .q
+                        .softmax(obs.state, &ids, self.params.temperature, &mut self.rng);
+                    Choice::Act(a, ChosenBy::Policy)
                 }
             };
-            self.last_action = Some(action);
-            if obs.phase == Phase::Training {
-                self.recent.push_back((obs.step, now_us));
-                if self.recent.len() > HISTORY {
-                    self.recent.pop_front();
+            match choice {
+                Choice::AskGuidance => Command::AskGuidance,
+                Choice::Act(action, chosen_by) => {
+                    self.last_action = Some(action);
+                    if obs.phase == Phase::Training {
+                        self.recent.push_back((obs.step, now_us));
+                        if self.recent.len() > HISTORY {
+                            self.recent.pop_front();
+                        }
+                    }
+                    Command::Act { action, chosen_by }
                 }
             }
-            Command::Act { action, chosen_by }
         };
         self.seq += 1;
         let decision = Decision {
@@ -295,6 +298,7 @@ mod tests {
             undo,
             transition,
             status: SessionStatus::Running,
+            asking: false,
         }
     }
 
@@ -646,6 +650,97 @@ mod tests {
             "the latest action got no teacher reward"
         );
         assert!(l.q().get(StateIndex(13), a3) > before);
+    }
+
+    /// Decision 0, then observation 1 (the result of decision 0) answered with `r`, under `refine`.
+    fn refine_after(r: f64) -> (LearnerCore, Observation, Command) {
+        let mut l = LearnerCore::new(&spec(PluginSpec::named("refine"))).unwrap();
+        let o0 = obs(0, None, None);
+        let Command::Act { action, .. } = l
+            .decide(&o0, &[inb(reward(0, None))], 0)
+            .unwrap()
+            .0
+            .unwrap()
+            .command
+        else {
+            panic!()
+        };
+        let t = Transition {
+            phase: Phase::Training,
+            from: o0.state,
+            action,
+            to: StateIndex(11),
+            env_reward: 0.0,
+            outcome: Outcome::Continue,
+        };
+        let o1 = obs(1, Some(t), Some(UNDO_A));
+        let c = l
+            .decide(&o1, &[inb(reward(1, Some(r)))], 0)
+            .unwrap()
+            .0
+            .unwrap()
+            .command;
+        (l, o1, c)
+    }
+
+    #[test]
+    fn refine_asks_for_guidance_after_a_negative_reward_and_follows_it() {
+        let (_, _, c) = refine_after(0.6);
+        assert!(
+            matches!(
+                c,
+                Command::Act {
+                    chosen_by: ChosenBy::Policy,
+                    ..
+                }
+            ),
+            "no request after a positive reward"
+        );
+        let (mut l, o1, c) = refine_after(-0.6);
+        assert_eq!(c, Command::AskGuidance);
+        // The environment shows the same world again, asking; the teacher points at object 2.
+        let mut o2 = Observation {
+            step: 2,
+            transition: None,
+            asking: true,
+            ..o1
+        };
+        o2.actions[1].objects = 0b100;
+        let mut f = reward(2, None);
+        f.guidance = Some(tutelage_schemas::ObjectId(2));
+        let c = l.decide(&o2, &[inb(f)], 0).unwrap().0.unwrap().command;
+        assert_eq!(
+            c,
+            Command::Act {
+                action: A,
+                chosen_by: ChosenBy::Guidance
+            }
+        );
+    }
+
+    #[test]
+    fn refine_falls_back_to_undo_when_no_guidance_comes() {
+        let (mut l, o1, c) = refine_after(-0.6);
+        assert_eq!(c, Command::AskGuidance);
+        let o2 = Observation {
+            step: 2,
+            transition: None,
+            asking: true,
+            ..o1
+        };
+        let c = l
+            .decide(&o2, &[inb(reward(2, None))], 0)
+            .unwrap()
+            .0
+            .unwrap()
+            .command;
+        assert_eq!(
+            c,
+            Command::Act {
+                action: UNDO_A,
+                chosen_by: ChosenBy::Undo
+            }
+        );
     }
 
     #[test]

@@ -13,4 +13,4 @@ pub mod strategy;
 pub use crate::core::{Inbound, LearnerCore, LearnerError};
 pub use credit::{make_credit, CreditAssignment, CREDIT_RULES};
 pub use qtable::{QParams, QTable, Update};
-pub use strategy::{make_strategy, Cycle, FeedbackStrategy, STRATEGIES};
+pub use strategy::{make_strategy, Choice, Cycle, FeedbackStrategy, STRATEGIES};

@@ -32,9 +32,27 @@ pub trait FeedbackStrategy: Send {
         q.q_learning(u, p)
     }
     /// Overrides the next action selection, or leaves it to the policy with `None`.
-    fn choose(&mut self, _cycle: &Cycle<'_>) -> Option<(ActionId, ChosenBy)> {
+    fn choose(&mut self, _cycle: &Cycle<'_>) -> Option<Choice> {
         None
     }
+}
+
+/// A strategy's override of the next decision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Choice {
+    Act(ActionId, ChosenBy),
+    /// Pause and ask the teacher for guidance.
+    AskGuidance,
+}
+
+/// The undo of the last action, when it is on offer.
+fn undo(c: &Cycle<'_>) -> Option<Choice> {
+    let u = c.obs.undo?;
+    c.obs
+        .actions
+        .iter()
+        .any(|a| a.id == u)
+        .then_some(Choice::Act(u, ChosenBy::Undo))
 }
 
 /// The baseline: feedback only updates Q, positive and negative alike.
@@ -63,17 +81,46 @@ impl FeedbackStrategy for Undo {
     fn spec(&self) -> PluginSpec {
         PluginSpec::named("undo").with("threshold", self.threshold)
     }
-    fn choose(&mut self, c: &Cycle<'_>) -> Option<(ActionId, ChosenBy)> {
+    fn choose(&mut self, c: &Cycle<'_>) -> Option<Choice> {
         let r = c.last_reward?;
         c.last_action?;
-        let u = c.obs.undo?;
-        (r < self.threshold && c.obs.actions.iter().any(|a| a.id == u))
-            .then_some((u, ChosenBy::Undo))
+        if r < self.threshold {
+            undo(c)
+        } else {
+            None
+        }
+    }
+}
+
+/// Refinement: a reward below `threshold` makes the learner pause and ask for guidance (its next
+/// decision is a request, and the world waits). Guidance that answers it makes the next action
+/// one of those on the object (the learner follows guidance before any strategy); when the
+/// request goes unanswered — one round in lockstep, the pacing's wait in real time — the
+/// learner undoes the punished action if it can, else the policy chooses.
+pub struct Refine {
+    pub threshold: f64,
+}
+
+impl FeedbackStrategy for Refine {
+    fn name(&self) -> &'static str {
+        "refine"
+    }
+    fn spec(&self) -> PluginSpec {
+        PluginSpec::named("refine").with("threshold", self.threshold)
+    }
+    fn choose(&mut self, c: &Cycle<'_>) -> Option<Choice> {
+        if c.obs.asking {
+            // Asked, and no guidance came: fall back to UNDO.
+            return undo(c);
+        }
+        let r = c.last_reward?;
+        c.last_action?;
+        (r < self.threshold).then_some(Choice::AskGuidance)
     }
 }
 
 /// The names the registry knows.
-pub const STRATEGIES: &[&str] = &["symmetric", "undo"];
+pub const STRATEGIES: &[&str] = &["symmetric", "undo", "refine"];
 
 /// The strategy registry: a name and parameters to an implementation.
 pub fn make_strategy(spec: &PluginSpec) -> Result<Box<dyn FeedbackStrategy>, ParamError> {
@@ -81,6 +128,9 @@ pub fn make_strategy(spec: &PluginSpec) -> Result<Box<dyn FeedbackStrategy>, Par
     let s: Box<dyn FeedbackStrategy> = match spec.name.as_str() {
         "symmetric" => Box::new(Symmetric),
         "undo" => Box::new(Undo {
+            threshold: r.take("threshold", -0.25, -1.0, 1.0)?,
+        }),
+        "refine" => Box::new(Refine {
             threshold: r.take("threshold", -0.25, -1.0, 1.0)?,
         }),
         other => {

@@ -19,8 +19,10 @@ pub struct StepRow {
     pub phase: Phase,
     pub episode: u32,
     pub state: StateIndex,
-    /// `None` for the decision that ended training.
+    /// `None` for a decision that took no action (see `request`).
     pub action: Option<ActionId>,
+    /// What a decision without an action asked for: `end_training` or `ask_guidance`.
+    pub request: Option<&'static str>,
     pub chosen_by: Option<ChosenBy>,
     pub strategy: String,
     pub next_state: Option<StateIndex>,
@@ -252,9 +254,10 @@ impl RunRecord {
             .range(from..to)
             .filter(|(k, _)| self.final_step.map_or(true, |f| **k < f))
             .filter_map(|(k, r)| {
-                let (action, chosen_by) = match r.command? {
-                    Command::Act { action, chosen_by } => (Some(action), Some(chosen_by)),
-                    Command::EndTraining => (None, None),
+                let (action, chosen_by, request) = match r.command? {
+                    Command::Act { action, chosen_by } => (Some(action), Some(chosen_by), None),
+                    Command::EndTraining => (None, None, Some("end_training")),
+                    Command::AskGuidance => (None, None, Some("ask_guidance")),
                 };
                 Some(StepRow {
                     step: *k,
@@ -262,6 +265,7 @@ impl RunRecord {
                     episode: r.episode,
                     state: r.state?,
                     action,
+                    request,
                     chosen_by,
                     strategy: r.strategy.clone(),
                     next_state: r.next_state,

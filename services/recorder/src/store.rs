@@ -160,7 +160,7 @@ impl Store for SqliteStore {
             for chunk in steps.chunks(CHUNK) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR REPLACE INTO steps (run_id, step, phase, episode, state, action, action_name, chosen_by, \
-                     strategy, next_state, outcome, env_reward, credited, decided_us) ",
+                     strategy, next_state, outcome, env_reward, credited, decided_us, request) ",
                 );
                 q.push_values(chunk, |mut b, r| {
                     let Row::Step { run, step: s, action_name } = r else { unreachable!() };
@@ -177,7 +177,8 @@ impl Store for SqliteStore {
                         .push_bind(s.outcome.map(outcome))
                         .push_bind(s.env_reward)
                         .push_bind(s.credited)
-                        .push_bind(s.decided_us as i64);
+                        .push_bind(s.decided_us as i64)
+                        .push_bind(s.request);
                 });
                 q.build().execute(&mut *c).await?;
             }

@@ -34,6 +34,9 @@ pub struct TeacherParams {
     /// Probability, at each training observation, of pointing at an object the next right
     /// action involves.
     pub guidance_probability: f64,
+    /// Probability of answering a learner's request for guidance (the `refine` strategy's
+    /// pause) by pointing at an object; a teacher who never guides has 0.
+    pub guidance_on_request: f64,
     /// Real-time pacing only: the delay between seeing an action and the reward arriving is
     /// normal with this mean and standard deviation (seconds), kept at 0.05 s or more.
     pub delay_mean_s: f64,
@@ -55,6 +58,7 @@ impl Default for TeacherParams {
             magnitude_spread: 0.2,
             strong_negative: 1.0,
             guidance_probability: 0.0,
+            guidance_on_request: 0.8,
             delay_mean_s: 0.6,
             delay_sd_s: 0.2,
             reversal_approval: 1.0,
@@ -92,6 +96,7 @@ impl TeacherParams {
                 0.0,
                 1.0,
             )?,
+            guidance_on_request: r.take("guidance_on_request", d.guidance_on_request, 0.0, 1.0)?,
             delay_mean_s: r.take("delay_mean_s", d.delay_mean_s, 0.0, 60.0)?,
             delay_sd_s: r.take("delay_sd_s", d.delay_sd_s, 0.0, 60.0)?,
             reversal_approval: r.take("reversal_approval", d.reversal_approval, 0.0, 1.0)?,
@@ -110,6 +115,7 @@ impl TeacherParams {
             .with("magnitude_spread", self.magnitude_spread)
             .with("strong_negative", self.strong_negative)
             .with("guidance_probability", self.guidance_probability)
+            .with("guidance_on_request", self.guidance_on_request)
             .with("delay_mean_s", self.delay_mean_s)
             .with("delay_sd_s", self.delay_sd_s)
             .with("reversal_approval", self.reversal_approval)
@@ -209,9 +215,15 @@ impl OracleTeacher {
         Some(if positive { m } else { -m })
     }
 
-    /// An object that one of the next right actions involves, with the guidance probability.
+    /// An object that one of the next right actions involves, with the guidance probability
+    /// (or, when the learner asked, the probability of answering a request).
     pub fn guidance(&self, obs: &Observation, rng: &mut impl Rng) -> Option<ObjectId> {
-        if !rng.gen_bool(self.params.guidance_probability) {
+        let p = if obs.asking {
+            self.params.guidance_on_request
+        } else {
+            self.params.guidance_probability
+        };
+        if !rng.gen_bool(p) {
             return None;
         }
         let k = &self.knowledge;
@@ -407,6 +419,7 @@ mod tests {
             undo: None,
             transition: None,
             status: tutelage_schemas::SessionStatus::Running,
+            asking: false,
         };
         for _ in 0..50 {
             let o = t.guidance(&obs, &mut rng).unwrap();

@@ -31,6 +31,7 @@ impl Default for Population {
             ("magnitude_spread", (0.1, 0.3)),
             ("strong_negative", (0.8, 1.0)),
             ("guidance_probability", (0.0, 0.0)),
+            ("guidance_on_request", (0.8, 0.8)),
             ("delay_mean_s", (0.3, 1.0)),
             ("delay_sd_s", (0.1, 0.3)),
             ("reversal_approval", (0.7, 1.0)),

@@ -110,6 +110,7 @@ impl RunView {
             "last_action": self.last_action,
             "episodes": self.episodes.iter().map(|(e, o)| json!({ "episode": e, "outcome": o })).collect::<Vec<_>>(),
             "finished": finished,
+            "asking": o.asking,
             "score": score,
             "sent": self.sent,
             "updated_us": self.updated_us,
