@@ -11,6 +11,7 @@ pub mod graph;
 pub mod kitchen;
 pub mod model;
 pub mod registry;
+pub mod workspace;
 
 pub use crate::core::EnvironmentCore;
 pub use graph::StateGraph;

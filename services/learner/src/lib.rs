@@ -7,6 +7,7 @@
 
 pub mod core;
 pub mod credit;
+pub mod hypothesis;
 pub mod qtable;
 pub mod strategy;
 

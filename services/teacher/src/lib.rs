@@ -10,6 +10,7 @@ pub mod core;
 pub mod model;
 pub mod oracle;
 pub mod population;
+pub mod workspace;
 
 pub use crate::core::{Answer, TeacherCore};
 pub use model::{OracleTeacher, TeacherParams, TEACHERS};
