@@ -50,6 +50,9 @@ CREATE TABLE steps (
     outcome      TEXT CHECK (outcome IN ('continue', 'goal', 'disaster', 'truncated')),
     env_reward   REAL,
     credited     REAL,                    -- the total reward of the regular Q update
+    decided_us   INTEGER NOT NULL DEFAULT 0, -- when the learner decided (0 for sessions played in memory)
+    -- What a decision without an action asked for: the end of training, or guidance (refine).
+    request      TEXT CHECK (request IN ('end_training', 'ask_guidance')),
     PRIMARY KEY (run_id, step)
 ) WITHOUT ROWID;
 
@@ -109,8 +112,11 @@ CREATE TABLE rejected (
     received_us  INTEGER NOT NULL
 );
 
--- Steps with the teachers' rewards credited to them.
+CREATE INDEX credits_by_step ON credits (run_id, step);
+
+-- Steps with the teachers' rewards credited to them (one grouped pass, not a subquery per step).
 CREATE VIEW step_rewards AS
-SELECT s.*,
-       (SELECT SUM(c.reward) FROM credits c WHERE c.run_id = s.run_id AND c.step = s.step) AS teacher_reward
-FROM steps s;
+SELECT s.*, c.teacher_reward
+FROM steps s
+LEFT JOIN (SELECT run_id, step, SUM(reward) AS teacher_reward FROM credits GROUP BY run_id, step) c
+       ON c.run_id = s.run_id AND c.step = s.step;

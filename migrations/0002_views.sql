@@ -1,16 +1,6 @@
 -- The paper's per-session measures (Table I) and the teacher's feedback profile, as views, so
 -- that every number `tutelage compare` prints can be had with plain SQL. Only complete runs count.
 
-CREATE INDEX credits_by_step ON credits (run_id, step);
-
--- Steps with the teachers' rewards credited to them (one grouped pass, not a subquery per step).
-DROP VIEW step_rewards;
-CREATE VIEW step_rewards AS
-SELECT s.*, c.teacher_reward
-FROM steps s
-LEFT JOIN (SELECT run_id, step, SUM(reward) AS teacher_reward FROM credits GROUP BY run_id, step) c
-       ON c.run_id = s.run_id AND c.step = s.step;
-
 -- The measures of each complete session as the recorder computed them when the run completed:
 -- a cache of `session_measures` below (a test checks that the two agree on every session), so
 -- that a comparison over thousands of sessions reads one small table.

@@ -16,11 +16,8 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 use tokio::process::Command;
-use tutelage_environment::EnvironmentCore;
-use tutelage_learner::{Inbound, LearnerCore};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{Assignment, Control, ControlMsg, RunSpec, RunState, RunStatus, Service};
-use tutelage_teacher::TeacherCore;
 
 const PING: &str = "tutelage/bench/ping";
 const PONG: &str = "tutelage/bench/pong";
@@ -185,39 +182,21 @@ pub async fn bus(actions: u32) -> Result<()> {
 
 /// Every message of a session, in the order lockstep produces them, with its key.
 fn session_messages(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>)>> {
-    let mut env = EnvironmentCore::new(spec)?;
-    let mut learner = LearnerCore::new(spec)?;
-    let mut teacher = TeacherCore::new(spec)?;
+    use crate::runner::{run_session_observed, Message};
+    use tutelage_schemas::codec::encode;
     let mut out = Vec::new();
-    let mut obs = env.start();
-    loop {
-        out.push((
-            keys::run(&spec.run, Topic::Obs),
-            tutelage_schemas::codec::encode(&obs),
-        ));
-        let fb = teacher.on_observation(&obs).map(|a| a.feedback);
-        if let Some(f) = &fb {
-            out.push((
-                keys::run(&spec.run, Topic::Feedback),
-                tutelage_schemas::codec::encode(f),
-            ));
-        }
-        let inbound: Vec<Inbound> = fb
-            .into_iter()
-            .map(|feedback| Inbound {
-                feedback,
-                received_us: 0,
+    run_session_observed(
+        spec,
+        |_| None,
+        |m| {
+            out.push(match m {
+                Message::Observation(o) => (keys::run(&spec.run, Topic::Obs), encode(o)),
+                Message::Feedback(f) => (keys::run(&spec.run, Topic::Feedback), encode(f)),
+                Message::Decision(d) => (keys::run(&spec.run, Topic::Decision), encode(d)),
+                Message::StrategyChanged(c) => (keys::run(&spec.run, Topic::Event), encode(c)),
             })
-            .collect();
-        let Some(d) = learner.decide(&obs, &inbound, 0)?.0 else {
-            break;
-        };
-        out.push((
-            keys::run(&spec.run, Topic::Decision),
-            tutelage_schemas::codec::encode(&d),
-        ));
-        obs = env.on_decision(&d)?;
-    }
+        },
+    )?;
     Ok(out)
 }
 
