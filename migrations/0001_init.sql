@@ -31,7 +31,12 @@ CREATE TABLE runs (
     test_success         INTEGER,         -- 0/1, once the test episode is over
     test_actions         INTEGER,
     started_us           INTEGER NOT NULL,
-    finished_us          INTEGER
+    finished_us          INTEGER,
+    -- Which instance of each service played the run (their liveliness ids; NULL in memory).
+    environment_instance TEXT,
+    learner_instance     TEXT,
+    teacher_instance     TEXT,
+    recorder_instance    TEXT
 );
 CREATE INDEX runs_by_condition ON runs (experiment, condition);
 

@@ -308,3 +308,37 @@ strategy = "symmetric"
         );
     }
 }
+
+/// A second learner joining the bus takes a share of the runs, and the record is the same.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_second_learner_instance_takes_a_share_of_the_runs() {
+    let dir = scratch("share");
+    let text = small_experiment("share", 3, "");
+    let file = write(&dir, "share.toml", &text);
+    let db = dir.join("share.db");
+    let hub = free_endpoint();
+    let up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
+    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let second = Proc::start(&["learner", "--connect", &hub]);
+    second.wait_for("ready", 1, Duration::from_secs(30));
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
+    let ok = exp.wait(Duration::from_secs(120)).success();
+    assert!(ok, "{}\n{}", exp.log(), up.log());
+    let mut conn = open_db(&db).await;
+    let learners: Vec<String> = sqlx::query_scalar("SELECT DISTINCT learner_instance FROM runs")
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+    assert_eq!(learners.len(), 2, "{learners:?}");
+    let (_, runs) = plan::load(&text).unwrap();
+    for spec in &runs {
+        let mem = run_session(spec).unwrap();
+        assert_eq!(
+            steps(&mut conn, spec.run.as_str()).await,
+            memory_steps(&mem.record),
+            "steps of {}",
+            spec.run
+        );
+    }
+}

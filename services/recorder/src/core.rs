@@ -28,6 +28,8 @@ pub enum Row {
     },
     Run {
         spec: RunSpec,
+        /// Which instance of each service plays it (`None` in memory).
+        assignment: Option<tutelage_schemas::Assignment>,
         started_us: u64,
     },
     Step {
@@ -114,7 +116,12 @@ impl RecorderCore {
         self.live.len()
     }
 
-    pub fn start(&mut self, spec: &RunSpec, now_us: u64) -> Result<Vec<Row>, ParamError> {
+    pub fn start(
+        &mut self,
+        spec: &RunSpec,
+        assignment: Option<&tutelage_schemas::Assignment>,
+        now_us: u64,
+    ) -> Result<Vec<Row>, ParamError> {
         let model = make_model(&spec.environment)?;
         let mut rows = Vec::new();
         if self.experiments.insert(spec.experiment.clone()) {
@@ -125,6 +132,7 @@ impl RecorderCore {
         }
         rows.push(Row::Run {
             spec: spec.clone(),
+            assignment: assignment.cloned(),
             started_us: now_us,
         });
         self.done.remove(&spec.run);
@@ -420,13 +428,13 @@ mod tests {
     fn arrival_order_does_not_change_the_rows_and_every_step_is_written_once() {
         let (spec, msgs) = session();
         let mut a = RecorderCore::new();
-        a.start(&spec, 0).unwrap();
+        a.start(&spec, None, 0).unwrap();
         let mut rows_a = feed(&mut a, &msgs);
         rows_a.extend(a.poll(10).0);
         let mut shuffled: Vec<&Msg> = msgs.iter().collect();
         shuffled.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
         let mut b = RecorderCore::new();
-        b.start(&spec, 0).unwrap();
+        b.start(&spec, None, 0).unwrap();
         let mut rows_b = Vec::new();
         for m in shuffled {
             rows_b.extend(feed(&mut b, std::slice::from_ref(m)));
@@ -451,7 +459,7 @@ mod tests {
             .unwrap();
         msgs.remove(i);
         let mut core = RecorderCore::new();
-        core.start(&spec, 0).unwrap();
+        core.start(&spec, None, 0).unwrap();
         feed(&mut core, &msgs);
         let (_, statuses) = core.poll(10);
         assert!(

@@ -126,10 +126,11 @@ impl Store for SqliteStore {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR REPLACE INTO runs (run_id, experiment, condition, strategy, strategy_params, environment, \
                      environment_params, learner, learner_params, teacher_model, teacher_params, teacher_index, seed, \
-                     pacing, wait_ms, credit_rule, max_training_actions, max_test_actions, status, started_us) ",
+                     pacing, wait_ms, credit_rule, max_training_actions, max_test_actions, status, started_us, \
+                     environment_instance, learner_instance, teacher_instance, recorder_instance) ",
                 );
                 q.push_values(chunk, |mut b, r| {
-                    let Row::Run { spec: s, started_us } = r else { unreachable!() };
+                    let Row::Run { spec: s, assignment, started_us } = r else { unreachable!() };
                     let (pacing, wait) = match s.protocol.pacing {
                         Pacing::Lockstep => ("lockstep", None),
                         Pacing::RealTime { wait_ms } => ("realtime", Some(i64::from(wait_ms))),
@@ -153,7 +154,11 @@ impl Store for SqliteStore {
                         .push_bind(i64::from(s.protocol.max_training_actions))
                         .push_bind(i64::from(s.protocol.max_test_actions))
                         .push_bind("running")
-                        .push_bind(*started_us as i64);
+                        .push_bind(*started_us as i64)
+                        .push_bind(assignment.as_ref().map(|a| a.environment.clone()))
+                        .push_bind(assignment.as_ref().map(|a| a.learner.clone()))
+                        .push_bind(assignment.as_ref().map(|a| a.teacher.clone()))
+                        .push_bind(assignment.as_ref().map(|a| a.recorder.clone()));
                 });
                 q.build().execute(&mut *c).await?;
             }

@@ -127,10 +127,12 @@ pub async fn record_with(
     let mut store = SqliteStore::open(db).await?;
     let mut core = RecorderCore::new();
     for spec in runs {
-        let mut rows = core.start(spec, 0).map_err(|source| RunError::Teacher {
-            run: spec.run.to_string(),
-            source,
-        })?;
+        let mut rows = core
+            .start(spec, None, 0)
+            .map_err(|source| RunError::Teacher {
+                run: spec.run.to_string(),
+                source,
+            })?;
         run_session_observed(
             spec,
             |o| swap(spec, o),

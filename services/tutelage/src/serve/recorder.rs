@@ -113,7 +113,7 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                             let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
                             if let Control::Start { spec, assignment } = msg.control {
                                 if runs.start(&spec.run, &assignment, Service::Recorder, &bus.instance) {
-                                    match core.start(&spec, now) {
+                                    match core.start(&spec, Some(&assignment), now) {
                                         Ok(rows) => {
                                             let _ = rows_tx.send(rows);
                                             let ready = Ready { run: spec.run.clone(), service: Service::Recorder, instance: bus.instance.clone() };
