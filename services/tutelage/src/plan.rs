@@ -22,19 +22,20 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             reason: err.to_string(),
         }
     };
-    if e.teacher_model == "human" && e.protocol.pacing == tutelage_schemas::Pacing::Lockstep {
+    if e.teacher_model == crate::HUMAN && e.protocol.pacing == tutelage_schemas::Pacing::Lockstep {
         return Err(ExperimentError {
             line: e.lines.teacher,
             reason: "a human teacher needs real-time pacing: set [session] wait_ms".into(),
         });
     }
-    if e.teacher_model != "oracle" && e.teacher_model != "human" {
+    if e.teacher_model != "oracle" && e.teacher_model != crate::HUMAN {
         return Err(ExperimentError {
             line: e.lines.teacher,
             reason: format!(
-                "unknown teacher model {:?} (known: {})",
+                "unknown teacher model {:?} (known: {}, {})",
                 e.teacher_model,
-                tutelage_teacher::TEACHERS.join(", ")
+                tutelage_teacher::TEACHERS.join(", "),
+                crate::HUMAN
             ),
         });
     }
@@ -87,7 +88,7 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
                 reason: err.to_string(),
             }
         })?;
-        if e.teacher_model != "human" {
+        if e.teacher_model != crate::HUMAN {
             TeacherCore::new(spec).map_err(at(e.lines.teacher))?;
         }
     }

@@ -62,7 +62,12 @@ pub async fn run_all(
             let assignment = Assignment {
                 environment: pick(Service::Environment, next),
                 learner: pick(Service::Learner, next),
-                teacher: pick(Service::Teacher, next),
+                // A person teaches a human run: no simulated teacher takes it.
+                teacher: if spec.teacher.name == crate::HUMAN {
+                    crate::HUMAN.to_owned()
+                } else {
+                    pick(Service::Teacher, next)
+                },
                 recorder: pick(Service::Recorder, next),
             };
             let msg = ControlMsg {
