@@ -117,7 +117,7 @@ async fn ping_pong(rounds: usize) -> Result<Duration> {
 async fn services_run(actions: u32, dir: &Path) -> Result<(u64, f64)> {
     let text = bench_experiment("benchbus", 1, actions);
     let (_, runs) = plan::load(&text)?;
-    let services = Services::spawn(None, &dir.join("bench-bus.db")).await?;
+    let services = Services::spawn(None, &dir.join("bench-bus.db"), true).await?;
     let bus = Bus::open(
         &BusOptions {
             connect: vec![services.hub.clone()],

@@ -568,7 +568,7 @@ async fn up(listen: String, db: PathBuf) -> Result<()> {
         !is_listening(&listen),
         "something already listens on {listen}: are the services up already?"
     );
-    let mut services = Services::spawn(Some(listen.clone()), &db).await?;
+    let mut services = Services::spawn(Some(listen.clone()), &db, false).await?;
     let bus = Bus::open(
         &BusOptions {
             connect: vec![listen.clone()],
@@ -621,7 +621,7 @@ async fn experiment(
             "tutelage: no services at {connect}; starting four for this experiment (database {})",
             db.display()
         );
-        let s = Services::spawn(None, &db).await?;
+        let s = Services::spawn(None, &db, true).await?;
         let hub = s.hub.clone();
         (Some(s), hub)
     };
@@ -810,7 +810,7 @@ async fn study(
             "tutelage: no services at {connect}; starting four for this study (database {})",
             db.display()
         );
-        Some(Services::spawn(Some(connect.clone()), &db).await?)
+        Some(Services::spawn(Some(connect.clone()), &db, false).await?)
     };
     let listen_bus = if client {
         vec![]

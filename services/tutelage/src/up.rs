@@ -37,8 +37,9 @@ pub fn exe() -> PathBuf {
 
 impl Services {
     /// Starts the four services. `hub`: the endpoint for the recorder to listen on (a free
-    /// loopback port when `None`).
-    pub async fn spawn(hub: Option<String>, db: &Path) -> Result<Services, UpError> {
+    /// loopback port when `None`). `quiet`: the children log warnings only, unless `RUST_LOG`
+    /// says otherwise (for commands whose own progress is what a user wants to read).
+    pub async fn spawn(hub: Option<String>, db: &Path, quiet: bool) -> Result<Services, UpError> {
         let hub = match hub {
             Some(h) => h,
             None => free_loopback_endpoint()?,
@@ -57,6 +58,9 @@ impl Services {
                 cmd.args(["--listen", &hub]).arg("--db").arg(db);
             } else {
                 cmd.args(["--connect", &hub, "--listen", &free_loopback_endpoint()?]);
+            }
+            if quiet && std::env::var_os("RUST_LOG").is_none() {
+                cmd.env("RUST_LOG", "warn,zenoh=error");
             }
             cmd.stdin(Stdio::null())
                 .stdout(Stdio::piped())
