@@ -640,12 +640,7 @@ async fn experiment(
     )
     .await?;
     let result = async {
-        if let Some(s) = &services {
-            s.wait_ready(&bus.session, std::time::Duration::from_secs(30))
-                .await?;
-        } else {
-            wait_for_instances(&bus).await?;
-        }
+        services_ready(&bus, services.as_ref()).await?;
         eprintln!(
             "{}: {} conditions x {} teachers x {} replicates = {} sessions",
             e.name,
@@ -734,6 +729,16 @@ async fn only_experiment(
 }
 
 /// Waits a little for the services' liveliness tokens to reach a fresh session.
+/// Waits until the services are on the bus: the ones started here, or any instance of each.
+async fn services_ready(bus: &Bus, started: Option<&Services>) -> Result<()> {
+    match started {
+        Some(s) => Ok(s
+            .wait_ready(&bus.session, std::time::Duration::from_secs(30))
+            .await?),
+        None => wait_for_instances(bus).await,
+    }
+}
+
 async fn wait_for_instances(bus: &Bus) -> Result<()> {
     let t0 = Instant::now();
     loop {
@@ -827,12 +832,7 @@ async fn study(
         "gateway",
     )
     .await?;
-    if let Some(s) = &services {
-        s.wait_ready(&bus.session, std::time::Duration::from_secs(30))
-            .await?;
-    } else {
-        wait_for_instances(&bus).await?;
-    }
+    services_ready(&bus, services.as_ref()).await?;
     eprintln!(
         "tutelage: study {} ({} conditions) open at http://{listen}/",
         e.name,
