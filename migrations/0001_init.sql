@@ -36,7 +36,8 @@ CREATE TABLE runs (
     environment_instance TEXT,
     learner_instance     TEXT,
     teacher_instance     TEXT,
-    recorder_instance    TEXT
+    recorder_instance    TEXT,
+    goal                 TEXT             -- the task's goal in words, where the world has one (Leo's workspace)
 );
 CREATE INDEX runs_by_condition ON runs (experiment, condition);
 
@@ -58,6 +59,8 @@ CREATE TABLE steps (
     decided_us   INTEGER NOT NULL DEFAULT 0, -- when the learner decided (0 for sessions played in memory)
     -- What a decision without an action asked for: the end of training, or guidance (refine).
     request      TEXT CHECK (request IN ('end_training', 'ask_guidance')),
+    belief       TEXT,                    -- a task learner's best goal hypothesis after the decision
+    confidence   REAL,                    -- its likelihood
     PRIMARY KEY (run_id, step)
 ) WITHOUT ROWID;
 

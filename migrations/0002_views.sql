@@ -88,3 +88,42 @@ SELECT experiment, condition, measure,
        (SUM(value * value) - SUM(value) * SUM(value) * 1.0 / COUNT(*)) / (COUNT(*) - 1) AS variance
 FROM measure_values
 GROUP BY experiment, condition, measure;
+
+-- Leonardo's task learning: per complete session in a world with a goal parameter, the step at
+-- which the learner's best hypothesis first was the true goal, and what it took to get there:
+-- demonstrations (episodes in which the teacher guided: the first teaching and every
+-- refinement) and feedback turns (the teacher's yes/no answers), both up to that step.
+CREATE VIEW workspace_sessions AS
+WITH conv AS (
+    SELECT s.run_id, MIN(s.step) AS step
+    FROM runs r JOIN steps s ON s.run_id = r.run_id
+    WHERE r.goal IS NOT NULL AND s.belief = r.goal
+    GROUP BY s.run_id
+)
+SELECT r.run_id, r.experiment, r.condition, r.goal, conv.step AS converged_step,
+       (SELECT COUNT(DISTINCT st.episode) FROM feedback f JOIN steps st ON st.run_id = f.run_id AND st.step = f.step
+        WHERE f.run_id = r.run_id AND f.guidance IS NOT NULL AND (conv.step IS NULL OR f.step <= conv.step)) AS demonstrations,
+       (SELECT COUNT(*) FROM feedback f
+        WHERE f.run_id = r.run_id AND f.reward IS NOT NULL AND (conv.step IS NULL OR f.step <= conv.step)) AS turns
+FROM runs r LEFT JOIN conv ON conv.run_id = r.run_id
+WHERE r.goal IS NOT NULL AND r.status = 'complete';
+
+DROP VIEW condition_measures;
+DROP VIEW measure_values;
+CREATE VIEW measure_values AS
+          SELECT run_id, experiment, condition, 'unique_states'        AS measure, unique_states        AS value FROM sessions
+UNION ALL SELECT run_id, experiment, condition, 'failures',                       failures                       FROM sessions
+UNION ALL SELECT run_id, experiment, condition, 'failures_before_goal',           failures_before_goal           FROM sessions
+UNION ALL SELECT run_id, experiment, condition, 'actions_to_goal',                actions_to_goal                FROM sessions WHERE actions_to_goal IS NOT NULL
+UNION ALL SELECT run_id, experiment, condition, 'actions',                        actions                        FROM sessions
+UNION ALL SELECT run_id, experiment, condition, 'test_actions',                   test_actions                   FROM sessions
+UNION ALL SELECT run_id, experiment, condition, 'demonstrations',                 demonstrations                 FROM workspace_sessions WHERE converged_step IS NOT NULL
+UNION ALL SELECT run_id, experiment, condition, 'turns',                          turns                          FROM workspace_sessions WHERE converged_step IS NOT NULL;
+
+CREATE VIEW condition_measures AS
+SELECT experiment, condition, measure,
+       COUNT(*) AS n,
+       AVG(value) AS mean,
+       (SUM(value * value) - SUM(value) * SUM(value) * 1.0 / COUNT(*)) / (COUNT(*) - 1) AS variance
+FROM measure_values
+GROUP BY experiment, condition, measure;

@@ -342,3 +342,62 @@ async fn a_second_learner_instance_takes_a_share_of_the_runs() {
         );
     }
 }
+
+/// Leonardo's dialog (the goal-hypothesis learner, the workspace teacher, refinement and
+/// marking wrong) across the four processes gives the in-memory session, beliefs included.
+#[tokio::test(flavor = "multi_thread")]
+async fn leos_task_learning_runs_across_processes_as_in_one() {
+    let dir = scratch("leo");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../deploy/experiments/workspace.toml"
+    ))
+    .unwrap()
+    .replace("teachers = 50", "teachers = 4");
+    let file = write(&dir, "ws.toml", &text);
+    let db = dir.join("ws.db");
+    let mut p = Proc::start(&[
+        "experiment",
+        file.to_str().unwrap(),
+        "--db",
+        db.to_str().unwrap(),
+        "--connect",
+        &free_endpoint(),
+    ]);
+    assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
+    assert!(
+        p.log().contains("# demonstrations"),
+        "compare shows the workspace measures: {}",
+        p.log()
+    );
+    let (_, runs) = plan::load(&text).unwrap();
+    let mut conn = open_db(&db).await;
+    for spec in &runs {
+        let mem = run_session(spec).unwrap();
+        assert_eq!(
+            steps(&mut conn, spec.run.as_str()).await,
+            memory_steps(&mem.record),
+            "steps of {}",
+            spec.run
+        );
+        let beliefs: Vec<(Option<String>, Option<f64>)> =
+            sqlx::query_as("SELECT belief, confidence FROM steps WHERE run_id = ? ORDER BY step")
+                .bind(spec.run.as_str())
+                .fetch_all(&mut conn)
+                .await
+                .unwrap();
+        let expected: Vec<(Option<String>, Option<f64>)> = mem
+            .record
+            .steps()
+            .into_iter()
+            .map(|s| {
+                (
+                    s.belief.as_ref().map(|b| b.0.clone()),
+                    s.belief.map(|b| b.1),
+                )
+            })
+            .collect();
+        assert_eq!(beliefs, expected, "beliefs of {}", spec.run);
+        assert!(expected.iter().any(|b| b.0.is_some()));
+    }
+}

@@ -194,6 +194,8 @@ pub struct Decision {
     pub credits: Vec<Credit>,
     /// When the decision was taken, µs on the learner's clock (0 in memory).
     pub decided_us: u64,
+    /// A task learner's best goal hypothesis after this decision, and its likelihood.
+    pub belief: Option<(String, f64)>,
 }
 
 /// One feedback event's reward, credited to one decision.

@@ -32,6 +32,12 @@ pub trait Model: Send + Sync {
     /// A human-readable description of `s`.
     fn render(&self, s: StateIndex) -> String;
 
+    /// The task's goal in words, for worlds whose goal is a parameter (Leo's workspace), so
+    /// that a learner's beliefs can be checked against it.
+    fn goal_description(&self) -> Option<String> {
+        None
+    }
+
     /// The available actions with their objects, as observations carry them.
     fn available_actions(&self, s: StateIndex) -> Vec<AvailableAction> {
         self.available(s)

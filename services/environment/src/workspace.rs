@@ -29,6 +29,25 @@ pub fn on(s: StateIndex, b: usize) -> bool {
     s.0 & (1 << b) != 0
 }
 
+/// A goal in words, the same for the learner's beliefs and the recorder: `1:on 2:- 3:off`.
+pub fn describe(goal: &Goal) -> String {
+    goal.iter()
+        .enumerate()
+        .map(|(b, g)| {
+            format!(
+                "{}:{}",
+                b + 1,
+                match g {
+                    Some(true) => "on",
+                    Some(false) => "off",
+                    None => "-",
+                }
+            )
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 /// Whether `s` meets `goal`.
 pub fn meets(s: StateIndex, goal: &Goal) -> bool {
     goal.iter()
@@ -39,7 +58,8 @@ pub fn meets(s: StateIndex, goal: &Goal) -> bool {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Workspace {
     pub task: usize,
-    /// The buttons' state an episode starts in (bits), `None`: all off.
+    /// The buttons' state an episode starts in (bits); 8: a different arrangement each
+    /// episode, drawn from the episode's seed among those where the task is not done.
     pub start: u32,
 }
 
@@ -48,7 +68,7 @@ impl Workspace {
         let mut r = p.reader("workspace");
         let w = Workspace {
             task: r.take_u32("task", 0, 0, TASKS.len() as u32 - 1)? as usize,
-            start: r.take_u32("start", 0, 0, (1 << BUTTONS) - 1)?,
+            start: r.take_u32("start", 8, 0, 1 << BUTTONS)?,
         };
         r.finish()?;
         Ok(w)
@@ -69,8 +89,17 @@ impl Model for Workspace {
     fn action_count(&self) -> u16 {
         BUTTONS as u16
     }
-    fn initial_state(&self, _seed: u64) -> StateIndex {
-        StateIndex(self.start)
+    fn initial_state(&self, seed: u64) -> StateIndex {
+        if self.start < 1 << BUTTONS {
+            return StateIndex(self.start);
+        }
+        let open: Vec<u32> = (0..1 << BUTTONS)
+            .filter(|s| !meets(StateIndex(*s), self.goal()))
+            .collect();
+        StateIndex(open[(tutelage_schemas::seed::mix64(seed) % open.len() as u64) as usize])
+    }
+    fn goal_description(&self) -> Option<String> {
+        Some(describe(self.goal()))
     }
     fn available(&self, _s: StateIndex) -> Vec<ActionId> {
         (0..BUTTONS as u16).map(ActionId).collect()
@@ -111,7 +140,8 @@ mod tests {
 
     #[test]
     fn buttons_toggle_and_tasks_are_conditions() {
-        let w = Workspace::from_params(&Params::new().with("task", 1.0)).unwrap();
+        let w =
+            Workspace::from_params(&Params::new().with("task", 1.0).with("start", 0.0)).unwrap();
         let s0 = w.initial_state(0);
         assert_eq!(w.render(s0), "button 1 off, button 2 off, button 3 off");
         let (s1, o, _) = w.transition(s0, ActionId(0));

@@ -42,6 +42,46 @@ pub struct Inbound {
 /// How many past actions a late reward can still be credited to.
 const HISTORY: usize = 64;
 
+/// A learner plugin, as the service and the in-memory runner hold it.
+pub trait Agent: Send {
+    /// Answers an observation (see [`LearnerCore::decide`]).
+    fn decide(
+        &mut self,
+        obs: &Observation,
+        feedback: &[Inbound],
+        now_us: u64,
+    ) -> Result<(Option<Decision>, Option<StrategyChanged>), LearnerError>;
+    /// Queues a strategy change for the next decision.
+    fn set_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError>;
+    /// The next observation expected.
+    fn next_step(&self) -> u64;
+}
+
+/// The learner registry: the run's `learner` plugin.
+pub fn make_agent(spec: &RunSpec) -> Result<Box<dyn Agent>, LearnerError> {
+    match spec.learner.name.as_str() {
+        "goal-hypothesis" => Ok(Box::new(crate::goal::GoalCore::new(spec)?)),
+        _ => Ok(Box::new(LearnerCore::new(spec)?)),
+    }
+}
+
+impl Agent for LearnerCore {
+    fn decide(
+        &mut self,
+        obs: &Observation,
+        feedback: &[Inbound],
+        now_us: u64,
+    ) -> Result<(Option<Decision>, Option<StrategyChanged>), LearnerError> {
+        LearnerCore::decide(self, obs, feedback, now_us)
+    }
+    fn set_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError> {
+        LearnerCore::set_strategy(self, spec)
+    }
+    fn next_step(&self) -> u64 {
+        LearnerCore::next_step(self)
+    }
+}
+
 pub struct LearnerCore {
     run: RunId,
     params: QParams,
@@ -253,6 +293,7 @@ impl LearnerCore {
             credited,
             credits,
             decided_us: now_us,
+            belief: None,
         };
         Ok((Some(decision), changed))
     }

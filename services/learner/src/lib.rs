@@ -7,11 +7,12 @@
 
 pub mod core;
 pub mod credit;
+pub mod goal;
 pub mod hypothesis;
 pub mod qtable;
 pub mod strategy;
 
-pub use crate::core::{Inbound, LearnerCore, LearnerError};
+pub use crate::core::{make_agent, Agent, Inbound, LearnerCore, LearnerError};
 pub use credit::{make_credit, CreditAssignment, CREDIT_RULES};
 pub use qtable::{QParams, QTable, Update};
 pub use strategy::{make_strategy, Choice, Cycle, FeedbackStrategy, STRATEGIES};

@@ -35,6 +35,8 @@ pub struct StepRow {
     /// When the learner took the decision (µs; 0 in memory). A timestamp: not part of
     /// what must be identical across runs.
     pub decided_us: u64,
+    /// A task learner's best hypothesis after the decision, with its likelihood.
+    pub belief: Option<(String, f64)>,
 }
 
 /// One feedback message, as received.
@@ -63,6 +65,7 @@ struct Partial {
     teacher_reward: Option<f64>,
     credited: Option<f64>,
     decided_us: u64,
+    belief: Option<(String, f64)>,
 }
 
 /// Sequence numbers seen from one publisher, to prove a run gap-free.
@@ -133,6 +136,7 @@ impl RunRecord {
         row.command = Some(d.command);
         row.strategy = d.strategy.clone();
         row.decided_us = d.decided_us;
+        row.belief = d.belief.clone();
         if d.step > 0 {
             if let Some(c) = d.credited {
                 self.rows.entry(d.step - 1).or_default().credited = Some(c);
@@ -274,6 +278,7 @@ impl RunRecord {
                     teacher_reward: r.teacher_reward,
                     credited: r.credited,
                     decided_us: r.decided_us,
+                    belief: r.belief.clone(),
                 })
             })
             .collect()

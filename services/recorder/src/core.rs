@@ -30,6 +30,8 @@ pub enum Row {
         spec: RunSpec,
         /// Which instance of each service plays it (`None` in memory).
         assignment: Option<tutelage_schemas::Assignment>,
+        /// The task's goal in words, for worlds whose goal is a parameter.
+        goal: Option<String>,
         started_us: u64,
     },
     Step {
@@ -133,6 +135,7 @@ impl RecorderCore {
         rows.push(Row::Run {
             spec: spec.clone(),
             assignment: assignment.cloned(),
+            goal: model.goal_description(),
             started_us: now_us,
         });
         self.done.remove(&spec.run);

@@ -127,10 +127,10 @@ impl Store for SqliteStore {
                     "INSERT OR REPLACE INTO runs (run_id, experiment, condition, strategy, strategy_params, environment, \
                      environment_params, learner, learner_params, teacher_model, teacher_params, teacher_index, seed, \
                      pacing, wait_ms, credit_rule, max_training_actions, max_test_actions, status, started_us, \
-                     environment_instance, learner_instance, teacher_instance, recorder_instance) ",
+                     environment_instance, learner_instance, teacher_instance, recorder_instance, goal) ",
                 );
                 q.push_values(chunk, |mut b, r| {
-                    let Row::Run { spec: s, assignment, started_us } = r else { unreachable!() };
+                    let Row::Run { spec: s, assignment, goal, started_us } = r else { unreachable!() };
                     let (pacing, wait) = match s.protocol.pacing {
                         Pacing::Lockstep => ("lockstep", None),
                         Pacing::RealTime { wait_ms } => ("realtime", Some(i64::from(wait_ms))),
@@ -158,14 +158,15 @@ impl Store for SqliteStore {
                         .push_bind(assignment.as_ref().map(|a| a.environment.clone()))
                         .push_bind(assignment.as_ref().map(|a| a.learner.clone()))
                         .push_bind(assignment.as_ref().map(|a| a.teacher.clone()))
-                        .push_bind(assignment.as_ref().map(|a| a.recorder.clone()));
+                        .push_bind(assignment.as_ref().map(|a| a.recorder.clone()))
+                        .push_bind(goal.clone());
                 });
                 q.build().execute(&mut *c).await?;
             }
             for chunk in steps.chunks(CHUNK) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR REPLACE INTO steps (run_id, step, phase, episode, state, action, action_name, chosen_by, \
-                     strategy, next_state, outcome, env_reward, credited, decided_us, request) ",
+                     strategy, next_state, outcome, env_reward, credited, decided_us, request, belief, confidence) ",
                 );
                 q.push_values(chunk, |mut b, r| {
                     let Row::Step { run, step: s, action_name } = r else { unreachable!() };
@@ -183,7 +184,9 @@ impl Store for SqliteStore {
                         .push_bind(s.env_reward)
                         .push_bind(s.credited)
                         .push_bind(s.decided_us as i64)
-                        .push_bind(s.request);
+                        .push_bind(s.request)
+                        .push_bind(s.belief.as_ref().map(|b| b.0.clone()))
+                        .push_bind(s.belief.as_ref().map(|b| b.1));
                 });
                 q.build().execute(&mut *c).await?;
             }

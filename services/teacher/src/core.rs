@@ -26,10 +26,21 @@ pub struct TeacherCore {
     rng: ChaCha8Rng,
     seq: u64,
     goals: u32,
+    /// Leo's workspace: the teacher of the dialog instead of the oracle.
+    workspace: Option<crate::workspace::Dialog>,
 }
 
 impl TeacherCore {
     pub fn new(spec: &RunSpec) -> Result<Self, ParamError> {
+        if spec.teacher.name == "workspace" {
+            let dialog = crate::workspace::Dialog::new(spec)?;
+            let mut core = TeacherCore::new(&RunSpec {
+                teacher: tutelage_schemas::PluginSpec::named("oracle"),
+                ..spec.clone()
+            })?;
+            core.workspace = Some(dialog);
+            return Ok(core);
+        }
         let params = TeacherParams::from_spec(&spec.teacher)?;
         let knowledge = Knowledge::of(&spec.environment)?;
         Ok(TeacherCore {
@@ -38,6 +49,7 @@ impl TeacherCore {
             rng: ChaCha8Rng::seed_from_u64(derive(spec.seed, "teacher")),
             seq: 0,
             goals: 0,
+            workspace: None,
         })
     }
 
@@ -49,6 +61,23 @@ impl TeacherCore {
     pub fn on_observation(&mut self, obs: &Observation) -> Option<Answer> {
         if !obs.expects_feedback() {
             return None;
+        }
+        if let Some(d) = &mut self.workspace {
+            let (reward, guidance, end_training) = d.answer(obs);
+            self.seq += 1;
+            return Some(Answer {
+                feedback: Feedback {
+                    run: self.run.clone(),
+                    seq: self.seq,
+                    step: obs.step,
+                    reward,
+                    guidance,
+                    end_training,
+                    source: FeedbackSource::Simulated,
+                    sent_at_us: 0,
+                },
+                delay: Duration::from_millis(300),
+            });
         }
         let reward = obs
             .transition

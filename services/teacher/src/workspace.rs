@@ -44,3 +44,77 @@ impl WorkspaceTeacher {
         meets(s, &self.goal)
     }
 }
+
+/// The workspace teacher in the dialog of the bus (see `tutelage_learner::goal`): it shows the
+/// steps when Leo asks to be shown, says "no" and leads the rest when he asks "was that right?"
+/// short of the goal, says "yes" when an episode ends with the task done, and ends training once
+/// Leo has done the task on his own `goals_to_finish` times in a row.
+pub struct Dialog {
+    teacher: WorkspaceTeacher,
+    goals_to_finish: u32,
+    demonstrated: bool,
+    leading: bool,
+    led_this_episode: bool,
+    unaided: u32,
+}
+
+impl Dialog {
+    pub fn new(
+        spec: &tutelage_schemas::RunSpec,
+    ) -> Result<Self, tutelage_schemas::spec::ParamError> {
+        let w = tutelage_environment::workspace::Workspace::from_params(&spec.environment.params)?;
+        let mut r = spec.teacher.params.reader("workspace");
+        let goals_to_finish = r.take_u32("goals_to_finish", 3, 1, 1000)?;
+        r.finish()?;
+        Ok(Dialog {
+            teacher: WorkspaceTeacher::new(
+                *w.goal(),
+                tutelage_schemas::seed::derive(spec.seed, "workspace-teacher"),
+            ),
+            goals_to_finish,
+            demonstrated: false,
+            leading: false,
+            led_this_episode: false,
+            unaided: 0,
+        })
+    }
+
+    /// (reward, guidance, end of training) for a training observation.
+    pub fn answer(
+        &mut self,
+        obs: &tutelage_schemas::Observation,
+    ) -> (Option<f64>, Option<tutelage_schemas::ObjectId>, bool) {
+        let mut reward = None;
+        if let Some(t) = obs
+            .transition
+            .filter(|t| t.outcome == tutelage_schemas::Outcome::Goal)
+        {
+            let _ = t;
+            reward = Some(1.0);
+            self.unaided = if self.led_this_episode {
+                0
+            } else {
+                self.unaided + 1
+            };
+            self.leading = false;
+            self.led_this_episode = false;
+        }
+        if obs.asking && !self.leading {
+            if self.demonstrated {
+                reward = Some(-1.0);
+            }
+            self.demonstrated = true;
+            self.leading = true;
+        }
+        let guidance = if self.leading {
+            self.led_this_episode = true;
+            self.teacher
+                .steps(obs.state)
+                .first()
+                .map(|a| tutelage_schemas::ObjectId(a.0 as u8))
+        } else {
+            None
+        };
+        (reward, guidance, self.unaided >= self.goals_to_finish)
+    }
+}

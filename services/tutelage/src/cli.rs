@@ -178,17 +178,6 @@ enum Command {
         #[arg(long, default_value = "export")]
         out: PathBuf,
     },
-    /// Leonardo's task learning in his workspace: refinement against none, per task.
-    Workspace {
-        /// Sessions per task and condition.
-        #[arg(long, default_value_t = 100)]
-        seeds: u32,
-        #[arg(long, default_value_t = 7)]
-        seed: u64,
-        /// Attempts after which a session that has not converged stops.
-        #[arg(long, default_value_t = 50)]
-        max_turns: u32,
-    },
     /// Benchmarks that start real processes and print their figures.
     Bench {
         #[command(subcommand)]
@@ -316,14 +305,6 @@ pub fn main() -> Result<()> {
             zenoh_config,
         } => runtime()?.block_on(study(file, listen, connect, db, client, zenoh_config)),
         Command::Teach { run, listen, bus } => runtime()?.block_on(teach(run, listen, bus)),
-        Command::Workspace {
-            seeds,
-            seed,
-            max_turns,
-        } => {
-            print!("{}", crate::leo::compare(seeds, seed, max_turns).1);
-            Ok(())
-        }
         Command::Compare {
             db,
             experiment,

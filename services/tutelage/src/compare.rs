@@ -19,6 +19,8 @@ pub const MEASURES: &[(&str, &str)] = &[
     ("actions_to_goal", "# actions to G"),
     ("actions", "# actions"),
     ("test_actions", "test: # actions"),
+    ("demonstrations", "# demonstrations"),
+    ("turns", "# feedback turns"),
 ];
 
 #[derive(Debug, thiserror::Error)]

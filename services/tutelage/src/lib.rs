@@ -8,7 +8,6 @@ pub mod cli;
 pub mod compare;
 pub mod export;
 pub mod gateway;
-pub mod leo;
 pub mod plan;
 pub mod plot;
 pub mod report;

@@ -28,7 +28,10 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             reason: "a human teacher needs real-time pacing: set [session] wait_ms".into(),
         });
     }
-    if e.teacher_model != "oracle" && e.teacher_model != crate::HUMAN {
+    if e.teacher_model != "oracle"
+        && e.teacher_model != crate::HUMAN
+        && e.teacher_model != "workspace"
+    {
         return Err(ExperimentError {
             line: e.lines.teacher,
             reason: format!(
@@ -45,8 +48,15 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             .set(name, *lo, *hi)
             .map_err(at(e.lines.teacher))?;
     }
-    let teachers = if e.teacher_model == crate::HUMAN {
-        vec![PluginSpec::named(crate::HUMAN); e.teachers as usize]
+    let teachers = if e.teacher_model == crate::HUMAN || e.teacher_model == "workspace" {
+        // Leo's workspace teacher: the population's ranges give its parameters (their low ends).
+        let mut t = PluginSpec::named(&e.teacher_model);
+        if e.teacher_model == "workspace" {
+            for (k, (lo, _)) in &e.population {
+                t = t.with(k, *lo);
+            }
+        }
+        vec![t; e.teachers as usize]
     } else {
         population
             .draw(e.teachers, e.seed)
@@ -76,8 +86,20 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             line: e.lines.environment,
             reason: err.to_string(),
         })?;
-        QParams::from_spec(&spec.learner).map_err(at(e.lines.learner))?;
-        make_strategy(&spec.strategy).map_err(|err| {
+        if spec.learner.name == "goal-hypothesis" {
+            tutelage_learner::make_agent(spec).map_err(|err| ExperimentError {
+                line: c.strategy_line,
+                reason: err.to_string(),
+            })?;
+        } else {
+            QParams::from_spec(&spec.learner).map_err(at(e.lines.learner))?;
+        }
+        let q_strategy = if spec.learner.name == "goal-hypothesis" {
+            Ok(())
+        } else {
+            make_strategy(&spec.strategy).map(|_| ())
+        };
+        q_strategy.map_err(|err| {
             let line = if matches!(err, ParamError::UnknownPlugin { .. }) {
                 c.strategy_line
             } else {

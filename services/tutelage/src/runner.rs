@@ -7,7 +7,7 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use tutelage_environment::{EnvError, EnvironmentCore};
-use tutelage_learner::{Inbound, LearnerCore, LearnerError};
+use tutelage_learner::{make_agent, Inbound, LearnerError};
 use tutelage_recorder::{measures, RunRecord};
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::Measures;
@@ -60,7 +60,7 @@ pub fn run_session_observed(
     let mut env = EnvironmentCore::new(spec)
         .map_err(|source| RunError::Environment { run: run(), source })?;
     let mut learner =
-        LearnerCore::new(spec).map_err(|source| RunError::Learner { run: run(), source })?;
+        make_agent(spec).map_err(|source| RunError::Learner { run: run(), source })?;
     let mut teacher =
         TeacherCore::new(spec).map_err(|source| RunError::Teacher { run: run(), source })?;
     let mut record = RunRecord::default();
@@ -278,6 +278,49 @@ mod tests {
             (mean - 0.698).abs() <= 0.05,
             "mean positive share {mean:.3} (sd {sd:.3})"
         );
+    }
+
+    /// Leo's sessions of `deploy/experiments/workspace.toml` on `task` under `strategy`: for
+    /// each, whether his best hypothesis ever was the true goal.
+    fn leo(task: usize, strategy: &str, teachers: u32) -> Vec<bool> {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../deploy/experiments/workspace.toml"
+        ))
+        .unwrap()
+        .replace("task = 2", &format!("task = {task}"));
+        let mut e = Experiment::parse(&text).unwrap();
+        e.teachers = teachers;
+        let goal = tutelage_environment::workspace::describe(
+            &tutelage_environment::workspace::TASKS[task].1,
+        );
+        plan::plan(&e)
+            .unwrap()
+            .iter()
+            .filter(|r| r.strategy.name == strategy)
+            .map(|r| {
+                run_session(r)
+                    .unwrap()
+                    .record
+                    .steps()
+                    .iter()
+                    .any(|s| s.belief.as_ref().is_some_and(|b| b.0 == goal))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn with_refinement_leo_learns_every_task() {
+        for task in 0..tutelage_environment::workspace::TASKS.len() {
+            assert!(leo(task, "refine", 40).iter().all(|c| *c), "task {task}");
+        }
+    }
+
+    #[test]
+    fn marking_wrong_alone_can_leave_leo_on_a_wrong_hypothesis_that_happens_to_succeed() {
+        let converged = leo(2, "mark-wrong", 50);
+        assert!(converged.iter().any(|c| !c), "every session converged");
+        assert!(converged.iter().filter(|c| **c).count() > 25);
     }
 
     #[test]

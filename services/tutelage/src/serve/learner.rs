@@ -1,4 +1,4 @@
-//! The learner service: one [`LearnerCore`] per run it plays.
+//! The learner service: one learner core (`make_agent`: Q-learning or Leo's goal learner) per run.
 //!
 //! Lockstep: decision `k` is taken once observation `k` and the simulated teacher's answer to
 //! it have both arrived, in whatever order. Real time: decision `k` is taken `wait_ms` after
@@ -11,7 +11,7 @@ use crate::bus::{now_us, shutdown_signal, Bus, BusError};
 use std::collections::{BTreeMap, HashMap};
 use tokio::time::{Duration, Instant};
 use tracing::{info, info_span, warn, Instrument};
-use tutelage_learner::{Inbound, LearnerCore};
+use tutelage_learner::{make_agent, Agent, Inbound};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
@@ -19,7 +19,7 @@ use tutelage_schemas::{
 };
 
 struct Live {
-    core: LearnerCore,
+    core: Box<dyn Agent>,
     experiment: String,
     condition: String,
     pacing: Pacing,
@@ -77,7 +77,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                     match msg.control {
                         Control::Start { spec, assignment } => {
                             if runs.start(&spec.run, &assignment, Service::Learner, &bus.instance) {
-                                match LearnerCore::new(&spec) {
+                                match make_agent(&spec) {
                                     Ok(core) => {
                                         live.insert(spec.run.clone(), Live {
                                             core,

@@ -1,0 +1,190 @@
+//! The goal-hypothesis learner as a learner plugin (`goal-hypothesis`), speaking the same
+//! messages as the Q-learner, so that Leo's dialog runs in one process or across four.
+//!
+//! The dialog, in messages: the teacher's guidance names the button to press (a demonstration
+//! step, or a step of a refinement); a decision that asks for guidance means "show me" (before
+//! any example) or "I am done — was that right?" (after executing the best hypothesis). The
+//! environment ends an episode when the task is done (standing in for the teacher's "that's
+//! it"): the change from the episode's start becomes an example when it was a demonstration, a
+//! success of Leo's own, or — with refinement — an attempt the teacher completed after a "no".
+//! The strategy names the interpretation of "no": `refine` (the completion is a new example) or
+//! `mark-wrong` (the hypothesis is only marked wrong). Every decision reports the best hypothesis.
+
+use crate::core::{Agent, Inbound, LearnerError};
+use crate::hypothesis::GoalLearner;
+use tutelage_environment::workspace::{describe, Goal};
+use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::{
+    ChosenBy, Command, Decision, Observation, Outcome, Phase, RunId, RunSpec, SessionStatus,
+    StateIndex, StrategyChanged,
+};
+
+pub const GOAL_STRATEGIES: &[&str] = &["refine", "mark-wrong"];
+
+pub struct GoalCore {
+    run: RunId,
+    learner: GoalLearner,
+    refinement: bool,
+    seq: u64,
+    next_step: u64,
+    episode: Option<u32>,
+    start: StateIndex,
+    /// The teacher guided a step of this episode.
+    led: bool,
+    /// The teacher said "no" in this episode.
+    negative: bool,
+    /// The hypothesis Leo is executing.
+    attempted: Option<Goal>,
+}
+
+fn strategy(spec: &PluginSpec) -> Result<bool, ParamError> {
+    spec.params.reader(&spec.name).finish()?;
+    match spec.name.as_str() {
+        "refine" => Ok(true),
+        "mark-wrong" => Ok(false),
+        other => Err(ParamError::UnknownPlugin {
+            kind: "goal strategy",
+            name: other.into(),
+            known: GOAL_STRATEGIES.join(", "),
+        }),
+    }
+}
+
+impl GoalCore {
+    pub fn new(spec: &RunSpec) -> Result<Self, LearnerError> {
+        spec.learner.params.reader("goal-hypothesis").finish()?;
+        Ok(GoalCore {
+            run: spec.run.clone(),
+            learner: GoalLearner::default(),
+            refinement: strategy(&spec.strategy)?,
+            seq: 0,
+            next_step: 0,
+            episode: None,
+            start: StateIndex(0),
+            led: false,
+            negative: false,
+            attempted: None,
+        })
+    }
+
+    fn name(&self) -> &'static str {
+        if self.refinement {
+            "refine"
+        } else {
+            "mark-wrong"
+        }
+    }
+}
+
+impl Agent for GoalCore {
+    fn next_step(&self) -> u64 {
+        self.next_step
+    }
+
+    fn set_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError> {
+        self.refinement = strategy(spec)?;
+        Ok(())
+    }
+
+    fn decide(
+        &mut self,
+        obs: &Observation,
+        feedback: &[Inbound],
+        now_us: u64,
+    ) -> Result<(Option<Decision>, Option<StrategyChanged>), LearnerError> {
+        if obs.step != self.next_step {
+            return Err(LearnerError::OutOfOrder {
+                expected: self.next_step,
+                got: obs.step,
+            });
+        }
+        self.next_step += 1;
+        if obs.phase == Phase::Training
+            && feedback
+                .iter()
+                .any(|f| f.feedback.reward.is_some_and(|r| r < 0.0))
+        {
+            self.negative = true;
+            if !self.refinement {
+                if let Some(h) = self.attempted.take() {
+                    self.learner.mark_wrong(&h);
+                }
+            }
+        }
+        if let Some(t) = obs
+            .transition
+            .filter(|t| t.phase == Phase::Training && t.outcome == Outcome::Goal)
+        {
+            let demonstration = self.learner.examples() == 0;
+            if demonstration || (self.negative && self.refinement) || (!self.negative && !self.led)
+            {
+                self.learner.add_example(self.start, t.to);
+            }
+        }
+        if self.episode != Some(obs.episode) {
+            self.episode = Some(obs.episode);
+            self.start = obs.state;
+            self.led = false;
+            self.negative = false;
+            self.attempted = None;
+        }
+        if matches!(obs.status, SessionStatus::Finished { .. }) {
+            return Ok((None, None));
+        }
+        let guidance = feedback.iter().rev().find_map(|f| f.feedback.guidance);
+        let end = feedback.iter().any(|f| f.feedback.end_training);
+        let best = self.learner.best();
+        let command = if end && obs.phase == Phase::Training {
+            Command::EndTraining
+        } else if let Some(a) = guidance.and_then(|o| obs.actions.iter().find(|a| a.involves(o))) {
+            self.led = true;
+            Command::Act {
+                action: a.id,
+                chosen_by: ChosenBy::Guidance,
+            }
+        } else {
+            match best {
+                None if obs.phase == Phase::Training => Command::AskGuidance,
+                None => Command::Act {
+                    action: obs.actions[0].id,
+                    chosen_by: ChosenBy::Greedy,
+                },
+                Some((h, _)) => {
+                    let by = if obs.phase == Phase::Test {
+                        ChosenBy::Greedy
+                    } else {
+                        ChosenBy::Policy
+                    };
+                    self.attempted = Some(h);
+                    match GoalLearner::plan(&h, obs.state).first() {
+                        Some(a) => Command::Act {
+                            action: *a,
+                            chosen_by: by,
+                        },
+                        None if obs.phase == Phase::Training => Command::AskGuidance,
+                        None => Command::Act {
+                            action: obs.actions[0].id,
+                            chosen_by: by,
+                        },
+                    }
+                }
+            }
+        };
+        self.seq += 1;
+        let belief = self.learner.best().map(|(h, p)| (describe(&h), p));
+        Ok((
+            Some(Decision {
+                run: self.run.clone(),
+                seq: self.seq,
+                step: obs.step,
+                command,
+                strategy: self.name().to_owned(),
+                credited: None,
+                credits: Vec::new(),
+                decided_us: now_us,
+                belief,
+            }),
+            None,
+        ))
+    }
+}
