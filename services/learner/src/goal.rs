@@ -188,3 +188,144 @@ impl Agent for GoalCore {
         ))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tutelage_environment::workspace::Workspace;
+    use tutelage_environment::Model;
+    use tutelage_schemas::spec::{Params, SessionProtocol};
+    use tutelage_schemas::{Feedback, FeedbackSource, ObjectId, Transition};
+
+    /// Plays one scripted dialog on "the first on, the others off" and returns Leo's beliefs.
+    fn dialog(strategy: &str) -> (GoalCore, Vec<Option<(String, f64)>>) {
+        let env = PluginSpec {
+            name: "workspace".into(),
+            params: Params::new().with("task", 1.0).with("start", 0.0),
+        };
+        let spec = RunSpec {
+            run: RunId::new("leo").unwrap(),
+            experiment: "e".into(),
+            condition: "c".into(),
+            seed: 1,
+            teacher_index: 0,
+            environment: env.clone(),
+            learner: PluginSpec::named("goal-hypothesis"),
+            strategy: PluginSpec::named(strategy),
+            teacher: PluginSpec::named("workspace"),
+            protocol: SessionProtocol::default(),
+        };
+        let w = Workspace::from_params(&env.params).unwrap();
+        let mut leo = GoalCore::new(&spec).unwrap();
+        let mut state = StateIndex(0b000);
+        let (mut step, mut episode) = (0, 0);
+        let mut beliefs = Vec::new();
+        // Each entry: (the teacher's reward, guidance) answering the observation; the world is
+        // reset to `reset` when an episode ends.
+        let script: &[(Option<f64>, Option<u8>, u32)] = &[
+            (None, None, 0),          // Leo asks to be shown
+            (None, Some(0), 0b110), // the teacher: press button 1 -> done; next: buttons 2 and 3 on
+            (Some(1.0), None, 0),   // yes. Leo executes his guess "button 1 on": presses 1...
+            (None, None, 0),        // ...and asks "was that right?"
+            (Some(-1.0), Some(1), 0), // no: press button 2
+            (None, Some(2), 0),     // press button 3 -> done: the refinement is complete
+            (Some(1.0), None, 0),
+        ];
+        let mut pending: Option<Transition> = None;
+        let mut asking = false;
+        for (reward, guidance, reset) in script {
+            let obs = Observation {
+                run: spec.run.clone(),
+                seq: step + 1,
+                step,
+                phase: Phase::Training,
+                episode,
+                state,
+                actions: w.available_actions(state),
+                undo: None,
+                transition: pending.take(),
+                status: SessionStatus::Running,
+                asking,
+            };
+            let fb = Feedback {
+                run: spec.run.clone(),
+                seq: step + 1,
+                step,
+                reward: *reward,
+                guidance: guidance.map(ObjectId),
+                end_training: false,
+                source: FeedbackSource::Simulated,
+                sent_at_us: 0,
+            };
+            let (d, _) = leo
+                .decide(
+                    &obs,
+                    &[Inbound {
+                        feedback: fb,
+                        received_us: 0,
+                    }],
+                    0,
+                )
+                .unwrap();
+            let d = d.unwrap();
+            beliefs.push(d.belief.clone());
+            step += 1;
+            asking = false;
+            match d.command {
+                Command::Act { action, .. } => {
+                    let (next, outcome, env_reward) = w.transition(state, action);
+                    pending = Some(Transition {
+                        phase: Phase::Training,
+                        from: state,
+                        action,
+                        to: next,
+                        env_reward,
+                        outcome,
+                    });
+                    state = next;
+                    if outcome == Outcome::Goal {
+                        episode += 1;
+                        state = StateIndex(*reset);
+                    }
+                }
+                Command::AskGuidance => asking = true,
+                Command::EndTraining => unreachable!(),
+            }
+        }
+        (leo, beliefs)
+    }
+
+    #[test]
+    fn a_negative_answer_with_refinement_ends_in_a_new_example_that_teaches_the_goal() {
+        let (leo, beliefs) = dialog("refine");
+        assert_eq!(
+            leo.learner.examples(),
+            2,
+            "the demonstration, and the refined attempt"
+        );
+        assert_eq!(
+            beliefs[2].as_ref().unwrap().0,
+            "1:on 2:- 3:-",
+            "after one example, the most general guess"
+        );
+        assert_eq!(
+            beliefs.last().unwrap().as_ref().unwrap(),
+            &("1:on 2:off 3:off".to_owned(), 1.0)
+        );
+    }
+
+    #[test]
+    fn without_refinement_the_negative_answer_only_marks_the_guess_wrong() {
+        let (leo, beliefs) = dialog("mark-wrong");
+        assert_eq!(
+            leo.learner.examples(),
+            1,
+            "the completed attempt is not an example"
+        );
+        assert_ne!(
+            beliefs.last().unwrap().as_ref().unwrap().0,
+            "1:on 2:- 3:-",
+            "the punished guess is gone"
+        );
+    }
+}
