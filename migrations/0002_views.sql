@@ -70,25 +70,6 @@ LEFT JOIN fb ON fb.run_id = r.run_id
 LEFT JOIN gd ON gd.run_id = r.run_id
 WHERE r.status = 'complete';
 
--- One row per session and measure (from the `sessions` table): the shape `tutelage compare`
--- reads. A session that never reached the goal has no 'actions_to_goal' row.
-CREATE VIEW measure_values AS
-          SELECT run_id, experiment, condition, 'unique_states'        AS measure, unique_states        AS value FROM sessions
-UNION ALL SELECT run_id, experiment, condition, 'failures',                       failures                       FROM sessions
-UNION ALL SELECT run_id, experiment, condition, 'failures_before_goal',           failures_before_goal           FROM sessions
-UNION ALL SELECT run_id, experiment, condition, 'actions_to_goal',                actions_to_goal                FROM sessions WHERE actions_to_goal IS NOT NULL
-UNION ALL SELECT run_id, experiment, condition, 'actions',                        actions                        FROM sessions
-UNION ALL SELECT run_id, experiment, condition, 'test_actions',                   test_actions                   FROM sessions;
-
--- Per condition and measure: the count, the mean and the sample variance (sd = its square root).
-CREATE VIEW condition_measures AS
-SELECT experiment, condition, measure,
-       COUNT(*) AS n,
-       AVG(value) AS mean,
-       (SUM(value * value) - SUM(value) * SUM(value) * 1.0 / COUNT(*)) / (COUNT(*) - 1) AS variance
-FROM measure_values
-GROUP BY experiment, condition, measure;
-
 -- Leonardo's task learning: per complete session in a world with a goal parameter, the step at
 -- which the learner's best hypothesis first was the true goal, and what it took to get there:
 -- demonstrations (episodes in which the teacher guided: the first teaching and every
@@ -108,8 +89,9 @@ SELECT r.run_id, r.experiment, r.condition, r.goal, conv.step AS converged_step,
 FROM runs r LEFT JOIN conv ON conv.run_id = r.run_id
 WHERE r.goal IS NOT NULL AND r.status = 'complete';
 
-DROP VIEW condition_measures;
-DROP VIEW measure_values;
+-- One row per session and measure: the kitchen's measures from the `sessions` table, Leo's from
+-- `workspace_sessions` (converged sessions only): the shape `tutelage compare` reads. A session
+-- that never reached the goal has no 'actions_to_goal' row.
 CREATE VIEW measure_values AS
           SELECT run_id, experiment, condition, 'unique_states'        AS measure, unique_states        AS value FROM sessions
 UNION ALL SELECT run_id, experiment, condition, 'failures',                       failures                       FROM sessions
@@ -120,6 +102,7 @@ UNION ALL SELECT run_id, experiment, condition, 'test_actions',                 
 UNION ALL SELECT run_id, experiment, condition, 'demonstrations',                 demonstrations                 FROM workspace_sessions WHERE converged_step IS NOT NULL
 UNION ALL SELECT run_id, experiment, condition, 'turns',                          turns                          FROM workspace_sessions WHERE converged_step IS NOT NULL;
 
+-- Per condition and measure: the count, the mean and the sample variance (sd = its square root).
 CREATE VIEW condition_measures AS
 SELECT experiment, condition, measure,
        COUNT(*) AS n,

@@ -64,20 +64,13 @@ impl TeacherCore {
         }
         if let Some(d) = &mut self.workspace {
             let (reward, guidance, end_training) = d.answer(obs);
-            self.seq += 1;
-            return Some(Answer {
-                feedback: Feedback {
-                    run: self.run.clone(),
-                    seq: self.seq,
-                    step: obs.step,
-                    reward,
-                    guidance,
-                    end_training,
-                    source: FeedbackSource::Simulated,
-                    sent_at_us: 0,
-                },
-                delay: Duration::from_millis(300),
-            });
+            return Some(self.answer(
+                obs,
+                reward,
+                guidance,
+                end_training,
+                Duration::from_millis(300),
+            ));
         }
         let reward = obs
             .transition
@@ -95,8 +88,20 @@ impl TeacherCore {
             self.teacher.guidance(obs, &mut self.rng)
         };
         let delay = self.teacher.delay(&mut self.rng);
+        Some(self.answer(obs, reward, guidance, end_training, delay))
+    }
+
+    /// The next feedback message of this teacher, answering `obs`.
+    fn answer(
+        &mut self,
+        obs: &Observation,
+        reward: Option<f64>,
+        guidance: Option<tutelage_schemas::ObjectId>,
+        end_training: bool,
+        delay: Duration,
+    ) -> Answer {
         self.seq += 1;
-        Some(Answer {
+        Answer {
             feedback: Feedback {
                 run: self.run.clone(),
                 seq: self.seq,
@@ -108,6 +113,6 @@ impl TeacherCore {
                 sent_at_us: 0,
             },
             delay,
-        })
+        }
     }
 }
