@@ -54,7 +54,12 @@ impl Topic {
 
 /// The key of one run's topic: `tutelage/run/{run}/{topic}`.
 pub fn run(run: &RunId, topic: Topic) -> String {
-    format!("{ROOT}/run/{run}/{}", topic.as_str())
+    format!("{}{}", run_prefix(run), topic.as_str())
+}
+
+/// The prefix of every key of one run: `tutelage/run/{run}/`.
+pub fn run_prefix(run: &RunId) -> String {
+    format!("{ROOT}/run/{run}/")
 }
 
 /// The topic across all runs: `tutelage/run/*/{topic}`.

@@ -59,122 +59,362 @@ pub async fn pong(connect: String) -> Result<()> {
     Ok(())
 }
 
-async fn ping_pong(rounds: usize) -> Result<Duration> {
+const RELAY: &str = "tutelage/bench/relay";
+
+/// A role of the bare relay: a step's message pattern without the services' work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RelayRole {
+    /// Answers each observation with feedback.
+    Teacher,
+    /// Answers when it holds both the observation and the feedback of a step.
+    Learner,
+    /// Takes everything off its channel every 5 ms, as the recorder does.
+    Recorder,
+}
+
+fn relay_key(topic: &str) -> String {
+    format!("{RELAY}/{topic}")
+}
+
+fn seq_of(raw: &crate::bus::Raw) -> u64 {
+    raw.payload
+        .get(..8)
+        .map_or(0, |b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+}
+
+fn relay_payload(seq: u64) -> Vec<u8> {
+    let mut p = seq.to_le_bytes().to_vec();
+    p.resize(64, 0);
+    p
+}
+
+async fn token(bus: &Bus, key: String) -> Result<zenoh::liveliness::LivelinessToken> {
+    bus.session
+        .liveliness()
+        .declare_token(key)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+/// One role of the bare relay, in its own process (started by `bench bus`).
+pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Result<()> {
+    let bus = Bus::open(
+        &BusOptions {
+            connect,
+            listen: vec![listen],
+            ..Default::default()
+        },
+        "relay",
+    )
+    .await?;
+    let ready = format!("{RELAY}/ready/{role:?}");
+    match role {
+        RelayRole::Teacher => {
+            let (_s, mut obs) = bus.subscribe(&relay_key("obs")).await?;
+            let _t = token(&bus, ready).await?;
+            while let Some(raw) = obs.recv().await {
+                bus.put_raw(&relay_key("feedback"), relay_payload(seq_of(&raw)))
+                    .await?;
+            }
+        }
+        RelayRole::Learner => {
+            let (_o, mut obs) = bus.subscribe(&relay_key("obs")).await?;
+            let (_f, mut fb) = bus.subscribe(&relay_key("feedback")).await?;
+            let _t = token(&bus, ready).await?;
+            let (mut o, mut f) = (None, None);
+            loop {
+                tokio::select! {
+                    Some(raw) = obs.recv() => o = Some(seq_of(&raw)),
+                    Some(raw) = fb.recv() => f = Some(seq_of(&raw)),
+                    else => break,
+                }
+                if o.is_some() && o == f {
+                    bus.put_raw(
+                        &relay_key("decision"),
+                        relay_payload(o.take().expect("some")),
+                    )
+                    .await?;
+                }
+            }
+        }
+        RelayRole::Recorder => {
+            let (_s, mut all) = bus.subscribe(&format!("{RELAY}/**")).await?;
+            let _t = token(&bus, ready).await?;
+            let mut tick = tokio::time::interval(Duration::from_millis(5));
+            let mut seen = 0u64;
+            loop {
+                tick.tick().await;
+                while all.try_recv().is_ok() {
+                    seen += 1;
+                }
+                std::hint::black_box(seen);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A bus that listens on a free loopback port (returned too), for the children to connect to.
+async fn hub_bus(name: &'static str) -> Result<(Bus, String)> {
     let hub = free_loopback_endpoint()?;
     let bus = Bus::open(
         &BusOptions {
             listen: vec![hub.clone()],
             ..Default::default()
         },
-        "ping",
+        name,
     )
     .await?;
-    let mut child = Command::new(exe())
-        .args(["bench", "pong", "--connect", &hub])
-        .kill_on_drop(true)
-        .spawn()?;
-    let (_s, mut rx) = bus.subscribe(PONG).await?;
+    Ok((bus, hub))
+}
+
+/// Waits until `n` liveliness tokens match `key`: the children are up.
+async fn wait_tokens(bus: &Bus, key: &str, n: usize) -> Result<()> {
     let t0 = Instant::now();
     loop {
         let r = bus
             .session
             .liveliness()
-            .get("tutelage/bench/pong-ready")
+            .get(key)
             .timeout(Duration::from_millis(300))
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        if r.recv_async().await.is_ok() {
-            break;
+        let mut seen = 0;
+        while r.recv_async().await.is_ok() {
+            seen += 1;
+        }
+        if seen >= n {
+            return Ok(());
         }
         anyhow::ensure!(
             t0.elapsed() < Duration::from_secs(20),
-            "the pong process did not come up"
+            "the benchmark's processes did not come up ({key})"
         );
     }
-    let payload = vec![7u8; 64];
-    let mut rtts = Vec::with_capacity(rounds);
-    for i in 0..rounds + 200 {
-        let t = Instant::now();
-        bus.session
-            .put(PING, payload.clone())
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .express(true)
-            .await
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        tokio::time::timeout(Duration::from_secs(5), rx.recv())
-            .await
-            .context("no pong")?;
-        if i >= 200 {
-            rtts.push(t.elapsed());
+}
+
+/// The bare relay: this process plays the environment; three children play the rest.
+struct Relay {
+    bus: Bus,
+    decisions: tokio::sync::mpsc::UnboundedReceiver<crate::bus::Raw>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+    _children: Vec<tokio::process::Child>,
+    seq: u64,
+}
+
+impl Relay {
+    async fn start() -> Result<Relay> {
+        let (bus, hub) = hub_bus("relay-environment").await?;
+        let (sub, decisions) = bus.subscribe(&relay_key("decision")).await?;
+        let mut earlier = vec![hub];
+        let mut children = Vec::new();
+        for role in ["recorder", "teacher", "learner"] {
+            let listen = free_loopback_endpoint()?;
+            let mut cmd = Command::new(exe());
+            cmd.args(["bench", "relay", "--role", role, "--listen", &listen]);
+            for e in &earlier {
+                cmd.args(["--connect", e]);
+            }
+            children.push(cmd.kill_on_drop(true).spawn()?);
+            crate::up::wait_listening(&listen, Duration::from_secs(20)).await;
+            earlier.push(listen);
         }
+        wait_tokens(&bus, &format!("{RELAY}/ready/*"), 3).await?;
+        let mut relay = Relay {
+            bus,
+            decisions,
+            _sub: sub,
+            _children: children,
+            seq: 0,
+        };
+        relay.mean_step(200).await?;
+        Ok(relay)
     }
-    let _ = child.kill().await;
-    rtts.sort();
-    Ok(rtts.iter().sum::<Duration>() / rtts.len() as u32)
+
+    /// The mean time of `steps` steps: observation, feedback, decision.
+    async fn mean_step(&mut self, steps: u32) -> Result<Duration> {
+        let t0 = Instant::now();
+        for _ in 0..steps {
+            self.seq += 1;
+            self.bus
+                .put_raw(&relay_key("obs"), relay_payload(self.seq))
+                .await?;
+            loop {
+                let raw = tokio::time::timeout(Duration::from_secs(5), self.decisions.recv())
+                    .await
+                    .context("no decision from the relay")?
+                    .context("relay closed")?;
+                if seq_of(&raw) == self.seq {
+                    break;
+                }
+            }
+        }
+        Ok(t0.elapsed() / steps)
+    }
 }
 
-/// One lockstep run across the four services; returns (steps, seconds).
-async fn services_run(actions: u32, dir: &Path) -> Result<(u64, f64)> {
-    let text = bench_experiment("benchbus", 1, actions);
-    let (_, runs) = plan::load(&text)?;
-    let services = Services::spawn(None, &dir.join("bench-bus.db"), true).await?;
-    let bus = Bus::open(
-        &BusOptions {
-            connect: vec![services.hub.clone()],
-            listen: vec![free_loopback_endpoint()?],
-            ..Default::default()
-        },
-        "bench",
-    )
-    .await?;
-    services
-        .wait_ready(&bus.session, Duration::from_secs(30))
+/// The ping side: the bus it measures on and the pong process it talks to.
+struct PingPong {
+    bus: Bus,
+    rx: tokio::sync::mpsc::UnboundedReceiver<crate::bus::Raw>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+    _child: tokio::process::Child,
+}
+
+impl PingPong {
+    async fn start() -> Result<PingPong> {
+        let (bus, hub) = hub_bus("ping").await?;
+        let child = Command::new(exe())
+            .args(["bench", "pong", "--connect", &hub])
+            .kill_on_drop(true)
+            .spawn()?;
+        let (sub, rx) = bus.subscribe(PONG).await?;
+        wait_tokens(&bus, "tutelage/bench/pong-ready", 1).await?;
+        let mut p = PingPong {
+            bus,
+            rx,
+            _sub: sub,
+            _child: child,
+        };
+        p.mean_rtt(200).await?;
+        Ok(p)
+    }
+
+    /// The mean round trip of `rounds` pings of 64 bytes.
+    async fn mean_rtt(&mut self, rounds: u32) -> Result<Duration> {
+        let payload = vec![7u8; 64];
+        let t0 = Instant::now();
+        for _ in 0..rounds {
+            self.bus
+                .session
+                .put(PING, payload.clone())
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .express(true)
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            tokio::time::timeout(Duration::from_secs(5), self.rx.recv())
+                .await
+                .context("no pong")?;
+        }
+        Ok(t0.elapsed() / rounds)
+    }
+}
+
+/// The four services and a submitter connected to them, for lockstep runs one at a time.
+struct Lockstep {
+    services: Services,
+    bus: Bus,
+    runs: Vec<RunSpec>,
+    played: u32,
+}
+
+impl Lockstep {
+    async fn start(actions: u32, dir: &Path) -> Result<Lockstep> {
+        let (_, runs) = plan::load(&bench_experiment("benchbus", 1, actions))?;
+        let services = Services::spawn(None, &dir.join("bench-bus.db"), true).await?;
+        let bus = Bus::open(
+            &BusOptions {
+                connect: vec![services.hub.clone()],
+                listen: vec![free_loopback_endpoint()?],
+                ..Default::default()
+            },
+            "bench",
+        )
         .await?;
-    // A warm-up run, then the measured one.
-    crate::submit::run_all(&bus, &runs, 1, false, Duration::from_secs(60)).await?;
-    let mut again = runs[0].clone();
-    again.run = tutelage_schemas::RunId::new("benchbus.undo.t000.again")?;
-    let t0 = Instant::now();
-    let done = crate::submit::run_all(&bus, &[again], 1, false, Duration::from_secs(60)).await?;
-    let secs = t0.elapsed().as_secs_f64();
-    services.stop().await;
-    let m = done[0].1;
-    Ok((u64::from(m.actions + m.test_actions) + 1, secs))
+        services
+            .wait_ready(&bus.session, Duration::from_secs(30))
+            .await?;
+        Ok(Lockstep {
+            services,
+            bus,
+            runs,
+            played: 0,
+        })
+    }
+
+    /// Plays one run to the recorder's "complete"; returns (steps, seconds).
+    async fn run(&mut self) -> Result<(u64, f64)> {
+        let mut spec = self.runs[0].clone();
+        spec.run = tutelage_schemas::RunId::new(format!("benchbus.undo.t000.n{}", self.played))?;
+        self.played += 1;
+        let t0 = Instant::now();
+        let done =
+            crate::submit::run_all(&self.bus, &[spec], 1, false, Duration::from_secs(120)).await?;
+        let secs = t0.elapsed().as_secs_f64();
+        let m = done[0].1;
+        Ok((u64::from(m.actions + m.test_actions) + 1, secs))
+    }
 }
 
-pub async fn bus(actions: u32) -> Result<()> {
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// `rounds` times in turn: 2,000 ping-pongs, then one lockstep run of `actions` training
+/// actions. The machines are noisy; interleaving lets both see the same noise, and the medians
+/// are what is compared.
+pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     let dir = std::env::temp_dir().join(format!("tutelage-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let rtt = ping_pong(5000).await?;
-    let (steps, secs) = services_run(actions, &dir).await?;
+    let mut ping = PingPong::start().await?;
+    let mut relay = Relay::start().await?;
+    let mut lockstep = Lockstep::start(actions, &dir).await?;
+    lockstep.run().await?; // warm-up
+    println!("bench bus: {rounds} rounds of (2000 zenoh ping-pongs, 2000 bare relay steps, one lockstep run of {actions} training actions)");
+    println!(
+        "  round   ping-pong RTT   1.5 RTT   bare relay step   services step   services' overhead"
+    );
+    let (mut rtts, mut relays, mut steps_us, mut overheads) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for round in 1..=rounds {
+        let rtt = ping.mean_rtt(2000).await?.as_secs_f64() * 1e6;
+        let bare = relay.mean_step(2000).await?.as_secs_f64() * 1e6;
+        let (steps, secs) = lockstep.run().await?;
+        let per_step = secs / steps as f64 * 1e6;
+        // A lockstep step is three one-way hops: observation to the teacher, feedback to the
+        // learner, decision to the environment: 1.5 round trips.
+        let overhead = (per_step / (1.5 * rtt) - 1.0) * 100.0;
+        println!(
+            "  {round:>5}   {rtt:>10.1} µs  {:>6.1} µs   {bare:>12.1} µs   {per_step:>10.1} µs   {overhead:>+10.0}%",
+            1.5 * rtt
+        );
+        rtts.push(rtt);
+        relays.push(bare);
+        steps_us.push(per_step);
+        overheads.push(overhead);
+    }
+    drop(relay);
+    lockstep.services.stop().await;
     let (_, runs) = plan::load(&bench_experiment("benchbus", 1, actions))?;
     let t0 = Instant::now();
     let mem = run_session(&runs[0])?;
     let mem_secs = t0.elapsed().as_secs_f64();
     let mem_steps = mem.record.steps().len() as f64;
-    let per_step = secs / steps as f64;
-    // A lockstep step is three one-way hops: observation to the teacher, feedback to the
-    // learner, decision to the environment: 1.5 round trips.
-    let floor = 1.5 * rtt.as_secs_f64();
-    println!("bench bus (one run, {actions} training actions, lockstep)");
-    println!(
-        "  zenoh ping-pong, 2 processes, 64 B, express:  round trip {:.1} µs",
-        rtt.as_secs_f64() * 1e6
-    );
+    let (rtt, per_step) = (median(rtts), median(steps_us));
+    println!("medians:");
+    println!("  zenoh ping-pong, 2 processes, 64 B, express:  round trip {rtt:.1} µs");
     println!(
         "  transport limit for a step (1.5 round trips): {:.1} µs = {:.0} steps/s",
-        floor * 1e6,
-        1.0 / floor
+        1.5 * rtt,
+        1e6 / (1.5 * rtt)
     );
-    println!("  four service processes over zenoh:            {:.1} µs per step = {:.0} steps/s ({steps} steps in {secs:.2} s)", per_step * 1e6, steps as f64 / secs);
+    println!(
+        "  bare relay (a step's messages, 4 processes, no work): {:.1} µs per step",
+        median(relays)
+    );
+    println!(
+        "  four service processes over zenoh:            {per_step:.1} µs per step = {:.0} steps/s",
+        1e6 / per_step
+    );
     println!(
         "  in-memory runner:                             {:.2} µs per step = {:.0} steps/s",
         mem_secs / mem_steps * 1e6,
         mem_steps / mem_secs
     );
     println!(
-        "  services' overhead on the transport's round trips: {:+.0}% (target: at most +25%)",
-        (per_step / floor - 1.0) * 100.0
+        "  services' overhead on the transport's round trips: {:+.0}% (median of the rounds; target: at most +25%)",
+        median(overheads)
     );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())

@@ -16,8 +16,9 @@ use tutelage_schemas::codec::{self, Format};
 use tutelage_schemas::validate::{Invalid, Validate};
 use tutelage_schemas::{keys, Service};
 use zenoh::bytes::Encoding;
+use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
-use zenoh::Session;
+use zenoh::{Session, Wait};
 
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
@@ -105,6 +106,9 @@ pub struct Raw {
     pub key: String,
     pub payload: Vec<u8>,
     pub format: Format,
+    /// When the callback took it (µs since the epoch): a service may take messages off its
+    /// channel in batches, and the recorder stores this as the feedback's received time.
+    pub received_us: u64,
 }
 
 /// A service's connection to the bus.
@@ -115,6 +119,10 @@ pub struct Bus {
     pub instance: String,
     rejected: Arc<AtomicU64>,
     by_reason: Arc<std::sync::Mutex<HashMap<String, u64>>>,
+    /// A declared publisher per key this instance publishes on. A declared key is sent as a
+    /// number and its route is computed once; `session.put` on a string computes the route of
+    /// every message again, in the sender and in every receiver.
+    publishers: Arc<std::sync::Mutex<HashMap<String, Arc<Publisher<'static>>>>>,
 }
 
 impl Bus {
@@ -127,18 +135,47 @@ impl Bus {
             instance,
             rejected: Arc::default(),
             by_reason: Arc::default(),
+            publishers: Arc::default(),
         })
     }
 
     /// Publishes a message in the binary wire format. `Block`: a full queue waits, never drops.
     pub async fn put<T: serde::Serialize>(&self, key: &str, msg: &T) -> Result<(), BusError> {
-        self.session
-            .put(key, codec::encode(msg))
-            .encoding(Encoding::APPLICATION_OCTET_STREAM)
-            .congestion_control(CongestionControl::Block)
-            .express(true)
-            .await?;
+        let publisher = self.publisher(key)?;
+        publisher.put(codec::encode(msg)).await?;
         Ok(())
+    }
+
+    /// Publishes bytes as they are (the benchmarks' payloads).
+    pub async fn put_raw(&self, key: &str, bytes: Vec<u8>) -> Result<(), BusError> {
+        self.publisher(key)?.put(bytes).await?;
+        Ok(())
+    }
+
+    fn publisher(&self, key: &str) -> Result<Arc<Publisher<'static>>, BusError> {
+        let mut all = self.publishers.lock().unwrap();
+        if let Some(p) = all.get(key) {
+            return Ok(p.clone());
+        }
+        let p = Arc::new(
+            self.session
+                .declare_publisher(key.to_owned())
+                .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                .congestion_control(CongestionControl::Block)
+                .express(true)
+                .wait()?,
+        );
+        all.insert(key.to_owned(), p.clone());
+        Ok(p)
+    }
+
+    /// Drops the publishers of a run that is over here.
+    pub fn forget(&self, run: &tutelage_schemas::RunId) {
+        let prefix = keys::run_prefix(run);
+        self.publishers
+            .lock()
+            .unwrap()
+            .retain(|k, _| !k.starts_with(&prefix));
     }
 
     /// Subscribes to `key_expr`; samples arrive on the returned channel.
@@ -164,6 +201,7 @@ impl Bus {
                     key: sample.key_expr().as_str().to_owned(),
                     payload: sample.payload().to_bytes().into_owned(),
                     format,
+                    received_us: now_us(),
                 });
             })
             .await?;

@@ -199,8 +199,12 @@ enum Command {
 enum BenchCommand {
     /// Steps per second of one lockstep run across processes, in memory, and the transport's limit.
     Bus {
+        /// Training actions of each lockstep run.
         #[arg(long, default_value_t = 5000)]
         actions: u32,
+        /// Rounds of (ping-pongs, one run); the medians are compared.
+        #[arg(long, default_value_t = 5)]
+        rounds: u32,
     },
     /// Recorder ingest under concurrent runs, against a plain multi-row insert.
     Recorder {
@@ -219,6 +223,16 @@ enum BenchCommand {
     Pong {
         #[arg(long)]
         connect: String,
+    },
+    /// One role of the bare relay (started by `bench bus`).
+    #[command(hide = true)]
+    Relay {
+        #[arg(long, value_enum)]
+        role: crate::bench::RelayRole,
+        #[arg(long)]
+        connect: Vec<String>,
+        #[arg(long)]
+        listen: String,
     },
 }
 
@@ -347,11 +361,16 @@ pub fn main() -> Result<()> {
         }),
         Command::Bench { what } => runtime()?.block_on(async move {
             match what {
-                BenchCommand::Bus { actions } => crate::bench::bus(actions).await,
+                BenchCommand::Bus { actions, rounds } => crate::bench::bus(actions, rounds).await,
                 BenchCommand::Recorder { runs, actions } => {
                     crate::bench::recorder(runs, actions).await
                 }
                 BenchCommand::Pong { connect } => crate::bench::pong(connect).await,
+                BenchCommand::Relay {
+                    role,
+                    connect,
+                    listen,
+                } => crate::bench::relay(role, connect, listen).await,
                 BenchCommand::Compare { sessions } => crate::bench::compare(sessions).await,
             }
         }),

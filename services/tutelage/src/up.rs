@@ -1,8 +1,9 @@
 //! Starting the four services as separate processes on one machine.
 //!
-//! The recorder listens on the hub endpoint; the others connect to it and listen on a
-//! loopback port of their own, so that Zenoh's gossip lets every peer reach every other
-//! directly. Each child's log lines are printed with its name in front.
+//! The recorder listens on the hub endpoint; the others listen on a loopback port of their own
+//! and connect to every service started before them, so every peer reaches every other
+//! directly (Zenoh's gossip adds whoever joins later, such as `tutelage experiment`). Each
+//! child's log lines are printed with its name in front.
 
 use crate::bus::{discover, free_loopback_endpoint, BusError};
 use std::path::{Path, PathBuf};
@@ -45,6 +46,9 @@ impl Services {
             None => free_loopback_endpoint()?,
         };
         let mut children = Vec::new();
+        // Each connects to every one started before it: the mesh is complete from the start,
+        // and no message waits for gossip or takes a detour through a third peer.
+        let mut earlier: Vec<String> = Vec::new();
         for service in [
             Service::Recorder,
             Service::Environment,
@@ -54,10 +58,17 @@ impl Services {
             let name = service.as_str();
             let mut cmd = Command::new(exe());
             cmd.arg(name);
-            if service == Service::Recorder {
-                cmd.args(["--listen", &hub]).arg("--db").arg(db);
+            let listen = if service == Service::Recorder {
+                hub.clone()
             } else {
-                cmd.args(["--connect", &hub, "--listen", &free_loopback_endpoint()?]);
+                free_loopback_endpoint()?
+            };
+            cmd.args(["--listen", &listen]);
+            for e in &earlier {
+                cmd.args(["--connect", e]);
+            }
+            if service == Service::Recorder {
+                cmd.arg("--db").arg(db);
             }
             if quiet && std::env::var_os("RUST_LOG").is_none() {
                 cmd.env("RUST_LOG", "warn,zenoh=error");
@@ -93,10 +104,9 @@ impl Services {
                 });
             }
             children.push((name, child));
-            if service == Service::Recorder {
-                // The hub must be listening before the others try to connect.
-                wait_listening(&hub, Duration::from_secs(20)).await;
-            }
+            // Each must be listening before the next tries to connect to it.
+            wait_listening(&listen, Duration::from_secs(20)).await;
+            earlier.push(listen);
         }
         Ok(Services {
             children,

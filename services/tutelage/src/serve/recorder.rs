@@ -35,18 +35,25 @@ const BATCH: usize = 5_000;
 /// cost more CPU than the messages themselves.
 const GATHER: Duration = Duration::from_millis(20);
 
+/// How often the inbound messages are taken off their channel, all at once. The recorder is
+/// off every step's critical path; waking it for each message would take a core's share from
+/// the services that are on it (on two cores, a third of a step's time went to such wake-ups).
+const DRAIN: Duration = Duration::from_millis(5);
+
 /// Writes rows as they come, in batches, until the channel closes; then closes the database.
+/// After the first rows of a batch it sleeps for [`GATHER`] and then takes whatever has
+/// arrived: a task that woke for every message would spend more on waking than on writing.
 pub async fn writer(
     mut store: SqliteStore,
     mut rx: mpsc::UnboundedReceiver<Vec<Row>>,
 ) -> Result<u64, StoreError> {
     let mut written = 0u64;
     while let Some(mut batch) = rx.recv().await {
-        let deadline = tokio::time::Instant::now() + GATHER;
+        tokio::time::sleep(GATHER).await;
         while batch.len() < BATCH {
-            match tokio::time::timeout_at(deadline, rx.recv()).await {
-                Ok(Some(more)) => batch.extend(more),
-                Ok(None) | Err(_) => break,
+            match rx.try_recv() {
+                Ok(more) => batch.extend(more),
+                Err(_) => break,
             }
         }
         written += batch.len() as u64;
@@ -77,6 +84,8 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
         let mut core = RecorderCore::new();
         let mut runs = Runs::default();
         let mut tick = tokio::time::interval(Duration::from_millis(50));
+        let mut drain = tokio::time::interval(DRAIN);
+        drain.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let stop = shutdown_signal();
         tokio::pin!(stop);
         loop {
@@ -104,52 +113,23 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                         let _ = q.reply(key, codec::encode(&s)).await;
                     }
                 }
-                Some(raw) = inbound.recv() => {
-                    let Some((run, topic)) = keys::parse_run_key(&raw.key) else { continue };
-                    let Ok(run) = RunId::new(run) else { continue };
-                    let now = now_us();
-                    let rows = match topic {
-                        Topic::Control => {
-                            let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
-                            if let Control::Start { spec, assignment } = msg.control {
-                                if runs.start(&spec.run, &assignment, Service::Recorder, &bus.instance) {
-                                    match core.start(&spec, Some(&assignment), now) {
-                                        Ok(rows) => {
-                                            let _ = rows_tx.send(rows);
-                                            let ready = Ready { run: spec.run.clone(), service: Service::Recorder, instance: bus.instance.clone() };
-                                            bus.put(&keys::run(&spec.run, Topic::Ready), &ready).await?;
-                                        }
-                                        Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
-                                    }
-                                }
-                            }
-                            continue;
-                        }
-                        Topic::Ready | Topic::Status => continue,
-                        _ if !core.is_live(&run) => {
-                            if let Whose::Unknown = runs.whose(&run, core.knows(&run)) {
-                                let why = unknown(&run);
-                                bus.reject(&raw.key, &why);
-                                let _ = rows_tx.send(vec![Row::Rejected { key: raw.key.clone(), reason: why.to_string(), received_us: now }]);
-                            }
-                            continue;
-                        }
-                        Topic::Obs => bus.decode::<Observation>(&raw).map(|o| core.observation(&o, now)),
-                        Topic::Decision => bus.decode::<Decision>(&raw).map(|d| core.decision(&d)),
-                        Topic::Feedback => bus.decode_feedback(&raw).map(|f| core.feedback(&f, now)),
-                        Topic::Event => bus.decode::<StrategyChanged>(&raw).map(|s| core.strategy_changed(&s, now)),
-                    };
-                    match rows {
-                        Some(rows) if !rows.is_empty() => { let _ = rows_tx.send(rows); }
-                        Some(_) => {}
-                        None => {
-                            let _ = rows_tx.send(vec![Row::Rejected { key: raw.key.clone(), reason: "see the recorder's log".into(), received_us: now }]);
-                        }
+                _ = drain.tick() => {
+                    let mut rows = Vec::new();
+                    while let Ok(raw) = inbound.try_recv() {
+                        take(&bus, &mut core, &mut runs, &raw, &mut rows).await?;
+                    }
+                    if !rows.is_empty() {
+                        let _ = rows_tx.send(rows);
                     }
                 }
             }
         }
         info!(live = core.live_runs(), "stopping: writing what has arrived");
+        let mut rows = Vec::new();
+        while let Ok(raw) = inbound.try_recv() {
+            take(&bus, &mut core, &mut runs, &raw, &mut rows).await?;
+        }
+        let _ = rows_tx.send(rows);
         let (rows, _) = core.poll(now_us());
         let _ = rows_tx.send(rows);
         drop(rows_tx);
@@ -160,4 +140,76 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
     }
     .instrument(span)
     .await
+}
+
+/// Folds one inbound message into the core, appending the rows it yields to `rows` (a bad
+/// message becomes a `Rejected` row). A `Start` for this instance is answered with `Ready`.
+async fn take(
+    bus: &Bus,
+    core: &mut RecorderCore,
+    runs: &mut Runs,
+    raw: &crate::bus::Raw,
+    rows: &mut Vec<Row>,
+) -> Result<(), BusError> {
+    let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
+        return Ok(());
+    };
+    let Ok(run) = RunId::new(run) else {
+        return Ok(());
+    };
+    let now = raw.received_us;
+    let taken = match topic {
+        Topic::Control => {
+            let Some(msg) = bus.decode::<ControlMsg>(raw) else {
+                return Ok(());
+            };
+            if let Control::Start { spec, assignment } = msg.control {
+                if runs.start(&spec.run, &assignment, Service::Recorder, &bus.instance) {
+                    match core.start(&spec, Some(&assignment), now) {
+                        Ok(started) => {
+                            rows.extend(started);
+                            let ready = Ready {
+                                run: spec.run.clone(),
+                                service: Service::Recorder,
+                                instance: bus.instance.clone(),
+                            };
+                            bus.put(&keys::run(&spec.run, Topic::Ready), &ready).await?;
+                        }
+                        Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
+                    }
+                }
+            }
+            return Ok(());
+        }
+        Topic::Ready | Topic::Status => return Ok(()),
+        _ if !core.is_live(&run) => {
+            if let Whose::Unknown = runs.whose(&run, core.knows(&run)) {
+                let why = unknown(&run);
+                bus.reject(&raw.key, &why);
+                rows.push(Row::Rejected {
+                    key: raw.key.clone(),
+                    reason: why.to_string(),
+                    received_us: now,
+                });
+            }
+            return Ok(());
+        }
+        Topic::Obs => bus
+            .decode::<Observation>(raw)
+            .map(|o| core.observation(&o, now)),
+        Topic::Decision => bus.decode::<Decision>(raw).map(|d| core.decision(&d)),
+        Topic::Feedback => bus.decode_feedback(raw).map(|f| core.feedback(&f, now)),
+        Topic::Event => bus
+            .decode::<StrategyChanged>(raw)
+            .map(|s| core.strategy_changed(&s, now)),
+    };
+    match taken {
+        Some(taken) => rows.extend(taken),
+        None => rows.push(Row::Rejected {
+            key: raw.key.clone(),
+            reason: "see the recorder's log".into(),
+            received_us: now,
+        }),
+    }
+    Ok(())
 }
