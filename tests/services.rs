@@ -130,6 +130,7 @@ async fn bad_messages_are_counted_and_change_nothing() {
                 (keys::run(r, Topic::Obs), vec![0xde, 0xad, 0xbe, 0xef]),
                 (keys::run(r, Topic::Decision), vec![1, 2, 3]),
                 (keys::run(r, Topic::Control), b"not a message".to_vec()),
+                (keys::run(r, Topic::Log), vec![1, 9, 9, 9]),
                 (keys::run(r, Topic::Feedback), wrong_version),
                 (
                     keys::run(r, Topic::Feedback),
@@ -207,6 +208,11 @@ async fn bad_messages_are_counted_and_change_nothing() {
         rejected > 0,
         "the recorder kept no record of what it refused"
     );
+    let bad_logs: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected WHERE key LIKE '%/log'")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    assert!(bad_logs > 0, "a malformed log batch was not refused");
 }
 
 /// `tutelage strategy set` on a condition switches its running learners from symmetric to

@@ -36,6 +36,17 @@ pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
     out
 }
 
+/// Encodes a logged message as it goes on its own key (the inner message, not the enum).
+pub fn encode_logged(m: &crate::message::Logged) -> Vec<u8> {
+    use crate::message::Logged;
+    match m {
+        Logged::Observation(m) => encode(m),
+        Logged::Feedback(m) => encode(m),
+        Logged::Decision(m) => encode(m),
+        Logged::StrategyChanged(m) => encode(m),
+    }
+}
+
 /// Decodes and validates a binary message.
 pub fn decode<T: DeserializeOwned + Validate>(bytes: &[u8]) -> Result<T, Invalid> {
     if bytes.len() > MAX_PAYLOAD {

@@ -26,10 +26,12 @@ pub enum Topic {
     Ready,
     /// Recorder → submitter: [`crate::RunStatus`].
     Status,
+    /// Environment, learner, teacher → recorder: [`crate::LogBatch`].
+    Log,
 }
 
 impl Topic {
-    pub const ALL: [Topic; 7] = [
+    pub const ALL: [Topic; 8] = [
         Topic::Obs,
         Topic::Feedback,
         Topic::Decision,
@@ -37,6 +39,7 @@ impl Topic {
         Topic::Event,
         Topic::Ready,
         Topic::Status,
+        Topic::Log,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -48,6 +51,19 @@ impl Topic {
             Topic::Event => "event",
             Topic::Ready => "ready",
             Topic::Status => "status",
+            Topic::Log => "log",
+        }
+    }
+}
+
+impl crate::Logged {
+    /// The topic the message is published on.
+    pub fn topic(&self) -> Topic {
+        match self {
+            crate::Logged::Observation(_) => Topic::Obs,
+            crate::Logged::Feedback(_) => Topic::Feedback,
+            crate::Logged::Decision(_) => Topic::Decision,
+            crate::Logged::StrategyChanged(_) => Topic::Event,
         }
     }
 }
@@ -65,11 +81,6 @@ pub fn run_prefix(run: &RunId) -> String {
 /// The topic across all runs: `tutelage/run/*/{topic}`.
 pub fn all_runs(topic: Topic) -> String {
     format!("{ROOT}/run/*/{}", topic.as_str())
-}
-
-/// Everything of every run: `tutelage/run/**`.
-pub fn everything() -> String {
-    format!("{ROOT}/run/**")
 }
 
 /// Control for every run of a condition: `tutelage/condition/{experiment}/{condition}/control`.

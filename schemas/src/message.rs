@@ -262,6 +262,66 @@ pub struct StrategyChanged {
     pub to: PluginSpec,
 }
 
+/// One message a service published for a run, as it is logged for the recorder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Logged {
+    Observation(Observation),
+    Feedback(Feedback),
+    Decision(Decision),
+    StrategyChanged(StrategyChanged),
+}
+
+impl From<Observation> for Logged {
+    fn from(m: Observation) -> Logged {
+        Logged::Observation(m)
+    }
+}
+
+impl From<Feedback> for Logged {
+    fn from(m: Feedback) -> Logged {
+        Logged::Feedback(m)
+    }
+}
+
+impl From<Decision> for Logged {
+    fn from(m: Decision) -> Logged {
+        Logged::Decision(m)
+    }
+}
+
+impl From<StrategyChanged> for Logged {
+    fn from(m: StrategyChanged) -> Logged {
+        Logged::StrategyChanged(m)
+    }
+}
+
+impl Logged {
+    pub fn run(&self) -> &RunId {
+        match self {
+            Logged::Observation(m) => &m.run,
+            Logged::Feedback(m) => &m.run,
+            Logged::Decision(m) => &m.run,
+            Logged::StrategyChanged(m) => &m.run,
+        }
+    }
+}
+
+/// A service's log of one run for the recorder: the messages it published since its last
+/// batch, in order, each with the time it went on the bus. The recorder learns a run from
+/// these batches, not by subscribing to every message, so that it is never one more
+/// destination on a step's critical path (see `docs/protocol.md`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogBatch {
+    pub run: RunId,
+    pub service: Service,
+    pub instance: String,
+    /// (µs since the epoch when it was published, the message).
+    pub entries: Vec<(u64, Logged)>,
+    /// The service will publish nothing more for this run: the recorder may complete it once
+    /// every service's log has ended.
+    pub last: bool,
+}
+
 /// The four kinds of service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Service {

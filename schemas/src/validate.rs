@@ -38,6 +38,8 @@ pub enum Invalid {
 pub const MAX_ACTIONS: usize = 256;
 pub const MAX_NAME: usize = 64;
 pub const MAX_PARAMS: usize = 64;
+/// The most messages one [`LogBatch`] may carry (a service sends a batch sooner).
+pub const MAX_LOG_ENTRIES: usize = 1024;
 
 /// A reward must be a finite number in [-1, 1].
 pub fn reward(r: f64) -> Result<f64, Invalid> {
@@ -187,6 +189,37 @@ impl Validate for StrategyChanged {
     fn validate(&self) -> Result<(), Invalid> {
         name("strategy name", &self.from)?;
         spec(&self.to)
+    }
+}
+
+impl Validate for LogBatch {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        name("instance id", &self.instance)?;
+        if self.entries.len() > MAX_LOG_ENTRIES {
+            return Err(Invalid::TooLarge {
+                what: "log entries",
+                len: self.entries.len(),
+                max: MAX_LOG_ENTRIES,
+            });
+        }
+        for (_, m) in &self.entries {
+            if m.run() != &self.run {
+                return Err(Invalid::WrongKey {
+                    key: self.run.to_string(),
+                    msg: m.run().to_string(),
+                });
+            }
+            match m {
+                Logged::Observation(m) => m.validate(),
+                Logged::Feedback(m) => m.validate(),
+                Logged::Decision(m) => m.validate(),
+                Logged::StrategyChanged(m) => m.validate(),
+            }?;
+        }
+        Ok(())
     }
 }
 

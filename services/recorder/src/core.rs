@@ -2,8 +2,9 @@
 //!
 //! It keeps each run's [`RunRecord`] while the run is live, hands the writer every step row as
 //! soon as it is final (so the database follows the run closely), and decides when a run is
-//! complete: the session finished and every publisher's sequence is gap-free. A finished
-//! session with a gap is reported as such after a grace period, never marked complete.
+//! complete: the session finished, every publisher's sequence is gap-free and every service
+//! said its log of the run has ended. A finished session with a gap is reported as such after
+//! a grace period, never marked complete.
 
 use crate::assemble::{FeedbackRow, RunRecord, StepRow};
 use crate::measures::measures;
@@ -13,7 +14,7 @@ use tutelage_environment::{make_model, Model};
 use tutelage_schemas::spec::ParamError;
 use tutelage_schemas::{
     Credit, Decision, Feedback, Observation, Outcome, Phase, RunId, RunSpec, RunState, RunStatus,
-    StrategyChanged,
+    Service, StrategyChanged,
 };
 
 /// How long a finished session may wait for stragglers before a gap is reported.
@@ -82,6 +83,8 @@ struct Live {
     written: u64,
     finished_seen_us: Option<u64>,
     gap_reported: bool,
+    /// The services whose log of this run has not ended yet: a message may still come.
+    logs_open: HashSet<Service>,
 }
 
 pub struct RecorderCore {
@@ -147,9 +150,25 @@ impl RecorderCore {
                 written: 0,
                 finished_seen_us: None,
                 gap_reported: false,
+                logs_open: HashSet::new(),
             },
         );
         Ok(rows)
+    }
+
+    /// The run is complete only once each of `services` has ended its log
+    /// ([`RecorderCore::log_ended`]), or a grace period after the session finished.
+    pub fn expect_logs(&mut self, run: &RunId, services: &[Service]) {
+        if let Some(live) = self.live.get_mut(run) {
+            live.logs_open = services.iter().copied().collect();
+        }
+    }
+
+    /// `service` will send nothing more about `run`.
+    pub fn log_ended(&mut self, run: &RunId, service: Service) {
+        if let Some(live) = self.live.get_mut(run) {
+            live.logs_open.remove(&service);
+        }
     }
 
     pub fn observation(&mut self, o: &Observation, now_us: u64) -> Vec<Row> {
@@ -235,7 +254,13 @@ impl RecorderCore {
         let mut statuses = Vec::new();
         let mut completed = Vec::new();
         for (run, live) in self.live.iter_mut() {
-            if live.record.is_complete() {
+            let graced = live
+                .finished_seen_us
+                .is_some_and(|t| now_us.saturating_sub(t) > GAP_GRACE_US);
+            if live.record.is_complete() && (live.logs_open.is_empty() || graced) {
+                if !live.logs_open.is_empty() {
+                    tracing::warn!(run = %run, open = ?live.logs_open, "completing a run whose logs did not all end");
+                }
                 let last = live
                     .record
                     .final_step()
@@ -256,11 +281,7 @@ impl RecorderCore {
                     steps: last,
                 });
                 completed.push(run.clone());
-            } else if !live.gap_reported
-                && live
-                    .finished_seen_us
-                    .is_some_and(|t| now_us.saturating_sub(t) > GAP_GRACE_US)
-            {
+            } else if !live.gap_reported && graced && !live.record.is_complete() {
                 live.gap_reported = true;
                 let state = RunState::Gap {
                     missing: live.record.missing(),
@@ -485,5 +506,37 @@ mod tests {
             }
         )));
         assert!(matches!(core.status(&spec.run).state, RunState::Gap { .. }));
+    }
+
+    #[test]
+    fn a_run_waits_for_every_expected_log_to_end() {
+        let (spec, msgs) = session();
+        let mut core = RecorderCore::new();
+        core.start(&spec, None, 0).unwrap();
+        core.expect_logs(&spec.run, &[Service::Environment, Service::Teacher]);
+        let feedback_rows = |rows: &[Row]| {
+            rows.iter()
+                .filter(|r| matches!(r, Row::Feedback { .. }))
+                .count()
+        };
+        // The teacher's last feedback is still on its way.
+        let last_f = msgs.iter().rposition(|m| matches!(m, Msg::F(_))).unwrap();
+        let (early, late) = (&msgs[..last_f], &msgs[last_f..]);
+        let mut rows = feed(&mut core, early);
+        rows.extend(feed(&mut core, &late[1..]));
+        core.log_ended(&spec.run, Service::Environment);
+        let (more, statuses) = core.poll(10);
+        rows.extend(more);
+        assert!(
+            statuses.is_empty(),
+            "complete before the teacher's log ended"
+        );
+        rows.extend(feed(&mut core, &late[..1]));
+        core.log_ended(&spec.run, Service::Teacher);
+        let (more, statuses) = core.poll(20);
+        rows.extend(more);
+        assert!(matches!(statuses[0].state, RunState::Complete { .. }));
+        let all = msgs.iter().filter(|m| matches!(m, Msg::F(_))).count();
+        assert_eq!(feedback_rows(&rows), all, "the late feedback was lost");
     }
 }

@@ -14,6 +14,7 @@ use crate::up::{exe, Services};
 use anyhow::{Context, Result};
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::process::Command;
 use tutelage_schemas::keys::{self, Topic};
@@ -68,8 +69,36 @@ pub enum RelayRole {
     Teacher,
     /// Answers when it holds both the observation and the feedback of a step.
     Learner,
-    /// Takes everything off its channel every 5 ms, as the recorder does.
+    /// Takes the others' logs off its channel every 5 ms, as the recorder does.
     Recorder,
+}
+
+/// What a relay process published since its last log, sent on every [`crate::bus::LOG_PERIOD`]
+/// as the services send theirs to the recorder.
+type RelayLog = Arc<Mutex<Vec<u8>>>;
+
+fn relay_log(bus: &Bus) -> RelayLog {
+    let log = RelayLog::default();
+    let (bus, l) = (bus.clone(), log.clone());
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(crate::bus::LOG_PERIOD);
+        loop {
+            tick.tick().await;
+            let batch = std::mem::take(&mut *l.lock().unwrap());
+            if !batch.is_empty() && bus.put_raw(&relay_key("log"), batch).await.is_err() {
+                return;
+            }
+        }
+    });
+    log
+}
+
+/// Publishes step `seq`'s message on `topic` and logs it.
+async fn relay_put(bus: &Bus, log: &RelayLog, topic: &str, seq: u64) -> Result<()> {
+    let payload = relay_payload(seq);
+    log.lock().unwrap().extend_from_slice(&payload);
+    bus.put_raw(&relay_key(topic), payload).await?;
+    Ok(())
 }
 
 fn relay_key(topic: &str) -> String {
@@ -111,15 +140,16 @@ pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Res
     match role {
         RelayRole::Teacher => {
             let (_s, mut obs) = bus.subscribe(&relay_key("obs")).await?;
+            let log = relay_log(&bus);
             let _t = token(&bus, ready).await?;
             while let Some(raw) = obs.recv().await {
-                bus.put_raw(&relay_key("feedback"), relay_payload(seq_of(&raw)))
-                    .await?;
+                relay_put(&bus, &log, "feedback", seq_of(&raw)).await?;
             }
         }
         RelayRole::Learner => {
             let (_o, mut obs) = bus.subscribe(&relay_key("obs")).await?;
             let (_f, mut fb) = bus.subscribe(&relay_key("feedback")).await?;
+            let log = relay_log(&bus);
             let _t = token(&bus, ready).await?;
             let (mut o, mut f) = (None, None);
             loop {
@@ -129,16 +159,12 @@ pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Res
                     else => break,
                 }
                 if o.is_some() && o == f {
-                    bus.put_raw(
-                        &relay_key("decision"),
-                        relay_payload(o.take().expect("some")),
-                    )
-                    .await?;
+                    relay_put(&bus, &log, "decision", o.take().expect("some")).await?;
                 }
             }
         }
         RelayRole::Recorder => {
-            let (_s, mut all) = bus.subscribe(&format!("{RELAY}/**")).await?;
+            let (_s, mut all) = bus.subscribe(&relay_key("log")).await?;
             let _t = token(&bus, ready).await?;
             let mut tick = tokio::time::interval(Duration::from_millis(5));
             let mut seen = 0u64;
@@ -199,6 +225,7 @@ struct Relay {
     decisions: tokio::sync::mpsc::UnboundedReceiver<crate::bus::Raw>,
     _sub: zenoh::pubsub::Subscriber<()>,
     _children: Vec<tokio::process::Child>,
+    log: RelayLog,
     seq: u64,
 }
 
@@ -221,6 +248,7 @@ impl Relay {
         }
         wait_tokens(&bus, &format!("{RELAY}/ready/*"), 3).await?;
         let mut relay = Relay {
+            log: relay_log(&bus),
             bus,
             decisions,
             _sub: sub,
@@ -236,9 +264,7 @@ impl Relay {
         let t0 = Instant::now();
         for _ in 0..steps {
             self.seq += 1;
-            self.bus
-                .put_raw(&relay_key("obs"), relay_payload(self.seq))
-                .await?;
+            relay_put(&self.bus, &self.log, "obs", self.seq).await?;
             loop {
                 let raw = tokio::time::timeout(Duration::from_secs(5), self.decisions.recv())
                     .await
@@ -420,23 +446,53 @@ pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     Ok(())
 }
 
-/// Every message of a session, in the order lockstep produces them, with its key.
-fn session_messages(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>)>> {
+/// The entries in one log batch of the recorder benchmark: about what a service sends every
+/// 5 ms at lockstep speed.
+const BENCH_BATCH: usize = 32;
+
+/// A session's messages as the three services would log them for the recorder, in the order
+/// lockstep produces them: (the key, the encoded batch, how many messages it carries).
+fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
     use crate::runner::{run_session_observed, Message};
-    use tutelage_schemas::codec::encode;
+    use tutelage_schemas::{codec::encode, LogBatch, Logged};
+    let key = keys::run(&spec.run, Topic::Log);
+    let batch = |service: Service, entries: Vec<(u64, Logged)>, last: bool| {
+        let n = entries.len();
+        let b = LogBatch {
+            run: spec.run.clone(),
+            service,
+            instance: "bench".into(),
+            entries,
+            last,
+        };
+        (key.clone(), encode(&b), n)
+    };
     let mut out = Vec::new();
+    let mut pending: Vec<(Service, Vec<(u64, Logged)>)> =
+        [Service::Environment, Service::Learner, Service::Teacher]
+            .into_iter()
+            .map(|s| (s, Vec::new()))
+            .collect();
     run_session_observed(
         spec,
         |_| None,
         |m| {
-            out.push(match m {
-                Message::Observation(o) => (keys::run(&spec.run, Topic::Obs), encode(o)),
-                Message::Feedback(f) => (keys::run(&spec.run, Topic::Feedback), encode(f)),
-                Message::Decision(d) => (keys::run(&spec.run, Topic::Decision), encode(d)),
-                Message::StrategyChanged(c) => (keys::run(&spec.run, Topic::Event), encode(c)),
-            })
+            let (i, logged) = match m {
+                Message::Observation(o) => (0, Logged::Observation(o.clone())),
+                Message::Decision(d) => (1, Logged::Decision(d.clone())),
+                Message::StrategyChanged(c) => (1, Logged::StrategyChanged(c.clone())),
+                Message::Feedback(f) => (2, Logged::Feedback(f.clone())),
+            };
+            let (service, entries) = &mut pending[i];
+            entries.push((crate::bus::now_us(), logged));
+            if entries.len() == BENCH_BATCH {
+                out.push(batch(*service, std::mem::take(entries), false));
+            }
         },
     )?;
+    for (service, entries) in pending {
+        out.push(batch(service, entries, true));
+    }
     Ok(out)
 }
 
@@ -485,9 +541,10 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     std::fs::create_dir_all(&dir)?;
     let db = dir.join("bench-recorder.db");
     let (_, runs) = plan::load(&bench_experiment("benchrec", runs_n, actions))?;
-    let per_run: Vec<Vec<(String, Vec<u8>)>> =
-        runs.iter().map(session_messages).collect::<Result<_>>()?;
-    let messages: usize = per_run.iter().map(Vec::len).sum();
+    let per_run: Vec<Vec<(String, Vec<u8>, usize)>> =
+        runs.iter().map(session_logs).collect::<Result<_>>()?;
+    let messages: usize = per_run.iter().flatten().map(|(_, _, n)| n).sum();
+    let batches: usize = per_run.iter().map(Vec::len).sum();
 
     let hub = free_loopback_endpoint()?;
     let mut child = Command::new(exe())
@@ -537,13 +594,14 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
             .await
             .context("the recorder did not take the runs")?;
     }
-    // Interleave the 64 sessions' messages, one from each in turn, as fast as the bus takes them.
+    // Interleave the 64 sessions' log batches, one from each in turn, as fast as the bus takes
+    // them.
     let t0 = Instant::now();
     let mut last_sent: HashMap<String, Instant> = HashMap::new();
     let longest = per_run.iter().map(Vec::len).max().unwrap_or(0);
     for i in 0..longest {
         for (spec, msgs) in runs.iter().zip(&per_run) {
-            if let Some((k, v)) = msgs.get(i) {
+            if let Some((k, v, _)) = msgs.get(i) {
                 bus.session
                     .put(k.clone(), v.clone())
                     .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -593,7 +651,7 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     let plain = plain_insert(&dir.join("plain.db"), rows as usize).await?;
     lags.sort_by(f64::total_cmp);
     println!(
-        "bench recorder ({} concurrent sessions, {messages} messages, {rows} rows)",
+        "bench recorder ({} concurrent sessions, {messages} messages in {batches} log batches, {rows} rows)",
         runs.len()
     );
     println!(

@@ -13,8 +13,9 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tutelage_schemas::codec::{self, Format};
+use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::{Invalid, Validate};
-use tutelage_schemas::{keys, Service};
+use tutelage_schemas::{LogBatch, Logged, RunId, Service};
 use zenoh::bytes::Encoding;
 use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
@@ -119,24 +120,130 @@ pub struct Bus {
     pub instance: String,
     rejected: Arc<AtomicU64>,
     by_reason: Arc<std::sync::Mutex<HashMap<String, u64>>>,
-    /// A declared publisher per key this instance publishes on. A declared key is sent as a
-    /// number and its route is computed once; `session.put` on a string computes the route of
-    /// every message again, in the sender and in every receiver.
+    /// A publisher on a declared key expression per key this instance publishes on. A declared
+    /// key is sent as a number and its route is computed once; `session.put` on a string
+    /// computes the route of every message again, in the sender and in every receiver.
     publishers: Arc<std::sync::Mutex<HashMap<String, Arc<Publisher<'static>>>>>,
+    /// The service whose log this instance keeps, if it is one of the services.
+    logs_as: Option<Service>,
+    /// What was published per run since the last batch to the recorder.
+    outbox: Arc<std::sync::Mutex<HashMap<RunId, LogEntries>>>,
+    /// Held while a batch is sent, so that batches of a run go out in order.
+    sending: Arc<tokio::sync::Mutex<()>>,
 }
 
+/// A run's messages not yet sent to the recorder: (µs when published, the message).
+type LogEntries = Vec<(u64, Logged)>;
+
+/// How often a service sends the recorder what it published.
+pub const LOG_PERIOD: Duration = Duration::from_millis(5);
+/// The most messages in one batch (within [`tutelage_schemas::validate::MAX_LOG_ENTRIES`]).
+const LOG_CHUNK: usize = 256;
+
 impl Bus {
+    /// Opens a session named `service`. The four services (named as [`Service::as_str`])
+    /// also keep a log of what they publish and send it to the recorder every [`LOG_PERIOD`].
     pub async fn open(opts: &BusOptions, service: &'static str) -> Result<Bus, BusError> {
         let session = open_session(opts).await?;
         let instance = format!("{service}-{}", session.zid());
-        Ok(Bus {
+        let bus = Bus {
             session,
             service,
             instance,
             rejected: Arc::default(),
             by_reason: Arc::default(),
             publishers: Arc::default(),
-        })
+            logs_as: Service::parse(service).filter(|s| *s != Service::Recorder),
+            outbox: Arc::default(),
+            sending: Arc::default(),
+        };
+        if bus.logs_as.is_some() {
+            let b = bus.clone();
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(LOG_PERIOD);
+                tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+                loop {
+                    tick.tick().await;
+                    if let Err(e) = b.flush_logs().await {
+                        tracing::error!(error = %e, "sending the log to the recorder");
+                    }
+                }
+            });
+        }
+        Ok(bus)
+    }
+
+    /// Publishes a run's message on its key and logs it for the recorder.
+    pub async fn publish<T: Clone + Into<Logged>>(&self, msg: &T) -> Result<(), BusError> {
+        let logged: Logged = msg.clone().into();
+        let key = keys::run(logged.run(), logged.topic());
+        self.publisher(&key)?
+            .put(codec::encode_logged(&logged))
+            .await?;
+        if self.logs_as.is_some() {
+            let run = logged.run().clone();
+            self.outbox
+                .lock()
+                .unwrap()
+                .entry(run)
+                .or_default()
+                .push((now_us(), logged));
+        }
+        Ok(())
+    }
+
+    /// Sends the recorder every run's messages since the last batch.
+    pub async fn flush_logs(&self) -> Result<(), BusError> {
+        let _sending = self.sending.lock().await;
+        let all = std::mem::take(&mut *self.outbox.lock().unwrap());
+        for (run, entries) in all {
+            self.send_log(&run, entries, false).await?;
+        }
+        Ok(())
+    }
+
+    /// This service is done with `run`: sends the rest of its log, marked last, and drops the
+    /// run's publishers.
+    pub async fn end_run(&self, run: &RunId) -> Result<(), BusError> {
+        if self.logs_as.is_some() {
+            let _sending = self.sending.lock().await;
+            let entries = self.outbox.lock().unwrap().remove(run).unwrap_or_default();
+            self.send_log(run, entries, true).await?;
+        }
+        let prefix = keys::run_prefix(run);
+        self.publishers
+            .lock()
+            .unwrap()
+            .retain(|k, _| !k.starts_with(&prefix));
+        Ok(())
+    }
+
+    async fn send_log(
+        &self,
+        run: &RunId,
+        mut entries: LogEntries,
+        last: bool,
+    ) -> Result<(), BusError> {
+        let Some(service) = self.logs_as else {
+            return Ok(());
+        };
+        let key = keys::run(run, Topic::Log);
+        loop {
+            let rest = entries.split_off(entries.len().min(LOG_CHUNK));
+            let done = rest.is_empty();
+            let batch = LogBatch {
+                run: run.clone(),
+                service,
+                instance: self.instance.clone(),
+                entries,
+                last: last && done,
+            };
+            self.put(&key, &batch).await?;
+            if done {
+                return Ok(());
+            }
+            entries = rest;
+        }
     }
 
     /// Publishes a message in the binary wire format. `Block`: a full queue waits, never drops.
@@ -157,9 +264,12 @@ impl Bus {
         if let Some(p) = all.get(key) {
             return Ok(p.clone());
         }
+        // The key is declared first, so that it travels as a number and every receiver keeps
+        // its route; a publisher alone does not declare it.
+        let declared = self.session.declare_keyexpr(key.to_owned()).wait()?;
         let p = Arc::new(
             self.session
-                .declare_publisher(key.to_owned())
+                .declare_publisher(declared)
                 .encoding(Encoding::APPLICATION_OCTET_STREAM)
                 .congestion_control(CongestionControl::Block)
                 .express(true)
@@ -169,22 +279,22 @@ impl Bus {
         Ok(p)
     }
 
-    /// Drops the publishers of a run that is over here.
-    pub fn forget(&self, run: &tutelage_schemas::RunId) {
-        let prefix = keys::run_prefix(run);
-        self.publishers
-            .lock()
-            .unwrap()
-            .retain(|k, _| !k.starts_with(&prefix));
-    }
-
     /// Subscribes to `key_expr`; samples arrive on the returned channel.
     pub async fn subscribe(
         &self,
         key_expr: &str,
     ) -> Result<(zenoh::pubsub::Subscriber<()>, mpsc::UnboundedReceiver<Raw>), BusError> {
         let (tx, rx) = mpsc::unbounded_channel();
-        let sub = self
+        Ok((self.subscribe_into(key_expr, tx).await?, rx))
+    }
+
+    /// Subscribes to `key_expr`; samples arrive on `tx`, which several subscriptions may share.
+    pub async fn subscribe_into(
+        &self,
+        key_expr: &str,
+        tx: mpsc::UnboundedSender<Raw>,
+    ) -> Result<zenoh::pubsub::Subscriber<()>, BusError> {
+        Ok(self
             .session
             .declare_subscriber(key_expr.to_owned())
             .callback(move |sample| {
@@ -204,8 +314,7 @@ impl Bus {
                     received_us: now_us(),
                 });
             })
-            .await?;
-        Ok((sub, rx))
+            .await?)
     }
 
     /// Announces this instance with a liveliness token (kept alive as long as it is held).

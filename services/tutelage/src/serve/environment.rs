@@ -54,7 +54,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                                     let mut l = Live { core, waiting };
                                     if l.waiting.is_empty() {
                                         let obs = l.core.start();
-                                        bus.put(&keys::run(&spec.run, Topic::Obs), &obs).await?;
+                                        bus.publish(&obs).await?;
                                     }
                                     live.insert(spec.run.clone(), l);
                                 }
@@ -75,7 +75,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                     };
                     if l.waiting.remove(&r.service) && l.waiting.is_empty() {
                         let obs = l.core.start();
-                        bus.put(&keys::run(&r.run, Topic::Obs), &obs).await?;
+                        bus.publish(&obs).await?;
                     }
                 }
                 Some(raw) = decisions.recv() => {
@@ -86,11 +86,12 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                     let l = live.get_mut(&d.run).expect("mine");
                     match l.core.on_decision(&d) {
                         Ok(obs) => {
-                            bus.put(&keys::run(&d.run, Topic::Obs), &obs).await?;
+                            bus.publish(&obs).await?;
                             if matches!(obs.status, SessionStatus::Finished { .. }) {
                                 info!(run = %d.run, steps = obs.step, "session finished");
                                 live.remove(&d.run);
                                 runs.finish(&d.run);
+                                bus.end_run(&d.run).await?;
                             }
                         }
                         Err(e) => {
@@ -102,6 +103,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
             }
         }
         info!(live = live.len(), "stopping");
+        bus.flush_logs().await?;
         bus.report();
         Ok(())
     }

@@ -143,7 +143,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                         continue;
                     }
                     touched = Some(f.run.clone());
-                    l.feedback.push(Inbound { feedback: f, received_us: now_us() });
+                    l.feedback.push(Inbound { feedback: f, received_us: raw.received_us });
                 }
             }
             // Advance the touched run, and every real-time run whose wait is over.
@@ -158,6 +158,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
             }
         }
         info!(live = live.len(), "stopping");
+        bus.flush_logs().await?;
         bus.report();
         Ok(())
     }
@@ -204,11 +205,11 @@ async fn advance(
             Ok((decision, changed)) => {
                 if let Some(c) = changed {
                     info!(run = %run, step = c.step, from = %c.from, to = %c.to.name, "strategy changed");
-                    bus.put(&keys::run(run, Topic::Event), &c).await?;
+                    bus.publish(&c).await?;
                 }
                 match decision {
                     Some(d) => {
-                        bus.put(&keys::run(run, Topic::Decision), &d).await?;
+                        bus.publish(&d).await?;
                         if let Pacing::RealTime { wait_ms } = l.pacing {
                             l.not_before =
                                 Some(Instant::now() + Duration::from_millis(u64::from(wait_ms)));
@@ -217,6 +218,7 @@ async fn advance(
                     None => {
                         live.remove(run);
                         runs.finish(run);
+                        bus.end_run(run).await?;
                         return Ok(());
                     }
                 }

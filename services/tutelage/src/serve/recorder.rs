@@ -1,14 +1,21 @@
 //! The recorder service: every message of its runs into SQLite.
 //!
+//! It does not subscribe to the messages of a step: each service sends it, every few
+//! milliseconds, a [`LogBatch`] of what it published (its `log` key), so the recorder is never
+//! one more destination on a step's critical path. What a person sends comes from outside the
+//! services, so for a run with a human teacher it also subscribes to that run's feedback.
+//!
 //! The Zenoh callback only copies bytes into a channel. This task decodes and folds messages
 //! into the [`RecorderCore`]; the rows it returns go to one writer task, which writes them in
-//! batches (one `BEGIN IMMEDIATE` transaction of multi-row `INSERT`s each). Completed runs are
+//! batches (one `BEGIN IMMEDIATE` transaction of multi-row `INSERT`s each). A run is complete
+//! when its record is gap-free and every service has ended its log. Completed runs are
 //! announced on their status key, and the recorder answers "is run R complete?" on its
 //! queryable. On SIGINT or SIGTERM it stops taking messages, writes what it has and closes the
 //! database.
 
 use super::{unknown, Runs, Whose};
-use crate::bus::{now_us, shutdown_signal, Bus, BusError};
+use crate::bus::{now_us, shutdown_signal, Bus, BusError, Raw};
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Duration;
 use tokio::sync::mpsc;
@@ -17,8 +24,7 @@ use tutelage_recorder::{RecorderCore, Row, SqliteStore, Store, StoreError};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
-    codec, Control, ControlMsg, Decision, Observation, Ready, RunId, RunState, Service,
-    StrategyChanged,
+    codec, Control, ControlMsg, LogBatch, Logged, Ready, RunId, RunState, Service,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -35,9 +41,9 @@ const BATCH: usize = 5_000;
 /// cost more CPU than the messages themselves.
 const GATHER: Duration = Duration::from_millis(20);
 
-/// How often the inbound messages are taken off their channel, all at once. The recorder is
-/// off every step's critical path; waking it for each message would take a core's share from
-/// the services that are on it (on two cores, a third of a step's time went to such wake-ups).
+/// How often the inbound messages are taken off their channel, all at once: the recorder is
+/// off every step's critical path, and a task woken for each message takes a core's share from
+/// the services that are on it.
 const DRAIN: Duration = Duration::from_millis(5);
 
 /// Writes rows as they come, in batches, until the channel closes; then closes the database.
@@ -63,13 +69,27 @@ pub async fn writer(
     Ok(written)
 }
 
+/// The recorder's state between messages.
+struct Recorder {
+    bus: Bus,
+    core: RecorderCore,
+    runs: Runs,
+    /// Where every subscription delivers, including those declared per run.
+    inbound: mpsc::UnboundedSender<Raw>,
+    /// The feedback subscription of each live run whose teacher is a person: what a person
+    /// sends reaches the recorder directly, as no service logs it.
+    people: HashMap<RunId, zenoh::pubsub::Subscriber<()>>,
+}
+
 pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
     let span = info_span!("recorder", instance = %bus.instance, db = %db.display());
     async move {
         let store = SqliteStore::open(&db).await?;
         let (rows_tx, rows_rx) = mpsc::unbounded_channel();
         let writer = tokio::spawn(writer(store, rows_rx));
-        let (_all, mut inbound) = bus.subscribe(&keys::everything()).await?;
+        let (tx, mut inbound) = mpsc::unbounded_channel();
+        let _control = bus.subscribe_into(&keys::all_runs(Topic::Control), tx.clone()).await?;
+        let _logs = bus.subscribe_into(&keys::all_runs(Topic::Log), tx.clone()).await?;
         let (qtx, mut queries) = mpsc::unbounded_channel::<zenoh::query::Query>();
         let _queryable = bus
             .session
@@ -81,8 +101,13 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
             .map_err(BusError::from)?;
         let _token = bus.announce(Service::Recorder).await?;
         info!("ready");
-        let mut core = RecorderCore::new();
-        let mut runs = Runs::default();
+        let mut r = Recorder {
+            bus: bus.clone(),
+            core: RecorderCore::new(),
+            runs: Runs::default(),
+            inbound: tx,
+            people: HashMap::new(),
+        };
         let mut tick = tokio::time::interval(Duration::from_millis(50));
         let mut drain = tokio::time::interval(DRAIN);
         drain.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -92,7 +117,7 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
             tokio::select! {
                 _ = &mut stop => break,
                 _ = tick.tick() => {
-                    let (rows, statuses) = core.poll(now_us());
+                    let (rows, statuses) = r.core.poll(now_us());
                     if !rows.is_empty() {
                         let _ = rows_tx.send(rows);
                     }
@@ -102,13 +127,14 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                             RunState::Gap { missing } => error!(run = %s.run, missing = %missing, "run finished with a gap"),
                             _ => {}
                         }
-                        runs.finish(&s.run);
+                        r.runs.finish(&s.run);
+                        r.people.remove(&s.run);
                         bus.put(&keys::run(&s.run, Topic::Status), &s).await?;
                     }
                 }
                 Some(q) = queries.recv() => {
                     let key = q.key_expr().as_str().to_owned();
-                    let status = key.rsplit('/').next().and_then(|r| RunId::new(r).ok()).map(|r| core.status(&r));
+                    let status = key.rsplit('/').next().and_then(|run| RunId::new(run).ok()).map(|run| r.core.status(&run));
                     if let Some(s) = status {
                         let _ = q.reply(key, codec::encode(&s)).await;
                     }
@@ -116,7 +142,7 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                 _ = drain.tick() => {
                     let mut rows = Vec::new();
                     while let Ok(raw) = inbound.try_recv() {
-                        take(&bus, &mut core, &mut runs, &raw, &mut rows).await?;
+                        r.take(&raw, &mut rows).await?;
                     }
                     if !rows.is_empty() {
                         let _ = rows_tx.send(rows);
@@ -124,13 +150,13 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                 }
             }
         }
-        info!(live = core.live_runs(), "stopping: writing what has arrived");
+        info!(live = r.core.live_runs(), "stopping: writing what has arrived");
         let mut rows = Vec::new();
         while let Ok(raw) = inbound.try_recv() {
-            take(&bus, &mut core, &mut runs, &raw, &mut rows).await?;
+            r.take(&raw, &mut rows).await?;
         }
         let _ = rows_tx.send(rows);
-        let (rows, _) = core.poll(now_us());
+        let (rows, _) = r.core.poll(now_us());
         let _ = rows_tx.send(rows);
         drop(rows_tx);
         let written = writer.await.expect("writer task")?;
@@ -142,32 +168,40 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
     .await
 }
 
-/// Folds one inbound message into the core, appending the rows it yields to `rows` (a bad
-/// message becomes a `Rejected` row). A `Start` for this instance is answered with `Ready`.
-async fn take(
-    bus: &Bus,
-    core: &mut RecorderCore,
-    runs: &mut Runs,
-    raw: &crate::bus::Raw,
-    rows: &mut Vec<Row>,
-) -> Result<(), BusError> {
-    let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
-        return Ok(());
-    };
-    let Ok(run) = RunId::new(run) else {
-        return Ok(());
-    };
-    let now = raw.received_us;
-    let taken = match topic {
-        Topic::Control => {
+impl Recorder {
+    /// Folds one inbound message into the core, appending the rows it yields to `rows` (a bad
+    /// message becomes a `Rejected` row). A `Start` for this instance is answered with `Ready`.
+    async fn take(&mut self, raw: &Raw, rows: &mut Vec<Row>) -> Result<(), BusError> {
+        let bus = &self.bus;
+        let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
+            return Ok(());
+        };
+        let Ok(run) = RunId::new(run) else {
+            return Ok(());
+        };
+        let now = raw.received_us;
+        if topic == Topic::Control {
             let Some(msg) = bus.decode::<ControlMsg>(raw) else {
+                self.refused(raw, "see the recorder's log", rows);
                 return Ok(());
             };
             if let Control::Start { spec, assignment } = msg.control {
-                if runs.start(&spec.run, &assignment, Service::Recorder, &bus.instance) {
-                    match core.start(&spec, Some(&assignment), now) {
+                if self
+                    .runs
+                    .start(&spec.run, &assignment, Service::Recorder, &bus.instance)
+                {
+                    match self.core.start(&spec, Some(&assignment), now) {
                         Ok(started) => {
                             rows.extend(started);
+                            let mut logs = vec![Service::Environment, Service::Learner];
+                            if spec.teacher.name == crate::HUMAN {
+                                let key = keys::run(&spec.run, Topic::Feedback);
+                                let sub = bus.subscribe_into(&key, self.inbound.clone()).await?;
+                                self.people.insert(spec.run.clone(), sub);
+                            } else {
+                                logs.push(Service::Teacher);
+                            }
+                            self.core.expect_logs(&spec.run, &logs);
                             let ready = Ready {
                                 run: spec.run.clone(),
                                 service: Service::Recorder,
@@ -181,35 +215,47 @@ async fn take(
             }
             return Ok(());
         }
-        Topic::Ready | Topic::Status => return Ok(()),
-        _ if !core.is_live(&run) => {
-            if let Whose::Unknown = runs.whose(&run, core.knows(&run)) {
+        if !self.core.is_live(&run) {
+            if let Whose::Unknown = self.runs.whose(&run, self.core.knows(&run)) {
                 let why = unknown(&run);
                 bus.reject(&raw.key, &why);
-                rows.push(Row::Rejected {
-                    key: raw.key.clone(),
-                    reason: why.to_string(),
-                    received_us: now,
-                });
+                self.refused(raw, &why.to_string(), rows);
             }
             return Ok(());
         }
-        Topic::Obs => bus
-            .decode::<Observation>(raw)
-            .map(|o| core.observation(&o, now)),
-        Topic::Decision => bus.decode::<Decision>(raw).map(|d| core.decision(&d)),
-        Topic::Feedback => bus.decode_feedback(raw).map(|f| core.feedback(&f, now)),
-        Topic::Event => bus
-            .decode::<StrategyChanged>(raw)
-            .map(|s| core.strategy_changed(&s, now)),
-    };
-    match taken {
-        Some(taken) => rows.extend(taken),
-        None => rows.push(Row::Rejected {
-            key: raw.key.clone(),
-            reason: "see the recorder's log".into(),
-            received_us: now,
-        }),
+        match topic {
+            Topic::Log => {
+                let Some(batch) = bus.decode::<LogBatch>(raw) else {
+                    self.refused(raw, "see the recorder's log", rows);
+                    return Ok(());
+                };
+                for (at, m) in &batch.entries {
+                    rows.extend(match m {
+                        Logged::Observation(o) => self.core.observation(o, *at),
+                        Logged::Decision(d) => self.core.decision(d),
+                        Logged::Feedback(f) => self.core.feedback(f, *at),
+                        Logged::StrategyChanged(c) => self.core.strategy_changed(c, *at),
+                    });
+                }
+                if batch.last {
+                    self.core.log_ended(&run, batch.service);
+                }
+            }
+            Topic::Feedback => match bus.decode_feedback(raw) {
+                Some(f) => rows.extend(self.core.feedback(&f, now)),
+                None => self.refused(raw, "see the recorder's log", rows),
+            },
+            _ => {}
+        }
+        Ok(())
     }
-    Ok(())
+
+    /// Keeps a record of a message the recorder refused (it is also counted and logged).
+    fn refused(&self, raw: &Raw, reason: &str, rows: &mut Vec<Row>) {
+        rows.push(Row::Rejected {
+            key: raw.key.clone(),
+            reason: reason.into(),
+            received_us: raw.received_us,
+        });
+    }
 }

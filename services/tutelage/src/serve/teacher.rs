@@ -50,16 +50,15 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                     }
                     let (core, pacing) = live.get_mut(&o.run).expect("mine");
                     if let Some(answer) = core.on_observation(&o) {
-                        let key = keys::run(&o.run, Topic::Feedback);
                         match pacing {
-                            Pacing::Lockstep => bus.put(&key, &answer.feedback).await?,
+                            Pacing::Lockstep => bus.publish(&answer.feedback).await?,
                             Pacing::RealTime { .. } => {
                                 let bus = bus.clone();
                                 tokio::spawn(async move {
                                     tokio::time::sleep(answer.delay).await;
                                     let mut f = answer.feedback;
                                     f.sent_at_us = crate::bus::now_us();
-                                    let _ = bus.put(&key, &f).await;
+                                    let _ = bus.publish(&f).await;
                                 });
                             }
                         }
@@ -67,11 +66,13 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                     if matches!(o.status, SessionStatus::Finished { .. }) {
                         live.remove(&o.run);
                         runs.finish(&o.run);
+                        bus.end_run(&o.run).await?;
                     }
                 }
             }
         }
         info!(live = live.len(), "stopping");
+        bus.flush_logs().await?;
         bus.report();
         Ok(())
     }
