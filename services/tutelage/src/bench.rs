@@ -1,8 +1,9 @@
 //! `tutelage bench …`: benchmarks that start real processes and print their figures.
 //!
-//! - `bench bus`: a bare Zenoh ping-pong between two processes (the transport's limit), one
-//!   lockstep run across the four service processes, and the same run in memory.
-//! - `bench recorder`: the recorder fed the messages of 64 concurrent sessions as fast as the
+//! - `bench bus`: rounds of a bare Zenoh ping-pong between two processes (the transport's
+//!   limit), a bare relay of a step's message pattern across four processes (no work), and one
+//!   lockstep run across the four service processes; then the same run in memory.
+//! - `bench recorder`: the recorder fed the log batches of 64 concurrent sessions as fast as the
 //!   bus takes them, against a plain multi-row `INSERT` into SQLite measured in the same run.
 //!
 //! Nothing here asserts: the machines are noisy, so the figures are printed for a person.
