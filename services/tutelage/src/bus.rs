@@ -120,9 +120,9 @@ pub struct Bus {
     pub instance: String,
     rejected: Arc<AtomicU64>,
     by_reason: Arc<std::sync::Mutex<HashMap<String, u64>>>,
-    /// A publisher on a declared key expression per key this instance publishes on. A declared
-    /// key is sent as a number and its route is computed once; `session.put` on a string
-    /// computes the route of every message again, in the sender and in every receiver.
+    /// A publisher on a declared key expression per key this instance publishes on: a declared
+    /// key is sent as a number rather than as the string, and Zenoh can keep its route
+    /// (`perf` still shows receivers computing routes; see the README's performance section).
     publishers: Arc<std::sync::Mutex<HashMap<String, Arc<Publisher<'static>>>>>,
     /// The service whose log this instance keeps, if it is one of the services.
     logs_as: Option<Service>,
@@ -264,8 +264,8 @@ impl Bus {
         if let Some(p) = all.get(key) {
             return Ok(p.clone());
         }
-        // The key is declared first, so that it travels as a number and every receiver keeps
-        // its route; a publisher alone does not declare it.
+        // The key is declared first, so that it travels as a number; a publisher alone does not
+        // declare it.
         let declared = self.session.declare_keyexpr(key.to_owned()).wait()?;
         let p = Arc::new(
             self.session
