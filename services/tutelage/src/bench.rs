@@ -2,7 +2,10 @@
 //!
 //! - `bench bus`: rounds of a bare Zenoh ping-pong between two processes (the transport's
 //!   limit), a bare relay of a step's message pattern across four processes (no work), and one
-//!   lockstep run across the four service processes; then the same run in memory.
+//!   lockstep run across the four service processes; then the same run in memory. Beside each
+//!   time it prints the CPU the `tutelage` processes used per step: on two cores a thread
+//!   woken for a message waits for a core, so CPU saved is latency saved, and CPU is far less
+//!   disturbed than wall time by what else the machine runs.
 //! - `bench recorder`: the recorder fed the log batches of 64 concurrent sessions as fast as the
 //!   bus takes them, against a plain multi-row `INSERT` into SQLite measured in the same run.
 //!
@@ -359,18 +362,75 @@ impl Lockstep {
         })
     }
 
-    /// Plays one run to the recorder's "complete"; returns (steps, seconds).
-    async fn run(&mut self) -> Result<(u64, f64)> {
+    /// Plays one run to the recorder's "complete"; returns its steps, the seconds from its
+    /// submission to "complete", and the µs per step while it played (from the learner's
+    /// first decision to its last, as recorded in `steps.decided_us`), without the start
+    /// and the recorder's confirmation, which a run pays once.
+    async fn run(&mut self) -> Result<(u64, f64, f64)> {
         let mut spec = self.runs[0].clone();
         spec.run = tutelage_schemas::RunId::new(format!("benchbus.undo.t000.n{}", self.played))?;
         self.played += 1;
         let t0 = Instant::now();
-        let done =
-            crate::submit::run_all(&self.bus, &[spec], 1, false, Duration::from_secs(120)).await?;
+        let done = crate::submit::run_all(
+            &self.bus,
+            std::slice::from_ref(&spec),
+            1,
+            false,
+            Duration::from_secs(120),
+        )
+        .await?;
         let secs = t0.elapsed().as_secs_f64();
         let m = done[0].1;
-        Ok((u64::from(m.actions + m.test_actions) + 1, secs))
+        let mut conn = sqlx::ConnectOptions::connect(
+            &sqlx::sqlite::SqliteConnectOptions::new()
+                .filename(&self.services.db)
+                .read_only(true),
+        )
+        .await?;
+        let (first, last, decisions): (i64, i64, i64) = sqlx::query_as(
+            "SELECT MIN(decided_us), MAX(decided_us), COUNT(*) FROM steps WHERE run_id = ?",
+        )
+        .bind(spec.run.as_str())
+        .fetch_one(&mut conn)
+        .await?;
+        anyhow::ensure!(decisions > 1, "the run recorded no steps");
+        let playing = (last - first) as f64 / (decisions - 1) as f64;
+        Ok((u64::from(m.actions + m.test_actions) + 1, secs, playing))
     }
+}
+
+/// CPU time (ns) used so far by every thread of every `tutelage` process, from the
+/// scheduler's own accounting (`/proc/PID/task/TID/schedstat`); 0 where there is no `/proc`.
+fn cpu_ns() -> u64 {
+    let Ok(procs) = std::fs::read_dir("/proc") else {
+        return 0;
+    };
+    let mut total = 0;
+    for p in procs.flatten() {
+        let comm = std::fs::read_to_string(p.path().join("comm")).unwrap_or_default();
+        if comm.trim() != "tutelage" {
+            continue;
+        }
+        let Ok(tasks) = std::fs::read_dir(p.path().join("task")) else {
+            continue;
+        };
+        for t in tasks.flatten() {
+            let stat = std::fs::read_to_string(t.path().join("schedstat")).unwrap_or_default();
+            total += stat
+                .split_whitespace()
+                .next()
+                .and_then(|ns| ns.parse::<u64>().ok())
+                .unwrap_or(0);
+        }
+    }
+    total
+}
+
+/// Runs `f` and returns its result with the CPU (µs) all `tutelage` processes used meanwhile.
+async fn with_cpu<T>(f: impl std::future::Future<Output = Result<T>>) -> Result<(T, f64)> {
+    let before = cpu_ns();
+    let out = f.await?;
+    Ok((out, cpu_ns().saturating_sub(before) as f64 / 1e3))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -378,9 +438,9 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// `rounds` times in turn: 2,000 ping-pongs, then one lockstep run of `actions` training
-/// actions. The machines are noisy; interleaving lets both see the same noise, and the medians
-/// are what is compared.
+/// `rounds` times in turn: 2,000 ping-pongs, 2,000 bare relay steps, then one lockstep run of
+/// `actions` training actions. The machines are noisy; interleaving lets all three see the same
+/// noise, and the medians are what is compared.
 pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     let dir = std::env::temp_dir().join(format!("tutelage-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
@@ -389,27 +449,33 @@ pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     let mut lockstep = Lockstep::start(actions, &dir).await?;
     lockstep.run().await?; // warm-up
     println!("bench bus: {rounds} rounds of (2000 zenoh ping-pongs, 2000 bare relay steps, one lockstep run of {actions} training actions)");
+    println!("  µs per step; in brackets, µs of CPU per step of all tutelage processes");
     println!(
-        "  round   ping-pong RTT   1.5 RTT   bare relay step   services step   services' overhead"
+        "  round   ping-pong RTT   1.5 RTT   bare relay (CPU)   services playing (CPU)   whole run   overhead"
     );
-    let (mut rtts, mut relays, mut steps_us, mut overheads) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // Per round: RTT, bare relay, its CPU, services while playing, their CPU, whole run, overhead.
+    let mut rows: Vec<[f64; 7]> = Vec::new();
     for round in 1..=rounds {
         let rtt = ping.mean_rtt(2000).await?.as_secs_f64() * 1e6;
-        let bare = relay.mean_step(2000).await?.as_secs_f64() * 1e6;
-        let (steps, secs) = lockstep.run().await?;
-        let per_step = secs / steps as f64 * 1e6;
-        // A lockstep step is three one-way hops: observation to the teacher, feedback to the
-        // learner, decision to the environment: 1.5 round trips.
-        let overhead = (per_step / (1.5 * rtt) - 1.0) * 100.0;
+        let (bare, relay_cpu) = with_cpu(relay.mean_step(2000)).await?;
+        let ((steps, secs, playing), cpu) = with_cpu(lockstep.run()).await?;
+        let row = [
+            rtt,
+            bare.as_secs_f64() * 1e6,
+            relay_cpu / 2000.0,
+            playing,
+            cpu / steps as f64,
+            secs / steps as f64 * 1e6,
+            // A lockstep step is three one-way hops: observation to the teacher, feedback to
+            // the learner, decision to the environment: 1.5 round trips.
+            (playing / (1.5 * rtt) - 1.0) * 100.0,
+        ];
+        let [rtt, bare, relay_cpu, playing, cpu, whole, overhead] = row;
         println!(
-            "  {round:>5}   {rtt:>10.1} µs  {:>6.1} µs   {bare:>12.1} µs   {per_step:>10.1} µs   {overhead:>+10.0}%",
+            "  {round:>5}   {rtt:>10.1} µs  {:>6.1} µs   {bare:>6.1} ({relay_cpu:>5.0})   {playing:>12.1} ({cpu:>5.0})   {whole:>9.1}   {overhead:>+7.0}%",
             1.5 * rtt
         );
-        rtts.push(rtt);
-        relays.push(bare);
-        steps_us.push(per_step);
-        overheads.push(overhead);
+        rows.push(row);
     }
     drop(relay);
     lockstep.services.stop().await;
@@ -418,7 +484,8 @@ pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     let mem = run_session(&runs[0])?;
     let mem_secs = t0.elapsed().as_secs_f64();
     let mem_steps = mem.record.steps().len() as f64;
-    let (rtt, per_step) = (median(rtts), median(steps_us));
+    let m = |i: usize| median(rows.iter().map(|r| r[i]).collect());
+    let (rtt, playing) = (m(0), m(3));
     println!("medians:");
     println!("  zenoh ping-pong, 2 processes, 64 B, express:  round trip {rtt:.1} µs");
     println!(
@@ -427,12 +494,18 @@ pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
         1e6 / (1.5 * rtt)
     );
     println!(
-        "  bare relay (a step's messages, 4 processes, no work): {:.1} µs per step",
-        median(relays)
+        "  bare relay (a step's messages, 4 processes, no work): {:.1} µs per step, {:.0} µs of CPU",
+        m(1),
+        m(2)
     );
     println!(
-        "  four service processes over zenoh:            {per_step:.1} µs per step = {:.0} steps/s",
-        1e6 / per_step
+        "  four service processes over zenoh, while playing: {playing:.1} µs per step = {:.0} steps/s, {:.0} µs of CPU",
+        1e6 / playing,
+        m(4)
+    );
+    println!(
+        "  the whole run, from submission to the recorder's \"complete\": {:.1} µs per step",
+        m(5)
     );
     println!(
         "  in-memory runner:                             {:.2} µs per step = {:.0} steps/s",
@@ -440,8 +513,8 @@ pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
         mem_steps / mem_secs
     );
     println!(
-        "  services' overhead on the transport's round trips: {:+.0}% (median of the rounds; target: at most +25%)",
-        median(overheads)
+        "  services' overhead on the transport's round trips, while playing: {:+.0}% (median of the rounds; target: at most +25%)",
+        m(6)
     );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())

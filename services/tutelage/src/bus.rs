@@ -124,6 +124,11 @@ pub struct Bus {
     /// key is sent as a number rather than as the string, and Zenoh can keep its route
     /// (`perf` still shows receivers computing routes; see the README's performance section).
     publishers: Arc<std::sync::Mutex<HashMap<String, Arc<Publisher<'static>>>>>,
+    /// The keys of its runs this instance receives on, declared while the run plays: a sample
+    /// for a declared key reaches the subscriber's callback by the key's number, whereas one
+    /// matched only by a wildcard subscription has its route and its subscribers worked out
+    /// again from the key's string, in both sessions (`bench bus`: ≈100 µs of CPU per step).
+    following: Arc<std::sync::Mutex<HashMap<String, zenoh::key_expr::KeyExpr<'static>>>>,
     /// The service whose log this instance keeps, if it is one of the services.
     logs_as: Option<Service>,
     /// What was published per run since the last batch to the recorder.
@@ -153,6 +158,7 @@ impl Bus {
             rejected: Arc::default(),
             by_reason: Arc::default(),
             publishers: Arc::default(),
+            following: Arc::default(),
             logs_as: Service::parse(service).filter(|s| *s != Service::Recorder),
             outbox: Arc::default(),
             sending: Arc::default(),
@@ -171,6 +177,20 @@ impl Bus {
             });
         }
         Ok(bus)
+    }
+
+    /// This instance plays `run` and will receive its messages on `topics` (through its wildcard
+    /// subscriptions): declares those keys until [`Bus::end_run`].
+    pub fn follow(&self, run: &RunId, topics: &[Topic]) -> Result<(), BusError> {
+        let mut following = self.following.lock().unwrap();
+        for topic in topics {
+            let key = keys::run(run, *topic);
+            if !following.contains_key(&key) {
+                let declared = self.session.declare_keyexpr(key.clone()).wait()?;
+                following.insert(key, declared);
+            }
+        }
+        Ok(())
     }
 
     /// Publishes a run's message on its key and logs it for the recorder.
@@ -203,7 +223,7 @@ impl Bus {
     }
 
     /// This service is done with `run`: sends the rest of its log, marked last, and drops the
-    /// run's publishers.
+    /// run's publishers and the keys it followed.
     pub async fn end_run(&self, run: &RunId) -> Result<(), BusError> {
         if self.logs_as.is_some() {
             let _sending = self.sending.lock().await;
@@ -212,6 +232,10 @@ impl Bus {
         }
         let prefix = keys::run_prefix(run);
         self.publishers
+            .lock()
+            .unwrap()
+            .retain(|k, _| !k.starts_with(&prefix));
+        self.following
             .lock()
             .unwrap()
             .retain(|k, _| !k.starts_with(&prefix));

@@ -43,6 +43,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                             match EnvironmentCore::new(&spec) {
                                 Ok(core) => {
                                     info!(run = %spec.run, "run started");
+                                    bus.follow(&spec.run, &[Topic::Decision])?;
                                     // A person may join late: the agent does not wait for one.
                                     let mut waiting = HashSet::from([Service::Learner, Service::Recorder]);
                                     if spec.teacher.name != crate::HUMAN {

@@ -79,6 +79,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                             if runs.start(&spec.run, &assignment, Service::Learner, &bus.instance) {
                                 match make_agent(&spec) {
                                     Ok(core) => {
+                                        bus.follow(&spec.run, &[Topic::Obs, Topic::Feedback])?;
                                         live.insert(spec.run.clone(), Live {
                                             core,
                                             experiment: spec.experiment.clone(),

@@ -34,6 +34,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                         if runs.start(&spec.run, &assignment, Service::Teacher, &bus.instance) {
                             match TeacherCore::new(&spec) {
                                 Ok(core) => {
+                                    bus.follow(&spec.run, &[Topic::Obs])?;
                                     live.insert(spec.run.clone(), (core, spec.protocol.pacing));
                                     let ready = Ready { run: spec.run.clone(), service: Service::Teacher, instance: bus.instance.clone() };
                                     bus.put(&keys::run(&spec.run, Topic::Ready), &ready).await?;
