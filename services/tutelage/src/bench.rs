@@ -18,9 +18,11 @@ use crate::up::{exe, Services};
 use anyhow::{Context, Result};
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::process::Command;
+use tokio::sync::Notify;
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{Assignment, Control, ControlMsg, RunSpec, RunState, RunStatus, Service};
 
@@ -35,7 +37,8 @@ fn bench_experiment(name: &str, teachers: u32, actions: u32) -> String {
     )
 }
 
-/// The echo side of the ping-pong, in its own process.
+/// The echo side of the ping-pong, in its own process: each ping is answered in Zenoh's
+/// callback, as the services answer a step's messages.
 pub async fn pong(connect: String) -> Result<()> {
     let bus = Bus::open(
         &BusOptions {
@@ -46,21 +49,16 @@ pub async fn pong(connect: String) -> Result<()> {
         "pong",
     )
     .await?;
-    let (_s, mut rx) = bus.subscribe(PING).await?;
-    let _token = bus
-        .session
-        .liveliness()
-        .declare_token("tutelage/bench/pong-ready")
-        .await
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    while let Some(raw) = rx.recv().await {
-        bus.session
-            .put(PONG, raw.payload)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .express(true)
-            .await
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-    }
+    let b = bus.clone();
+    let _s = bus
+        .subscribe_with(PING, move |raw| {
+            if let Err(e) = b.put_raw(PONG, raw.payload) {
+                tracing::error!(error = %e, "pong");
+            }
+        })
+        .await?;
+    let _token = token(&bus, "tutelage/bench/pong-ready".into()).await?;
+    std::future::pending::<()>().await;
     Ok(())
 }
 
@@ -89,7 +87,7 @@ fn relay_log(bus: &Bus) -> RelayLog {
         loop {
             tick.tick().await;
             let batch = std::mem::take(&mut *l.lock().unwrap());
-            if !batch.is_empty() && bus.put_raw(&relay_key("log"), batch).await.is_err() {
+            if !batch.is_empty() && bus.put_raw(&relay_key("log"), batch).is_err() {
                 return;
             }
         }
@@ -98,11 +96,12 @@ fn relay_log(bus: &Bus) -> RelayLog {
 }
 
 /// Publishes step `seq`'s message on `topic` and logs it.
-async fn relay_put(bus: &Bus, log: &RelayLog, topic: &str, seq: u64) -> Result<()> {
+fn relay_put(bus: &Bus, log: &RelayLog, topic: &str, seq: u64) {
     let payload = relay_payload(seq);
     log.lock().unwrap().extend_from_slice(&payload);
-    bus.put_raw(&relay_key(topic), payload).await?;
-    Ok(())
+    if let Err(e) = bus.put_raw(&relay_key(topic), payload) {
+        tracing::error!(error = %e, topic, "relay");
+    }
 }
 
 fn relay_key(topic: &str) -> String {
@@ -129,7 +128,8 @@ async fn token(bus: &Bus, key: String) -> Result<zenoh::liveliness::LivelinessTo
         .map_err(|e| anyhow::anyhow!("{e}"))
 }
 
-/// One role of the bare relay, in its own process (started by `bench bus`).
+/// One role of the bare relay, in its own process (started by `bench bus`). The teacher and
+/// the learner answer in Zenoh's callbacks, as the services do.
 pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Result<()> {
     let bus = Bus::open(
         &BusOptions {
@@ -141,34 +141,45 @@ pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Res
     )
     .await?;
     let ready = format!("{RELAY}/ready/{role:?}");
+    let log = relay_log(&bus);
+    let mut subs = Vec::new();
     match role {
         RelayRole::Teacher => {
-            let (_s, mut obs) = bus.subscribe(&relay_key("obs")).await?;
-            let log = relay_log(&bus);
-            let _t = token(&bus, ready).await?;
-            while let Some(raw) = obs.recv().await {
-                relay_put(&bus, &log, "feedback", seq_of(&raw)).await?;
-            }
+            let b = bus.clone();
+            subs.push(
+                bus.subscribe_with(&relay_key("obs"), move |raw| {
+                    let q = seq_of(&raw);
+                    relay_put(&b, &log, "feedback", q);
+                })
+                .await?,
+            );
         }
         RelayRole::Learner => {
-            let (_o, mut obs) = bus.subscribe(&relay_key("obs")).await?;
-            let (_f, mut fb) = bus.subscribe(&relay_key("feedback")).await?;
-            let log = relay_log(&bus);
-            let _t = token(&bus, ready).await?;
-            let (mut o, mut f) = (None, None);
-            loop {
-                tokio::select! {
-                    Some(raw) = obs.recv() => o = Some(seq_of(&raw)),
-                    Some(raw) = fb.recv() => f = Some(seq_of(&raw)),
-                    else => break,
-                }
-                if o.is_some() && o == f {
-                    relay_put(&bus, &log, "decision", o.take().expect("some")).await?;
-                }
+            // The latest observation and feedback seen, by step.
+            let seen: Arc<Mutex<(Option<u64>, Option<u64>)>> = Arc::default();
+            for topic in ["obs", "feedback"] {
+                let (b, log, seen) = (bus.clone(), log.clone(), seen.clone());
+                subs.push(
+                    bus.subscribe_with(&relay_key(topic), move |raw| {
+                        let q = Some(seq_of(&raw));
+                        let mut seen = seen.lock().unwrap();
+                        if topic == "obs" {
+                            seen.0 = q
+                        } else {
+                            seen.1 = q
+                        }
+                        if seen.0 == seen.1 {
+                            seen.0 = None;
+                            relay_put(&b, &log, "decision", q.expect("some"));
+                        }
+                    })
+                    .await?,
+                );
             }
         }
         RelayRole::Recorder => {
-            let (_s, mut all) = bus.subscribe(&relay_key("log")).await?;
+            let (s, mut all) = bus.subscribe(&relay_key("log")).await?;
+            subs.push(s);
             let _t = token(&bus, ready).await?;
             let mut tick = tokio::time::interval(Duration::from_millis(5));
             let mut seen = 0u64;
@@ -181,6 +192,8 @@ pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Res
             }
         }
     }
+    let _t = token(&bus, ready).await?;
+    std::future::pending::<()>().await;
     Ok(())
 }
 
@@ -223,20 +236,64 @@ async fn wait_tokens(bus: &Bus, key: &str, n: usize) -> Result<()> {
     }
 }
 
+/// Exchanges driven from Zenoh's callback: each answer on the key listened to sends the next
+/// message, until the count is reached. No task is woken on the way, as in the services.
+struct Volley {
+    /// Publishes message number `k`.
+    send: Arc<dyn Fn(u64) + Send + Sync>,
+    left: Arc<AtomicU64>,
+    seq: Arc<AtomicU64>,
+    done: Arc<Notify>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Volley {
+    async fn new(bus: &Bus, answers: &str, send: Arc<dyn Fn(u64) + Send + Sync>) -> Result<Volley> {
+        let (left, seq, done) = (
+            Arc::new(AtomicU64::new(0)),
+            Arc::new(AtomicU64::new(0)),
+            Arc::new(Notify::new()),
+        );
+        let (l, q, d, s) = (left.clone(), seq.clone(), done.clone(), send.clone());
+        let sub = bus
+            .subscribe_with(answers, move |_| {
+                if l.fetch_sub(1, Ordering::SeqCst) > 1 {
+                    s(q.fetch_add(1, Ordering::SeqCst) + 1);
+                } else {
+                    d.notify_one();
+                }
+            })
+            .await?;
+        Ok(Volley {
+            send,
+            left,
+            seq,
+            done,
+            _sub: sub,
+        })
+    }
+
+    /// The mean time of `n` exchanges, one after the other.
+    async fn mean(&self, n: u32) -> Result<Duration> {
+        self.left.store(u64::from(n), Ordering::SeqCst);
+        let t0 = Instant::now();
+        (self.send)(self.seq.fetch_add(1, Ordering::SeqCst) + 1);
+        tokio::time::timeout(Duration::from_secs(60), self.done.notified())
+            .await
+            .context("the benchmark's other processes stopped answering")?;
+        Ok(t0.elapsed() / n)
+    }
+}
+
 /// The bare relay: this process plays the environment; three children play the rest.
 struct Relay {
-    bus: Bus,
-    decisions: tokio::sync::mpsc::UnboundedReceiver<crate::bus::Raw>,
-    _sub: zenoh::pubsub::Subscriber<()>,
+    volley: Volley,
     _children: Vec<tokio::process::Child>,
-    log: RelayLog,
-    seq: u64,
 }
 
 impl Relay {
     async fn start() -> Result<Relay> {
         let (bus, hub) = hub_bus("relay-environment").await?;
-        let (sub, decisions) = bus.subscribe(&relay_key("decision")).await?;
         let mut earlier = vec![hub];
         let mut children = Vec::new();
         for role in ["recorder", "teacher", "learner"] {
@@ -251,43 +308,25 @@ impl Relay {
             earlier.push(listen);
         }
         wait_tokens(&bus, &format!("{RELAY}/ready/*"), 3).await?;
-        let mut relay = Relay {
-            log: relay_log(&bus),
-            bus,
-            decisions,
-            _sub: sub,
+        let (b, log) = (bus.clone(), relay_log(&bus));
+        let send = Arc::new(move |k| relay_put(&b, &log, "obs", k));
+        let relay = Relay {
+            volley: Volley::new(&bus, &relay_key("decision"), send).await?,
             _children: children,
-            seq: 0,
         };
         relay.mean_step(200).await?;
         Ok(relay)
     }
 
     /// The mean time of `steps` steps: observation, feedback, decision.
-    async fn mean_step(&mut self, steps: u32) -> Result<Duration> {
-        let t0 = Instant::now();
-        for _ in 0..steps {
-            self.seq += 1;
-            relay_put(&self.bus, &self.log, "obs", self.seq).await?;
-            loop {
-                let raw = tokio::time::timeout(Duration::from_secs(5), self.decisions.recv())
-                    .await
-                    .context("no decision from the relay")?
-                    .context("relay closed")?;
-                if seq_of(&raw) == self.seq {
-                    break;
-                }
-            }
-        }
-        Ok(t0.elapsed() / steps)
+    async fn mean_step(&self, steps: u32) -> Result<Duration> {
+        self.volley.mean(steps).await
     }
 }
 
-/// The ping side: the bus it measures on and the pong process it talks to.
+/// The ping side and the pong process it talks to.
 struct PingPong {
-    bus: Bus,
-    rx: tokio::sync::mpsc::UnboundedReceiver<crate::bus::Raw>,
-    _sub: zenoh::pubsub::Subscriber<()>,
+    volley: Volley,
     _child: tokio::process::Child,
 }
 
@@ -298,12 +337,15 @@ impl PingPong {
             .args(["bench", "pong", "--connect", &hub])
             .kill_on_drop(true)
             .spawn()?;
-        let (sub, rx) = bus.subscribe(PONG).await?;
         wait_tokens(&bus, "tutelage/bench/pong-ready", 1).await?;
-        let mut p = PingPong {
-            bus,
-            rx,
-            _sub: sub,
+        let b = bus.clone();
+        let send = Arc::new(move |_| {
+            if let Err(e) = b.put_raw(PING, vec![7u8; 64]) {
+                tracing::error!(error = %e, "ping");
+            }
+        });
+        let p = PingPong {
+            volley: Volley::new(&bus, PONG, send).await?,
             _child: child,
         };
         p.mean_rtt(200).await?;
@@ -311,22 +353,8 @@ impl PingPong {
     }
 
     /// The mean round trip of `rounds` pings of 64 bytes.
-    async fn mean_rtt(&mut self, rounds: u32) -> Result<Duration> {
-        let payload = vec![7u8; 64];
-        let t0 = Instant::now();
-        for _ in 0..rounds {
-            self.bus
-                .session
-                .put(PING, payload.clone())
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .express(true)
-                .await
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
-            tokio::time::timeout(Duration::from_secs(5), self.rx.recv())
-                .await
-                .context("no pong")?;
-        }
-        Ok(t0.elapsed() / rounds)
+    async fn mean_rtt(&self, rounds: u32) -> Result<Duration> {
+        self.volley.mean(rounds).await
     }
 }
 
@@ -444,8 +472,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     let dir = std::env::temp_dir().join(format!("tutelage-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let mut ping = PingPong::start().await?;
-    let mut relay = Relay::start().await?;
+    let ping = PingPong::start().await?;
+    let relay = Relay::start().await?;
     let mut lockstep = Lockstep::start(actions, &dir).await?;
     lockstep.run().await?; // warm-up
     println!("bench bus: {rounds} rounds of (2000 zenoh ping-pongs, 2000 bare relay steps, one lockstep run of {actions} training actions)");
@@ -661,7 +689,7 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
                 assignment,
             },
         };
-        bus.put(&keys::run(&spec.run, Topic::Control), &msg).await?;
+        bus.put(&keys::run(&spec.run, Topic::Control), &msg)?;
     }
     for _ in 0..runs.len() {
         tokio::time::timeout(Duration::from_secs(20), ready.recv())

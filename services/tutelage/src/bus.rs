@@ -1,10 +1,11 @@
 //! The thin layer between the service cores and Zenoh.
 //!
 //! Opening a session (peer or client, multicast scouting off, explicit endpoints), publishing
-//! a message (bincode with the wire version, congestion control `Block`: nothing may be
-//! dropped), subscribing into a channel (the Zenoh callback only copies bytes into a channel;
-//! decoding and everything slow happen in the service's task), and decoding with the count
-//! and the log of every rejected message in one place, [`Bus::decode`].
+//! a message (bincode with the wire version; congestion control `Block`: nothing may be
+//! dropped; synchronous, so that it can be called from a Zenoh callback), subscribing (into a
+//! channel, for what a service's task takes, or with a handler run in Zenoh's callback, for a
+//! step's messages), declaring the keys of the runs an instance plays, and decoding with the
+//! count and the log of every rejected message in one place, [`Bus::decode`].
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -134,7 +135,7 @@ pub struct Bus {
     /// What was published per run since the last batch to the recorder.
     outbox: Arc<std::sync::Mutex<HashMap<RunId, LogEntries>>>,
     /// Held while a batch is sent, so that batches of a run go out in order.
-    sending: Arc<tokio::sync::Mutex<()>>,
+    sending: Arc<std::sync::Mutex<()>>,
 }
 
 /// A run's messages not yet sent to the recorder: (µs when published, the message).
@@ -170,7 +171,7 @@ impl Bus {
                 tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
                 loop {
                     tick.tick().await;
-                    if let Err(e) = b.flush_logs().await {
+                    if let Err(e) = b.flush_logs() {
                         tracing::error!(error = %e, "sending the log to the recorder");
                     }
                 }
@@ -193,13 +194,13 @@ impl Bus {
         Ok(())
     }
 
-    /// Publishes a run's message on its key and logs it for the recorder.
-    pub async fn publish<T: Clone + Into<Logged>>(&self, msg: &T) -> Result<(), BusError> {
+    /// Publishes a run's message on its key and logs it for the recorder. Synchronous, as
+    /// every publish here: a step's messages are published from Zenoh's callbacks.
+    pub fn publish<T: Clone + Into<Logged>>(&self, msg: &T) -> Result<(), BusError> {
         let logged: Logged = msg.clone().into();
         let key = keys::run(logged.run(), logged.topic());
-        self.publisher(&key)?
-            .put(codec::encode_logged(&logged))
-            .await?;
+        let bytes = codec::encode_logged(&logged);
+        self.publisher(&key)?.put(bytes).wait()?;
         if self.logs_as.is_some() {
             let run = logged.run().clone();
             self.outbox
@@ -213,22 +214,22 @@ impl Bus {
     }
 
     /// Sends the recorder every run's messages since the last batch.
-    pub async fn flush_logs(&self) -> Result<(), BusError> {
-        let _sending = self.sending.lock().await;
+    pub fn flush_logs(&self) -> Result<(), BusError> {
+        let _sending = self.sending.lock().unwrap();
         let all = std::mem::take(&mut *self.outbox.lock().unwrap());
         for (run, entries) in all {
-            self.send_log(&run, entries, false).await?;
+            self.send_log(&run, entries, false)?;
         }
         Ok(())
     }
 
     /// This service is done with `run`: sends the rest of its log, marked last, and drops the
     /// run's publishers and the keys it followed.
-    pub async fn end_run(&self, run: &RunId) -> Result<(), BusError> {
+    pub fn end_run(&self, run: &RunId) -> Result<(), BusError> {
         if self.logs_as.is_some() {
-            let _sending = self.sending.lock().await;
+            let _sending = self.sending.lock().unwrap();
             let entries = self.outbox.lock().unwrap().remove(run).unwrap_or_default();
-            self.send_log(run, entries, true).await?;
+            self.send_log(run, entries, true)?;
         }
         let prefix = keys::run_prefix(run);
         self.publishers
@@ -242,12 +243,7 @@ impl Bus {
         Ok(())
     }
 
-    async fn send_log(
-        &self,
-        run: &RunId,
-        mut entries: LogEntries,
-        last: bool,
-    ) -> Result<(), BusError> {
+    fn send_log(&self, run: &RunId, mut entries: LogEntries, last: bool) -> Result<(), BusError> {
         let Some(service) = self.logs_as else {
             return Ok(());
         };
@@ -262,7 +258,7 @@ impl Bus {
                 entries,
                 last: last && done,
             };
-            self.put(&key, &batch).await?;
+            self.put(&key, &batch)?;
             if done {
                 return Ok(());
             }
@@ -271,15 +267,13 @@ impl Bus {
     }
 
     /// Publishes a message in the binary wire format. `Block`: a full queue waits, never drops.
-    pub async fn put<T: serde::Serialize>(&self, key: &str, msg: &T) -> Result<(), BusError> {
-        let publisher = self.publisher(key)?;
-        publisher.put(codec::encode(msg)).await?;
-        Ok(())
+    pub fn put<T: serde::Serialize>(&self, key: &str, msg: &T) -> Result<(), BusError> {
+        self.put_raw(key, codec::encode(msg))
     }
 
     /// Publishes bytes as they are (the benchmarks' payloads).
-    pub async fn put_raw(&self, key: &str, bytes: Vec<u8>) -> Result<(), BusError> {
-        self.publisher(key)?.put(bytes).await?;
+    pub fn put_raw(&self, key: &str, bytes: Vec<u8>) -> Result<(), BusError> {
+        self.publisher(key)?.put(bytes).wait()?;
         Ok(())
     }
 
@@ -318,6 +312,20 @@ impl Bus {
         key_expr: &str,
         tx: mpsc::UnboundedSender<Raw>,
     ) -> Result<zenoh::pubsub::Subscriber<()>, BusError> {
+        self.subscribe_with(key_expr, move |raw| {
+            let _ = tx.send(raw);
+        })
+        .await
+    }
+
+    /// Subscribes to `key_expr`; `handle` is called with each sample on the Zenoh thread that
+    /// received it. A handler must be quick (a decode, one step of a core, a publish): the
+    /// thread reads nothing else from that peer meanwhile.
+    pub async fn subscribe_with(
+        &self,
+        key_expr: &str,
+        handle: impl Fn(Raw) + Send + Sync + 'static,
+    ) -> Result<zenoh::pubsub::Subscriber<()>, BusError> {
         Ok(self
             .session
             .declare_subscriber(key_expr.to_owned())
@@ -331,7 +339,7 @@ impl Bus {
                 } else {
                     Format::Bincode
                 };
-                let _ = tx.send(Raw {
+                handle(Raw {
                     key: sample.key_expr().as_str().to_owned(),
                     payload: sample.payload().to_bytes().into_owned(),
                     format,

@@ -78,7 +78,7 @@ pub async fn run_all(
                     assignment,
                 },
             };
-            bus.put(&keys::run(&spec.run, Topic::Control), &msg).await?;
+            bus.put(&keys::run(&spec.run, Topic::Control), &msg)?;
             pending.insert(spec.run.clone(), next);
             next += 1;
         }
@@ -157,7 +157,7 @@ pub async fn set_strategy(
         seq: 1,
         control: Control::SetStrategy { strategy },
     };
-    bus.put(&key, &msg).await?;
+    bus.put(&key, &msg)?;
     Ok(())
 }
 

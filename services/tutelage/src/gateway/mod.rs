@@ -188,7 +188,6 @@ impl Gateway {
         };
         self.bus
             .put(&keys::run(&spec.run, Topic::Control), &msg)
-            .await
             .map_err(|e| e.to_string())?;
         tracing::info!(run = %spec.run, condition = %spec.condition, "participant joined");
         Ok(t)
@@ -227,7 +226,6 @@ impl Gateway {
         };
         self.bus
             .put(&keys::run(&f.run, Topic::Feedback), &f)
-            .await
             .map_err(|e| (StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
         view.lock().unwrap().sent(&f);
         Ok(())

@@ -2,14 +2,16 @@
 //!
 //! A run starts when its `Start` control names this instance; the first observation is
 //! published once the learner, the teacher and the recorder have said they are ready (so none
-//! of them can miss it); each decision is answered with the next observation. A service may
-//! say it is ready before this one has seen the `Start` (they all receive it independently):
-//! such early words are kept until the run starts here.
+//! of them can miss it); each decision is answered with the next observation, in Zenoh's
+//! callback (see [`super`]). A service may say it is ready before this one has seen the
+//! `Start` (they all receive it independently): such early words are kept until the run
+//! starts here.
 
 use super::Runs;
-use crate::bus::{shutdown_signal, Bus, BusError};
+use crate::bus::{shutdown_signal, Bus, BusError, Raw};
 use std::collections::{HashMap, HashSet};
-use tracing::{info, info_span, warn, Instrument};
+use std::sync::{Arc, Mutex};
+use tracing::{error, info, info_span, warn, Instrument};
 use tutelage_environment::EnvironmentCore;
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
@@ -20,17 +22,31 @@ struct Live {
     waiting: HashSet<Service>,
 }
 
+/// What the callback and the task share.
+#[derive(Default)]
+struct State {
+    live: HashMap<RunId, Live>,
+    /// Services ready for a run this instance has not seen start yet.
+    early: HashMap<RunId, HashSet<Service>>,
+    runs: Runs,
+}
+
 pub async fn run(bus: Bus) -> Result<(), BusError> {
     let span = info_span!("environment", instance = %bus.instance);
     async move {
+        let state: Arc<Mutex<State>> = Arc::default();
         let (_c, mut control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
-        let (_d, mut decisions) = bus.subscribe(&keys::all_runs(Topic::Decision)).await?;
         let (_r, mut ready) = bus.subscribe(&keys::all_runs(Topic::Ready)).await?;
+        let (b, st) = (bus.clone(), state.clone());
+        let _d = bus
+            .subscribe_with(&keys::all_runs(Topic::Decision), move |raw| {
+                if let Err(e) = on_decision(&b, &mut st.lock().unwrap(), &raw) {
+                    error!(error = %e, "answering a decision");
+                }
+            })
+            .await?;
         let _token = bus.announce(Service::Environment).await?;
         info!("ready");
-        let mut live: HashMap<RunId, Live> = HashMap::new();
-        let mut early: HashMap<RunId, HashSet<Service>> = HashMap::new();
-        let mut runs = Runs::default();
         let stop = shutdown_signal();
         tokio::pin!(stop);
         loop {
@@ -38,36 +54,37 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                 _ = &mut stop => break,
                 Some(raw) = control.recv() => {
                     let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
-                    if let Control::Start { spec, assignment } = msg.control {
-                        if runs.start(&spec.run, &assignment, Service::Environment, &bus.instance) {
-                            match EnvironmentCore::new(&spec) {
-                                Ok(core) => {
-                                    info!(run = %spec.run, "run started");
-                                    bus.follow(&spec.run, &[Topic::Decision])?;
-                                    // A person may join late: the agent does not wait for one.
-                                    let mut waiting = HashSet::from([Service::Learner, Service::Recorder]);
-                                    if spec.teacher.name != crate::HUMAN {
-                                        waiting.insert(Service::Teacher);
-                                    }
-                                    for s in early.remove(&spec.run).unwrap_or_default() {
-                                        waiting.remove(&s);
-                                    }
-                                    let mut l = Live { core, waiting };
-                                    if l.waiting.is_empty() {
-                                        let obs = l.core.start();
-                                        bus.publish(&obs).await?;
-                                    }
-                                    live.insert(spec.run.clone(), l);
-                                }
-                                Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
+                    let Control::Start { spec, assignment } = msg.control else { continue };
+                    let mut st = state.lock().unwrap();
+                    if !st.runs.start(&spec.run, &assignment, Service::Environment, &bus.instance) {
+                        st.early.remove(&spec.run);
+                        continue;
+                    }
+                    match EnvironmentCore::new(&spec) {
+                        Ok(core) => {
+                            info!(run = %spec.run, "run started");
+                            bus.follow(&spec.run, &[Topic::Decision])?;
+                            // A person may join late: the agent does not wait for one.
+                            let mut waiting = HashSet::from([Service::Learner, Service::Recorder]);
+                            if spec.teacher.name != crate::HUMAN {
+                                waiting.insert(Service::Teacher);
                             }
-                        } else {
-                            early.remove(&spec.run);
+                            for s in st.early.remove(&spec.run).unwrap_or_default() {
+                                waiting.remove(&s);
+                            }
+                            let mut l = Live { core, waiting };
+                            if l.waiting.is_empty() {
+                                bus.publish(&l.core.start())?;
+                            }
+                            st.live.insert(spec.run.clone(), l);
                         }
+                        Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                     }
                 }
                 Some(raw) = ready.recv() => {
                     let Some(r) = bus.decode::<Ready>(&raw) else { continue };
+                    let mut st = state.lock().unwrap();
+                    let State { live, early, runs } = &mut *st;
                     let Some(l) = live.get_mut(&r.run) else {
                         if !runs.is_other(&r.run) {
                             early.entry(r.run.clone()).or_default().insert(r.service);
@@ -75,39 +92,47 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                         continue;
                     };
                     if l.waiting.remove(&r.service) && l.waiting.is_empty() {
-                        let obs = l.core.start();
-                        bus.publish(&obs).await?;
-                    }
-                }
-                Some(raw) = decisions.recv() => {
-                    let Some(d) = bus.decode::<Decision>(&raw) else { continue };
-                    if !runs.admit(&bus, &raw.key, &d.run, live.contains_key(&d.run)) {
-                        continue;
-                    }
-                    let l = live.get_mut(&d.run).expect("mine");
-                    match l.core.on_decision(&d) {
-                        Ok(obs) => {
-                            bus.publish(&obs).await?;
-                            if matches!(obs.status, SessionStatus::Finished { .. }) {
-                                info!(run = %d.run, steps = obs.step, "session finished");
-                                live.remove(&d.run);
-                                runs.finish(&d.run);
-                                bus.end_run(&d.run).await?;
-                            }
-                        }
-                        Err(e) => {
-                            warn!(run = %d.run, error = %e, "decision refused");
-                            bus.reject(&raw.key, &Invalid::Refused(e.to_string()));
-                        }
+                        bus.publish(&l.core.start())?;
                     }
                 }
             }
         }
-        info!(live = live.len(), "stopping");
-        bus.flush_logs().await?;
+        // Nothing is published after the last log: the callbacks stop, and the one under way
+        // finishes before the lock is taken.
+        drop(_d);
+        let st = state.lock().unwrap();
+        info!(live = st.live.len(), "stopping");
+        bus.flush_logs()?;
         bus.report();
         Ok(())
     }
     .instrument(span)
     .await
+}
+
+/// Answers one decision with the next observation (in Zenoh's callback).
+fn on_decision(bus: &Bus, st: &mut State, raw: &Raw) -> Result<(), BusError> {
+    let Some(d) = bus.decode::<Decision>(raw) else {
+        return Ok(());
+    };
+    if !st.runs.admit(bus, &raw.key, &d.run, &st.live) {
+        return Ok(());
+    }
+    let l = st.live.get_mut(&d.run).expect("mine");
+    match l.core.on_decision(&d) {
+        Ok(obs) => {
+            bus.publish(&obs)?;
+            if matches!(obs.status, SessionStatus::Finished { .. }) {
+                info!(run = %d.run, steps = obs.step, "session finished");
+                st.live.remove(&d.run);
+                st.runs.finish(&d.run);
+                bus.end_run(&d.run)?;
+            }
+        }
+        Err(e) => {
+            warn!(run = %d.run, error = %e, "decision refused");
+            bus.reject(&raw.key, &Invalid::Refused(e.to_string()));
+        }
+    }
+    Ok(())
 }

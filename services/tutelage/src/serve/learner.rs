@@ -7,10 +7,12 @@
 //! (per run, or per condition) are queued in the core and take effect at the next decision.
 
 use super::Runs;
-use crate::bus::{now_us, shutdown_signal, Bus, BusError};
+use crate::bus::{now_us, shutdown_signal, Bus, BusError, Raw};
 use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Mutex};
+use tokio::sync::Notify;
 use tokio::time::{Duration, Instant};
-use tracing::{info, info_span, warn, Instrument};
+use tracing::{error, info, info_span, warn, Instrument};
 use tutelage_learner::{make_agent, Agent, Inbound};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
@@ -53,27 +55,53 @@ impl Live {
     }
 }
 
+/// What the callbacks and the task share.
+#[derive(Default)]
+struct State {
+    live: HashMap<RunId, Live>,
+    runs: Runs,
+}
+
 pub async fn run(bus: Bus) -> Result<(), BusError> {
     let span = info_span!("learner", instance = %bus.instance);
     async move {
+        let state: Arc<Mutex<State>> = Arc::default();
+        // Woken when a callback has set a real-time run's next decision time.
+        let timers = Arc::new(Notify::new());
         let (_c, mut control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
         let (_cc, mut condition_control) = bus.subscribe(&keys::all_condition_control()).await?;
-        let (_o, mut observations) = bus.subscribe(&keys::all_runs(Topic::Obs)).await?;
-        let (_f, mut feedback) = bus.subscribe(&keys::all_runs(Topic::Feedback)).await?;
+        let mut steps = Vec::new();
+        for topic in [Topic::Obs, Topic::Feedback] {
+            let (b, st, timers) = (bus.clone(), state.clone(), timers.clone());
+            steps.push(
+                bus.subscribe_with(&keys::all_runs(topic), move |raw| {
+                    match on_step_message(&b, &mut st.lock().unwrap(), &raw) {
+                        Ok(true) => timers.notify_one(),
+                        Ok(false) => {}
+                        Err(e) => error!(error = %e, "taking a step"),
+                    }
+                })
+                .await?,
+            );
+        }
         let _token = bus.announce(Service::Learner).await?;
         info!("ready");
-        let mut live: HashMap<RunId, Live> = HashMap::new();
-        let mut runs = Runs::default();
         let stop = shutdown_signal();
         tokio::pin!(stop);
         loop {
-            let wake = live.values().filter_map(|l| l.not_before).min().unwrap_or_else(|| Instant::now() + Duration::from_secs(3600));
-            let mut touched: Option<RunId> = None;
+            let wake = {
+                let st = state.lock().unwrap();
+                st.live.values().filter_map(|l| l.not_before).min()
+            }
+            .unwrap_or_else(|| Instant::now() + Duration::from_secs(3600));
             tokio::select! {
                 _ = &mut stop => break,
                 _ = tokio::time::sleep_until(wake) => {}
+                _ = timers.notified() => {}
                 Some(raw) = control.recv() => {
                     let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
+                    let mut st = state.lock().unwrap();
+                    let State { live, runs } = &mut *st;
                     match msg.control {
                         Control::Start { spec, assignment } => {
                             if runs.start(&spec.run, &assignment, Service::Learner, &bus.instance) {
@@ -90,7 +118,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                                             not_before: None,
                                         });
                                         let ready = Ready { run: spec.run.clone(), service: Service::Learner, instance: bus.instance.clone() };
-                                        bus.put(&keys::run(&spec.run, Topic::Ready), &ready).await?;
+                                        bus.put(&keys::run(&spec.run, Topic::Ready), &ready)?;
                                     }
                                     Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                                 }
@@ -111,55 +139,34 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                     let Control::SetStrategy { strategy } = msg.control else { continue };
                     let parts: Vec<&str> = raw.key.split('/').collect();
                     let (exp, cond) = (parts.get(2).copied().unwrap_or(""), parts.get(3).copied().unwrap_or(""));
-                    for (run, l) in live.iter_mut().filter(|(_, l)| l.experiment == exp && l.condition == cond) {
+                    let mut st = state.lock().unwrap();
+                    for (run, l) in st.live.iter_mut().filter(|(_, l)| l.experiment == exp && l.condition == cond) {
                         match l.core.set_strategy(&strategy) {
                             Ok(()) => info!(run = %run, strategy = %strategy.name, "strategy change queued"),
                             Err(e) => { bus.reject(&raw.key, &Invalid::Refused(e.to_string())); break }
                         }
                     }
                 }
-                Some(raw) = observations.recv() => {
-                    let Some(o) = bus.decode::<Observation>(&raw) else { continue };
-                    if !runs.admit(&bus, &raw.key, &o.run, live.contains_key(&o.run)) {
-                        continue;
-                    }
-                    let l = live.get_mut(&o.run).expect("mine");
-                    if o.step < l.core.next_step() || l.observations.contains_key(&o.step) {
-                        bus.reject(&raw.key, &Invalid::Refused(format!("duplicate observation {}", o.step)));
-                        continue;
-                    }
-                    touched = Some(o.run.clone());
-                    l.observations.insert(o.step, o);
-                }
-                Some(raw) = feedback.recv() => {
-                    let Some(f) = bus.decode_feedback(&raw) else { continue };
-                    if !runs.admit(&bus, &raw.key, &f.run, live.contains_key(&f.run)) {
-                        continue;
-                    }
-                    let l = live.get_mut(&f.run).expect("mine");
-                    if l.pacing == Pacing::Lockstep && f.source == FeedbackSource::Simulated
-                        && (f.step < l.core.next_step() || l.feedback.iter().any(|g| g.feedback.source == f.source && g.feedback.step == f.step))
-                    {
-                        bus.reject(&raw.key, &Invalid::Refused(format!("duplicate answer to observation {}", f.step)));
-                        continue;
-                    }
-                    touched = Some(f.run.clone());
-                    l.feedback.push(Inbound { feedback: f, received_us: raw.received_us });
-                }
             }
-            // Advance the touched run, and every real-time run whose wait is over.
+            // Every real-time run whose wait is over.
+            let mut st = state.lock().unwrap();
             let now = Instant::now();
-            let due: Vec<RunId> = live
+            let due: Vec<RunId> = st
+                .live
                 .iter()
-                .filter(|(r, l)| Some(*r) == touched.as_ref() || l.not_before.is_some_and(|t| t <= now))
+                .filter(|(_, l)| l.not_before.is_some_and(|t| t <= now))
                 .map(|(r, _)| r.clone())
                 .collect();
             for run in due {
-                advance(&bus, &mut live, &mut runs, &run).await?;
+                advance(&bus, &mut st, &run)?;
             }
         }
-        info!(live = live.len(), "stopping");
-        bus.flush_logs().await?;
+        // Nothing is published after the last log: the callbacks stop, and the one under way
+        // finishes before the lock is taken.
+        drop(steps);
+        let st = state.lock().unwrap();
+        info!(live = st.live.len(), "stopping");
+        bus.flush_logs()?;
         bus.report();
         Ok(())
     }
@@ -167,13 +174,65 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
     .await
 }
 
+/// Takes an observation or a feedback message (in Zenoh's callback) and every decision of its
+/// run that can then be taken; whether the run now waits for a time (real-time pacing).
+fn on_step_message(bus: &Bus, st: &mut State, raw: &Raw) -> Result<bool, BusError> {
+    let run = match keys::parse_run_key(&raw.key) {
+        Some((_, Topic::Obs)) => {
+            let Some(o) = bus.decode::<Observation>(raw) else {
+                return Ok(false);
+            };
+            if !st.runs.admit(bus, &raw.key, &o.run, &st.live) {
+                return Ok(false);
+            }
+            let l = st.live.get_mut(&o.run).expect("mine");
+            if o.step < l.core.next_step() || l.observations.contains_key(&o.step) {
+                bus.reject(
+                    &raw.key,
+                    &Invalid::Refused(format!("duplicate observation {}", o.step)),
+                );
+                return Ok(false);
+            }
+            let run = o.run.clone();
+            l.observations.insert(o.step, o);
+            run
+        }
+        _ => {
+            let Some(f) = bus.decode_feedback(raw) else {
+                return Ok(false);
+            };
+            if !st.runs.admit(bus, &raw.key, &f.run, &st.live) {
+                return Ok(false);
+            }
+            let l = st.live.get_mut(&f.run).expect("mine");
+            if l.pacing == Pacing::Lockstep
+                && f.source == FeedbackSource::Simulated
+                && (f.step < l.core.next_step()
+                    || l.feedback
+                        .iter()
+                        .any(|g| g.feedback.source == f.source && g.feedback.step == f.step))
+            {
+                bus.reject(
+                    &raw.key,
+                    &Invalid::Refused(format!("duplicate answer to observation {}", f.step)),
+                );
+                return Ok(false);
+            }
+            let run = f.run.clone();
+            l.feedback.push(Inbound {
+                feedback: f,
+                received_us: raw.received_us,
+            });
+            run
+        }
+    };
+    advance(bus, st, &run)?;
+    Ok(st.live.get(&run).is_some_and(|l| l.not_before.is_some()))
+}
+
 /// Takes every decision of `run` that can be taken now.
-async fn advance(
-    bus: &Bus,
-    live: &mut HashMap<RunId, Live>,
-    runs: &mut Runs,
-    run: &RunId,
-) -> Result<(), BusError> {
+fn advance(bus: &Bus, st: &mut State, run: &RunId) -> Result<(), BusError> {
+    let State { live, runs } = st;
     loop {
         let Some(l) = live.get_mut(run) else {
             return Ok(());
@@ -206,11 +265,11 @@ async fn advance(
             Ok((decision, changed)) => {
                 if let Some(c) = changed {
                     info!(run = %run, step = c.step, from = %c.from, to = %c.to.name, "strategy changed");
-                    bus.publish(&c).await?;
+                    bus.publish(&c)?;
                 }
                 match decision {
                     Some(d) => {
-                        bus.publish(&d).await?;
+                        bus.publish(&d)?;
                         if let Pacing::RealTime { wait_ms } = l.pacing {
                             l.not_before =
                                 Some(Instant::now() + Duration::from_millis(u64::from(wait_ms)));
@@ -219,7 +278,7 @@ async fn advance(
                     None => {
                         live.remove(run);
                         runs.finish(run);
-                        bus.end_run(run).await?;
+                        bus.end_run(run)?;
                         return Ok(());
                     }
                 }

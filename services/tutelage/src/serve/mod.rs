@@ -1,16 +1,23 @@
 //! The four services: each a core from its crate behind a thin Zenoh adapter.
 //!
 //! Every adapter has the same shape: subscribe to its keys, announce itself with a liveliness
-//! token, then loop over inbound samples — decode (rejections are counted and logged by
+//! token, then take messages — decode (rejections are counted and logged by
 //! [`crate::bus::Bus::decode`]), hand the message to the core of its run, publish what the core
 //! returns — until SIGINT or SIGTERM.
+//!
+//! A step's messages (observation, feedback, decision) are taken in Zenoh's callback, on the
+//! thread that received them, with the service's state behind a mutex: handing each to the
+//! service's task cost a thread wake-up per hop, and a step is three hops. Everything else
+//! (starting a run, readiness, strategy changes, real-time timers) goes through a channel to
+//! the service's task. The recorder takes everything through its channel: it is on no step's
+//! path.
 
 pub mod environment;
 pub mod learner;
 pub mod recorder;
 pub mod teacher;
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{Assignment, RunId, Service};
 
@@ -63,10 +70,16 @@ impl Runs {
         self.finished.insert(run.clone());
     }
 
-    /// Whether a message about `run` is for this instance; a message for a run nobody started
-    /// is rejected (counted and logged) on the way.
-    pub fn admit(&self, bus: &crate::bus::Bus, key: &str, run: &RunId, live: bool) -> bool {
-        match self.whose(run, live) {
+    /// Whether a message about `run` is for this instance (it is among `live`, the runs it
+    /// plays); a message for a run nobody started is rejected (counted and logged) on the way.
+    pub fn admit<V>(
+        &self,
+        bus: &crate::bus::Bus,
+        key: &str,
+        run: &RunId,
+        live: &HashMap<RunId, V>,
+    ) -> bool {
+        match self.whose(run, live.contains_key(run)) {
             Whose::Mine => true,
             Whose::NotMine => false,
             Whose::Unknown => {

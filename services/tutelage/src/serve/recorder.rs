@@ -129,7 +129,7 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                         }
                         r.runs.finish(&s.run);
                         r.people.remove(&s.run);
-                        bus.put(&keys::run(&s.run, Topic::Status), &s).await?;
+                        bus.put(&keys::run(&s.run, Topic::Status), &s)?;
                     }
                 }
                 Some(q) = queries.recv() => {
@@ -207,7 +207,7 @@ impl Recorder {
                                 service: Service::Recorder,
                                 instance: bus.instance.clone(),
                             };
-                            bus.put(&keys::run(&spec.run, Topic::Ready), &ready).await?;
+                            bus.put(&keys::run(&spec.run, Topic::Ready), &ready)?;
                         }
                         Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                     }

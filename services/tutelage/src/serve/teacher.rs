@@ -1,12 +1,14 @@
 //! The teacher service for simulated teachers: one [`TeacherCore`] per run it plays.
 //!
-//! In lockstep each answer is published at once; in real time after the teacher model's
-//! delay, as a person's would arrive.
+//! An observation is answered in Zenoh's callback, on the thread that received it (see
+//! [`super`]); the `Start` of a run is taken in the service's task. In lockstep each answer is
+//! published at once; in real time after the teacher model's delay, as a person's would arrive.
 
 use super::Runs;
-use crate::bus::{shutdown_signal, Bus, BusError};
+use crate::bus::{shutdown_signal, Bus, BusError, Raw};
 use std::collections::HashMap;
-use tracing::{info, info_span, Instrument};
+use std::sync::{Arc, Mutex};
+use tracing::{error, info, info_span, Instrument};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
@@ -14,15 +16,28 @@ use tutelage_schemas::{
 };
 use tutelage_teacher::TeacherCore;
 
+/// What the callback and the task share.
+#[derive(Default)]
+struct State {
+    live: HashMap<RunId, (TeacherCore, Pacing)>,
+    runs: Runs,
+}
+
 pub async fn run(bus: Bus) -> Result<(), BusError> {
     let span = info_span!("teacher", instance = %bus.instance);
     async move {
+        let state: Arc<Mutex<State>> = Arc::default();
         let (_c, mut control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
-        let (_o, mut observations) = bus.subscribe(&keys::all_runs(Topic::Obs)).await?;
+        let (b, st, rt) = (bus.clone(), state.clone(), tokio::runtime::Handle::current());
+        let _o = bus
+            .subscribe_with(&keys::all_runs(Topic::Obs), move |raw| {
+                if let Err(e) = on_observation(&b, &mut st.lock().unwrap(), &raw, &rt) {
+                    error!(error = %e, "answering an observation");
+                }
+            })
+            .await?;
         let _token = bus.announce(Service::Teacher).await?;
         info!("ready");
-        let mut live: HashMap<RunId, (TeacherCore, Pacing)> = HashMap::new();
-        let mut runs = Runs::default();
         let stop = shutdown_signal();
         tokio::pin!(stop);
         loop {
@@ -30,53 +45,70 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                 _ = &mut stop => break,
                 Some(raw) = control.recv() => {
                     let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
-                    if let Control::Start { spec, assignment } = msg.control {
-                        if runs.start(&spec.run, &assignment, Service::Teacher, &bus.instance) {
-                            match TeacherCore::new(&spec) {
-                                Ok(core) => {
-                                    bus.follow(&spec.run, &[Topic::Obs])?;
-                                    live.insert(spec.run.clone(), (core, spec.protocol.pacing));
-                                    let ready = Ready { run: spec.run.clone(), service: Service::Teacher, instance: bus.instance.clone() };
-                                    bus.put(&keys::run(&spec.run, Topic::Ready), &ready).await?;
-                                }
-                                Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
-                            }
-                        }
-                    }
-                }
-                Some(raw) = observations.recv() => {
-                    let Some(o) = bus.decode::<Observation>(&raw) else { continue };
-                    if !runs.admit(&bus, &raw.key, &o.run, live.contains_key(&o.run)) {
+                    let Control::Start { spec, assignment } = msg.control else { continue };
+                    let mut st = state.lock().unwrap();
+                    if !st.runs.start(&spec.run, &assignment, Service::Teacher, &bus.instance) {
                         continue;
                     }
-                    let (core, pacing) = live.get_mut(&o.run).expect("mine");
-                    if let Some(answer) = core.on_observation(&o) {
-                        match pacing {
-                            Pacing::Lockstep => bus.publish(&answer.feedback).await?,
-                            Pacing::RealTime { .. } => {
-                                let bus = bus.clone();
-                                tokio::spawn(async move {
-                                    tokio::time::sleep(answer.delay).await;
-                                    let mut f = answer.feedback;
-                                    f.sent_at_us = crate::bus::now_us();
-                                    let _ = bus.publish(&f).await;
-                                });
-                            }
+                    match TeacherCore::new(&spec) {
+                        Ok(core) => {
+                            bus.follow(&spec.run, &[Topic::Obs])?;
+                            st.live.insert(spec.run.clone(), (core, spec.protocol.pacing));
+                            let ready = Ready { run: spec.run.clone(), service: Service::Teacher, instance: bus.instance.clone() };
+                            bus.put(&keys::run(&spec.run, Topic::Ready), &ready)?;
                         }
-                    }
-                    if matches!(o.status, SessionStatus::Finished { .. }) {
-                        live.remove(&o.run);
-                        runs.finish(&o.run);
-                        bus.end_run(&o.run).await?;
+                        Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                     }
                 }
             }
         }
-        info!(live = live.len(), "stopping");
-        bus.flush_logs().await?;
+        // Nothing is published after the last log: the callbacks stop, and the one under way
+        // finishes before the lock is taken.
+        drop(_o);
+        let st = state.lock().unwrap();
+        info!(live = st.live.len(), "stopping");
+        bus.flush_logs()?;
         bus.report();
         Ok(())
     }
     .instrument(span)
     .await
+}
+
+/// Answers one observation (in Zenoh's callback). A real-time answer waits on the runtime.
+fn on_observation(
+    bus: &Bus,
+    st: &mut State,
+    raw: &Raw,
+    rt: &tokio::runtime::Handle,
+) -> Result<(), BusError> {
+    let Some(o) = bus.decode::<Observation>(raw) else {
+        return Ok(());
+    };
+    if !st.runs.admit(bus, &raw.key, &o.run, &st.live) {
+        return Ok(());
+    }
+    let (core, pacing) = st.live.get_mut(&o.run).expect("mine");
+    if let Some(answer) = core.on_observation(&o) {
+        match pacing {
+            Pacing::Lockstep => bus.publish(&answer.feedback)?,
+            Pacing::RealTime { .. } => {
+                let bus = bus.clone();
+                rt.spawn(async move {
+                    tokio::time::sleep(answer.delay).await;
+                    let mut f = answer.feedback;
+                    f.sent_at_us = crate::bus::now_us();
+                    if let Err(e) = bus.publish(&f) {
+                        error!(error = %e, "publishing a delayed answer");
+                    }
+                });
+            }
+        }
+    }
+    if matches!(o.status, SessionStatus::Finished { .. }) {
+        st.live.remove(&o.run);
+        st.runs.finish(&o.run);
+        bus.end_run(&o.run)?;
+    }
+    Ok(())
 }
