@@ -2,7 +2,9 @@
 //!
 //! - `bench bus`: rounds of a bare Zenoh ping-pong between two processes (the transport's
 //!   limit), a bare relay of a step's message pattern across four processes (no work), and one
-//!   lockstep run across the four service processes; then the same run in memory. Beside each
+//!   lockstep run across the four service processes; then the same run in memory. The
+//!   ping-pong and the relay answer in Zenoh's callbacks, as the services answer a step's
+//!   messages, so that the baseline is the transport's tightest. Beside each
 //!   time it prints the CPU the `tutelage` processes used per step: on two cores a thread
 //!   woken for a message waits for a core, so CPU saved is latency saved, and CPU is far less
 //!   disturbed than wall time by what else the machine runs.

@@ -326,10 +326,13 @@ impl Bus {
         key_expr: &str,
         handle: impl Fn(Raw) + Send + Sync + 'static,
     ) -> Result<zenoh::pubsub::Subscriber<()>, BusError> {
+        // What the handler logs belongs to the span it was subscribed in (the service's).
+        let span = tracing::Span::current();
         Ok(self
             .session
             .declare_subscriber(key_expr.to_owned())
             .callback(move |sample| {
+                let _in = span.enter();
                 let format = if sample
                     .encoding()
                     .to_string()
