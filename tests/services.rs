@@ -158,6 +158,23 @@ async fn bad_messages_are_counted_and_change_nothing() {
     let ok = exp.wait(Duration::from_secs(120)).success();
     assert!(ok, "{}\n{}", exp.log(), up.log());
     assert!(up.is_running(), "a service stopped: {}", up.log());
+    // Read while the recorder still runs: "complete" means every row is committed.
+    let mut conn = open_db(&db).await;
+    for spec in &runs {
+        let mem = run_session(spec).unwrap();
+        assert_eq!(
+            steps(&mut conn, spec.run.as_str()).await,
+            memory_steps(&mem.record),
+            "steps of {}",
+            spec.run
+        );
+        assert_eq!(
+            feedback(&mut conn, spec.run.as_str()).await,
+            memory_feedback(&mem.record),
+            "feedback of {}",
+            spec.run
+        );
+    }
     assert!(up.terminate().success(), "{}", up.log());
     let log = up.log();
     for service in ["environment", "learner", "teacher", "recorder"] {
@@ -184,22 +201,6 @@ async fn bad_messages_are_counted_and_change_nothing() {
     );
     assert!(sent > 0);
 
-    let mut conn = open_db(&db).await;
-    for spec in &runs {
-        let mem = run_session(spec).unwrap();
-        assert_eq!(
-            steps(&mut conn, spec.run.as_str()).await,
-            memory_steps(&mem.record),
-            "steps of {}",
-            spec.run
-        );
-        assert_eq!(
-            feedback(&mut conn, spec.run.as_str()).await,
-            memory_feedback(&mem.record),
-            "feedback of {}",
-            spec.run
-        );
-    }
     let rejected: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected")
         .fetch_one(&mut conn)
         .await

@@ -8,10 +8,11 @@
 //! The Zenoh callback only copies bytes into a channel. This task decodes and folds messages
 //! into the [`RecorderCore`]; the rows it returns go to one writer task, which writes them in
 //! batches (one `BEGIN IMMEDIATE` transaction of multi-row `INSERT`s each). A run is complete
-//! when its record is gap-free and every service has ended its log. Completed runs are
-//! announced on their status key, and the recorder answers "is run R complete?" on its
-//! queryable. On SIGINT or SIGTERM it stops taking messages, writes what it has and closes the
-//! database.
+//! when its record is gap-free and every service has ended its log; it is announced on its
+//! status key once the transaction holding its last rows has committed, so that whoever waits
+//! for "complete" finds the whole run in the database. The recorder answers "is run R
+//! complete?" on its queryable, with the same meaning. On SIGINT or SIGTERM it stops taking
+//! messages, writes what it has and closes the database.
 
 use super::{unknown, Runs, Whose};
 use crate::bus::{now_us, shutdown_signal, Bus, BusError, Raw};
@@ -24,7 +25,7 @@ use tutelage_recorder::{RecorderCore, Row, SqliteStore, Store, StoreError};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
-    codec, Control, ControlMsg, LogBatch, Logged, Ready, RunId, RunState, Service,
+    codec, Control, ControlMsg, LogBatch, Logged, Ready, RunId, RunState, RunStatus, Service,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -46,24 +47,55 @@ const GATHER: Duration = Duration::from_millis(20);
 /// the services that are on it.
 const DRAIN: Duration = Duration::from_millis(5);
 
+/// What the writer is sent: rows, and the statuses of runs whose last rows are among them (or
+/// in earlier sends), to be announced once those rows are committed.
+#[derive(Default)]
+pub struct ToWrite {
+    rows: Vec<Row>,
+    statuses: Vec<RunStatus>,
+}
+
 /// Writes rows as they come, in batches, until the channel closes; then closes the database.
 /// After the first rows of a batch it sleeps for [`GATHER`] and then takes whatever has
 /// arrived: a task that woke for every message would spend more on waking than on writing.
+/// A run's final status is published on its status key after the transaction that holds its
+/// last rows has committed, and reported on `committed` for the recorder's queryable: a run
+/// is "complete" only once a query of the database would see all of it.
 pub async fn writer(
     mut store: SqliteStore,
-    mut rx: mpsc::UnboundedReceiver<Vec<Row>>,
-) -> Result<u64, StoreError> {
+    mut rx: mpsc::UnboundedReceiver<ToWrite>,
+    bus: Bus,
+    committed: mpsc::UnboundedSender<RunId>,
+) -> Result<u64, RecorderError> {
     let mut written = 0u64;
-    while let Some(mut batch) = rx.recv().await {
+    while let Some(first) = rx.recv().await {
         tokio::time::sleep(GATHER).await;
-        while batch.len() < BATCH {
+        let ToWrite {
+            mut rows,
+            mut statuses,
+        } = first;
+        while rows.len() < BATCH {
             match rx.try_recv() {
-                Ok(more) => batch.extend(more),
+                Ok(more) => {
+                    rows.extend(more.rows);
+                    statuses.extend(more.statuses);
+                }
                 Err(_) => break,
             }
         }
-        written += batch.len() as u64;
-        store.write(batch).await?;
+        written += rows.len() as u64;
+        store.write(rows).await?;
+        for s in statuses {
+            match &s.state {
+                RunState::Complete { .. } => info!(run = %s.run, steps = s.steps, "run complete"),
+                RunState::Gap { missing } => {
+                    error!(run = %s.run, missing = %missing, "run finished with a gap")
+                }
+                _ => {}
+            }
+            bus.put(&keys::run(&s.run, Topic::Status), &s)?;
+            let _ = committed.send(s.run);
+        }
     }
     store.close().await?;
     Ok(written)
@@ -85,8 +117,11 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
     let span = info_span!("recorder", instance = %bus.instance, db = %db.display());
     async move {
         let store = SqliteStore::open(&db).await?;
-        let (rows_tx, rows_rx) = mpsc::unbounded_channel();
-        let writer = tokio::spawn(writer(store, rows_rx));
+        let (rows_tx, rows_rx) = mpsc::unbounded_channel::<ToWrite>();
+        let (committed_tx, mut committed) = mpsc::unbounded_channel();
+        let writer = tokio::spawn(writer(store, rows_rx, bus.clone(), committed_tx));
+        // Runs the core has finished whose rows are not yet all committed: "running" to a query.
+        let mut finishing: HashMap<RunId, u64> = HashMap::new();
         let (tx, mut inbound) = mpsc::unbounded_channel();
         let _control = bus.subscribe_into(&keys::all_runs(Topic::Control), tx.clone()).await?;
         let _logs = bus.subscribe_into(&keys::all_runs(Topic::Log), tx.clone()).await?;
@@ -118,23 +153,24 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                 _ = &mut stop => break,
                 _ = tick.tick() => {
                     let (rows, statuses) = r.core.poll(now_us());
-                    if !rows.is_empty() {
-                        let _ = rows_tx.send(rows);
-                    }
-                    for s in statuses {
-                        match &s.state {
-                            RunState::Complete { .. } => info!(run = %s.run, steps = s.steps, "run complete"),
-                            RunState::Gap { missing } => error!(run = %s.run, missing = %missing, "run finished with a gap"),
-                            _ => {}
-                        }
+                    for s in &statuses {
                         r.runs.finish(&s.run);
                         r.people.remove(&s.run);
-                        bus.put(&keys::run(&s.run, Topic::Status), &s)?;
+                        finishing.insert(s.run.clone(), s.steps);
                     }
+                    if !rows.is_empty() || !statuses.is_empty() {
+                        let _ = rows_tx.send(ToWrite { rows, statuses });
+                    }
+                }
+                Some(run) = committed.recv() => {
+                    finishing.remove(&run);
                 }
                 Some(q) = queries.recv() => {
                     let key = q.key_expr().as_str().to_owned();
-                    let status = key.rsplit('/').next().and_then(|run| RunId::new(run).ok()).map(|run| r.core.status(&run));
+                    let status = key.rsplit('/').next().and_then(|run| RunId::new(run).ok()).map(|run| match finishing.get(&run) {
+                        Some(&steps) => RunStatus { run, state: RunState::Running, steps },
+                        None => r.core.status(&run),
+                    });
                     if let Some(s) = status {
                         let _ = q.reply(key, codec::encode(&s)).await;
                     }
@@ -145,7 +181,7 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                         r.take(&raw, &mut rows).await?;
                     }
                     if !rows.is_empty() {
-                        let _ = rows_tx.send(rows);
+                        let _ = rows_tx.send(ToWrite { rows, statuses: Vec::new() });
                     }
                 }
             }
@@ -155,9 +191,9 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
         while let Ok(raw) = inbound.try_recv() {
             r.take(&raw, &mut rows).await?;
         }
-        let _ = rows_tx.send(rows);
-        let (rows, _) = r.core.poll(now_us());
-        let _ = rows_tx.send(rows);
+        let (more, statuses) = r.core.poll(now_us());
+        rows.extend(more);
+        let _ = rows_tx.send(ToWrite { rows, statuses });
         drop(rows_tx);
         let written = writer.await.expect("writer task")?;
         info!(rows = written, "database closed");
@@ -257,5 +293,66 @@ impl Recorder {
             reason: reason.into(),
             received_us: raw.received_us,
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::{free_loopback_endpoint, BusOptions};
+
+    /// Whoever hears that a run is over finds its rows in the database: the writer publishes
+    /// the status after the transaction holding the rows has committed.
+    #[tokio::test(flavor = "multi_thread")]
+    async fn a_run_is_announced_only_after_its_rows_are_committed() {
+        let dir = std::env::temp_dir().join(format!("tutelage-writer-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let db = dir.join("writer.db");
+        let _ = std::fs::remove_file(&db);
+        let opts = BusOptions {
+            listen: vec![free_loopback_endpoint().unwrap()],
+            ..Default::default()
+        };
+        let bus = Bus::open(&opts, "recorder-under-test").await.unwrap();
+        let (_s, mut statuses) = bus.subscribe(&keys::all_runs(Topic::Status)).await.unwrap();
+        let store = SqliteStore::open(&db).await.unwrap();
+        let (tx, rx) = mpsc::unbounded_channel();
+        let (committed_tx, mut committed) = mpsc::unbounded_channel();
+        let writing = tokio::spawn(writer(store, rx, bus.clone(), committed_tx));
+
+        let run = RunId::new("w.undo.t000").unwrap();
+        tx.send(ToWrite {
+            rows: vec![Row::Experiment {
+                name: "w".into(),
+                at_us: 1,
+            }],
+            statuses: vec![RunStatus {
+                run: run.clone(),
+                state: RunState::Gap {
+                    missing: "none, a test".into(),
+                },
+                steps: 0,
+            }],
+        })
+        .unwrap();
+        let raw = tokio::time::timeout(Duration::from_secs(10), statuses.recv())
+            .await
+            .expect("a status")
+            .expect("open");
+        let mut conn = sqlx::ConnectOptions::connect(
+            &sqlx::sqlite::SqliteConnectOptions::new()
+                .filename(&db)
+                .read_only(true),
+        )
+        .await
+        .unwrap();
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM experiments WHERE name = 'w'")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+        assert_eq!(n, 1, "the status of {} came before its rows", raw.key);
+        assert_eq!(committed.recv().await, Some(run));
+        drop(tx);
+        assert_eq!(writing.await.unwrap().unwrap(), 1);
     }
 }
