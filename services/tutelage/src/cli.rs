@@ -74,6 +74,12 @@ enum Command {
         bus: BusOptions,
         #[arg(long, default_value = "tutelage.db")]
         db: PathBuf,
+        /// The recorder's CPU priority, as a nice value (0 to 19). It is on no step's path, so
+        /// by default it yields the CPU to the services: on two cores that took the paper's
+        /// design from 55 s to 38 s. Its lag is bounded by the end of the run, which it
+        /// confirms only once written. 0 keeps the normal priority.
+        #[arg(long, default_value_t = 19, value_parser = clap::value_parser!(i32).range(0..=19))]
+        nice: i32,
     },
     /// Start the four services as separate processes on loopback, until SIGINT or SIGTERM.
     Up {
@@ -288,9 +294,12 @@ pub fn main() -> Result<()> {
         Command::Teacher { bus } => service(bus, "teacher", |b| async move {
             Ok(serve::teacher::run(b).await?)
         }),
-        Command::Recorder { bus, db } => service(bus, "recorder", |b| async move {
-            Ok(serve::recorder::run(b, db).await?)
-        }),
+        Command::Recorder { bus, db, nice } => {
+            serve::recorder::lower_priority(nice)?;
+            service(bus, "recorder", |b| async move {
+                Ok(serve::recorder::run(b, db).await?)
+            })
+        }
         Command::Up { listen, db } => runtime()?.block_on(up(listen, db)),
         Command::Experiment {
             file,

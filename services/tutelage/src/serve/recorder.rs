@@ -101,6 +101,21 @@ pub async fn writer(
     Ok(written)
 }
 
+/// Lowers the CPU priority of this thread, and so of every thread started after it (the
+/// runtime's, Zenoh's, SQLite's), to `nice`. Call it before anything starts a thread.
+pub fn lower_priority(nice: i32) -> std::io::Result<()> {
+    if nice == 0 {
+        return Ok(());
+    }
+    // SAFETY: setpriority(2) on the calling thread (who = 0) touches no memory of ours.
+    let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) };
+    if r == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
 /// The recorder's state between messages.
 struct Recorder {
     bus: Bus,
