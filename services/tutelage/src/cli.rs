@@ -74,12 +74,11 @@ enum Command {
         bus: BusOptions,
         #[arg(long, default_value = "tutelage.db")]
         db: PathBuf,
-        /// The recorder's CPU priority, as a nice value (0 to 19). It is on no step's path, so
-        /// by default it yields the CPU to the services: on two cores that took the paper's
-        /// design from 55 s to 38 s. Its lag is bounded by the end of the run, which it
-        /// confirms only once written. 0 keeps the normal priority.
-        #[arg(long, default_value_t = 19, value_parser = clap::value_parser!(i32).range(0..=19))]
-        nice: i32,
+        /// How much of the CPU the recorder claims. It is on no step's path: by default it
+        /// takes only what the services leave (see the README's performance section), and
+        /// confirms a run complete once it is written, however far behind it is.
+        #[arg(long, value_enum, default_value_t = serve::recorder::Priority::Idle)]
+        priority: serve::recorder::Priority,
     },
     /// Start the four services as separate processes on loopback, until SIGINT or SIGTERM.
     Up {
@@ -294,8 +293,8 @@ pub fn main() -> Result<()> {
         Command::Teacher { bus } => service(bus, "teacher", |b| async move {
             Ok(serve::teacher::run(b).await?)
         }),
-        Command::Recorder { bus, db, nice } => {
-            serve::recorder::lower_priority(nice)?;
+        Command::Recorder { bus, db, priority } => {
+            serve::recorder::set_priority(priority)?;
             service(bus, "recorder", |b| async move {
                 Ok(serve::recorder::run(b, db).await?)
             })
