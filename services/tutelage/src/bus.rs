@@ -122,13 +122,12 @@ pub struct Bus {
     rejected: Arc<AtomicU64>,
     by_reason: Arc<std::sync::Mutex<HashMap<String, u64>>>,
     /// A publisher on a declared key expression per key this instance publishes on: a declared
-    /// key is sent as a number rather than as the string, and Zenoh can keep its route
-    /// (`perf` still shows receivers computing routes; see the README's performance section).
+    /// key is sent as a number rather than as the string, and Zenoh keeps its route.
     publishers: Arc<std::sync::Mutex<HashMap<String, Arc<Publisher<'static>>>>>,
     /// The keys of its runs this instance receives on, declared while the run plays: a sample
     /// for a declared key reaches the subscriber's callback by the key's number, whereas one
     /// matched only by a wildcard subscription has its route and its subscribers worked out
-    /// again from the key's string, in both sessions (`bench bus`: ≈100 µs of CPU per step).
+    /// again from the key's string, in both sessions (≈130 µs of CPU a step in `bench bus`).
     following: Arc<std::sync::Mutex<HashMap<String, zenoh::key_expr::KeyExpr<'static>>>>,
     /// The service whose log this instance keeps, if it is one of the services.
     logs_as: Option<Service>,

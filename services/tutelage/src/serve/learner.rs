@@ -75,7 +75,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
             let (b, st, timers) = (bus.clone(), state.clone(), timers.clone());
             steps.push(
                 bus.subscribe_with(&keys::all_runs(topic), move |raw| {
-                    match on_step_message(&b, &mut st.lock().unwrap(), &raw) {
+                    match on_step_message(&b, &mut st.lock().unwrap(), &raw, topic) {
                         Ok(true) => timers.notify_one(),
                         Ok(false) => {}
                         Err(e) => error!(error = %e, "taking a step"),
@@ -176,9 +176,9 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
 
 /// Takes an observation or a feedback message (in Zenoh's callback) and every decision of its
 /// run that can then be taken; whether the run now waits for a time (real-time pacing).
-fn on_step_message(bus: &Bus, st: &mut State, raw: &Raw) -> Result<bool, BusError> {
-    let run = match keys::parse_run_key(&raw.key) {
-        Some((_, Topic::Obs)) => {
+fn on_step_message(bus: &Bus, st: &mut State, raw: &Raw, topic: Topic) -> Result<bool, BusError> {
+    let run = match topic {
+        Topic::Obs => {
             let Some(o) = bus.decode::<Observation>(raw) else {
                 return Ok(false);
             };
