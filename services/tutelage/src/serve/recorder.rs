@@ -49,7 +49,6 @@ const DRAIN: Duration = Duration::from_millis(5);
 
 /// What the writer is sent: rows, and the statuses of runs whose last rows are among them (or
 /// in earlier sends), to be announced once those rows are committed.
-#[derive(Default)]
 pub struct ToWrite {
     rows: Vec<Row>,
     statuses: Vec<RunStatus>,
