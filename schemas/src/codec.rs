@@ -30,7 +30,9 @@ fn config() -> bincode::config::Configuration {
 
 /// Encodes a message: the version byte, then bincode.
 pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
-    let mut out = vec![WIRE_VERSION];
+    // Sized for a step's message, so that encoding one does not reallocate.
+    let mut out = Vec::with_capacity(256);
+    out.push(WIRE_VERSION);
     bincode::serde::encode_into_std_write(msg, &mut out, config())
         .expect("writing to a Vec cannot fail");
     out

@@ -21,9 +21,16 @@ pub struct ObjectId(pub u8);
 
 /// A run's identifier. It is a segment of key expressions, so it is restricted to
 /// `[A-Za-z0-9_.-]`, 1 to 64 characters; [`RunId::new`] is the only way to make one.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-#[serde(try_from = "String", into = "String")]
+/// Serialised as its string (written by hand: serde's `into` would clone it for every message).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Deserialize)]
+#[serde(try_from = "String")]
 pub struct RunId(String);
+
+impl Serialize for RunId {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&self.0)
+    }
+}
 
 /// Why a string is not a run id.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -70,7 +70,7 @@ impl crate::Logged {
 
 /// The key of one run's topic: `tutelage/run/{run}/{topic}`.
 pub fn run(run: &RunId, topic: Topic) -> String {
-    format!("{}{}", run_prefix(run), topic.as_str())
+    format!("{ROOT}/run/{run}/{}", topic.as_str())
 }
 
 /// The prefix of every key of one run: `tutelage/run/{run}/`.

@@ -332,10 +332,9 @@ impl Bus {
             .declare_subscriber(key_expr.to_owned())
             .callback(move |sample| {
                 let _in = span.enter();
-                let format = if sample
-                    .encoding()
-                    .to_string()
-                    .starts_with("application/json")
+                let encoding = sample.encoding();
+                let format = if *encoding != Encoding::APPLICATION_OCTET_STREAM
+                    && encoding.to_string().starts_with("application/json")
                 {
                     Format::Json
                 } else {

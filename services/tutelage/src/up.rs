@@ -48,12 +48,16 @@ impl Services {
         let mut children = Vec::new();
         // Each connects to every one started before it: the mesh is complete from the start,
         // and no message waits for gossip or takes a detour through a third peer.
+        // The teacher starts before the learner: Zenoh sends a sample to its subscribers in the
+        // order they connected, and of the environment's observation the teacher's copy is on a
+        // lockstep step's path (its answer is what the learner waits for), the learner's is not
+        // (`bench bus`: ≈25 µs a step, a fifth of it).
         let mut earlier: Vec<String> = Vec::new();
         for service in [
             Service::Recorder,
             Service::Environment,
-            Service::Learner,
             Service::Teacher,
+            Service::Learner,
         ] {
             let name = service.as_str();
             let mut cmd = Command::new(exe());

@@ -197,6 +197,8 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                 }
                 Some(run) = committed.recv() => {
                     finishing.remove(&run);
+                    // Its status is out: the run's publishers and followed keys go.
+                    bus.end_run(&run)?;
                 }
                 Some(q) = queries.recv() => {
                     let key = q.key_expr().as_str().to_owned();
@@ -262,6 +264,7 @@ impl Recorder {
                     match self.core.start(&spec, Some(&assignment), now) {
                         Ok(started) => {
                             rows.extend(started);
+                            bus.follow(&spec.run, &[Topic::Log])?;
                             let mut logs = vec![Service::Environment, Service::Learner];
                             if spec.teacher.name == crate::HUMAN {
                                 let key = keys::run(&spec.run, Topic::Feedback);
