@@ -194,20 +194,22 @@ impl Bus {
     }
 
     /// Publishes a run's message on its key and logs it for the recorder. Synchronous, as
-    /// every publish here: a step's messages are published from Zenoh's callbacks.
-    pub fn publish<T: Clone + Into<Logged>>(&self, msg: &T) -> Result<(), BusError> {
-        let logged: Logged = msg.clone().into();
+    /// every publish here: a step's messages are published from Zenoh's callbacks. It takes
+    /// the message: the log keeps it, and a step's path copies nothing it does not send.
+    pub fn publish(&self, msg: impl Into<Logged>) -> Result<(), BusError> {
+        let logged: Logged = msg.into();
         let key = keys::run(logged.run(), logged.topic());
         let bytes = codec::encode_logged(&logged);
         self.publisher(&key)?.put(bytes).wait()?;
         if self.logs_as.is_some() {
-            let run = logged.run().clone();
-            self.outbox
-                .lock()
-                .unwrap()
-                .entry(run)
-                .or_default()
-                .push((now_us(), logged));
+            let entry = (now_us(), logged);
+            let mut outbox = self.outbox.lock().unwrap();
+            match outbox.get_mut(entry.1.run()) {
+                Some(entries) => entries.push(entry),
+                None => {
+                    outbox.insert(entry.1.run().clone(), vec![entry]);
+                }
+            }
         }
         Ok(())
     }

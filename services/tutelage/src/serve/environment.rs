@@ -74,7 +74,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                             }
                             let mut l = Live { core, waiting };
                             if l.waiting.is_empty() {
-                                bus.publish(&l.core.start())?;
+                                bus.publish(l.core.start())?;
                             }
                             st.live.insert(spec.run.clone(), l);
                         }
@@ -92,7 +92,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                         continue;
                     };
                     if l.waiting.remove(&r.service) && l.waiting.is_empty() {
-                        bus.publish(&l.core.start())?;
+                        bus.publish(l.core.start())?;
                     }
                 }
             }
@@ -121,9 +121,10 @@ fn on_decision(bus: &Bus, st: &mut State, raw: &Raw) -> Result<(), BusError> {
     let l = st.live.get_mut(&d.run).expect("mine");
     match l.core.on_decision(&d) {
         Ok(obs) => {
-            bus.publish(&obs)?;
-            if matches!(obs.status, SessionStatus::Finished { .. }) {
-                info!(run = %d.run, steps = obs.step, "session finished");
+            let (status, step) = (obs.status, obs.step);
+            bus.publish(obs)?;
+            if matches!(status, SessionStatus::Finished { .. }) {
+                info!(run = %d.run, steps = step, "session finished");
                 st.live.remove(&d.run);
                 st.runs.finish(&d.run);
                 bus.end_run(&d.run)?;

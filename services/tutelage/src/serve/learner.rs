@@ -265,11 +265,11 @@ fn advance(bus: &Bus, st: &mut State, run: &RunId) -> Result<(), BusError> {
             Ok((decision, changed)) => {
                 if let Some(c) = changed {
                     info!(run = %run, step = c.step, from = %c.from, to = %c.to.name, "strategy changed");
-                    bus.publish(&c)?;
+                    bus.publish(c)?;
                 }
                 match decision {
                     Some(d) => {
-                        bus.publish(&d)?;
+                        bus.publish(d)?;
                         if let Pacing::RealTime { wait_ms } = l.pacing {
                             l.not_before =
                                 Some(Instant::now() + Duration::from_millis(u64::from(wait_ms)));

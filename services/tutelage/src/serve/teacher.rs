@@ -91,14 +91,14 @@ fn on_observation(
     let (core, pacing) = st.live.get_mut(&o.run).expect("mine");
     if let Some(answer) = core.on_observation(&o) {
         match pacing {
-            Pacing::Lockstep => bus.publish(&answer.feedback)?,
+            Pacing::Lockstep => bus.publish(answer.feedback)?,
             Pacing::RealTime { .. } => {
                 let bus = bus.clone();
                 rt.spawn(async move {
                     tokio::time::sleep(answer.delay).await;
                     let mut f = answer.feedback;
                     f.sent_at_us = crate::bus::now_us();
-                    if let Err(e) = bus.publish(&f) {
+                    if let Err(e) = bus.publish(f) {
                         error!(error = %e, "publishing a delayed answer");
                     }
                 });
