@@ -468,9 +468,10 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// `rounds` times in turn: 2,000 ping-pongs, 2,000 bare relay steps, then one lockstep run of
-/// `actions` training actions. The machines are noisy; interleaving lets all three see the same
-/// noise, and the medians are what is compared.
+/// `rounds` times in turn: 1,000 ping-pongs and 1,000 bare relay steps, one lockstep run of
+/// `actions` training actions, then 1,000 relay steps and 1,000 ping-pongs again. The machines
+/// are noisy; interleaving lets all three see the same noise, and the medians are what is
+/// compared.
 pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     let dir = std::env::temp_dir().join(format!("tutelage-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
@@ -478,7 +479,7 @@ pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     let relay = Relay::start().await?;
     let mut lockstep = Lockstep::start(actions, &dir).await?;
     lockstep.run().await?; // warm-up
-    println!("bench bus: {rounds} rounds of (2000 zenoh ping-pongs, 2000 bare relay steps, one lockstep run of {actions} training actions)");
+    println!("bench bus: {rounds} rounds of (1000 zenoh ping-pongs, 1000 bare relay steps, one lockstep run of {actions} training actions, 1000 relay steps, 1000 ping-pongs)");
     println!("  µs per step; in brackets, µs of CPU per step of all tutelage processes");
     println!(
         "  round   ping-pong RTT   1.5 RTT   bare relay (CPU)   services playing (CPU)   whole run   overhead"
@@ -486,9 +487,20 @@ pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     // Per round: RTT, bare relay, its CPU, services while playing, their CPU, whole run, overhead.
     let mut rows: Vec<[f64; 7]> = Vec::new();
     for round in 1..=rounds {
-        let rtt = ping.mean_rtt(2000).await?.as_secs_f64() * 1e6;
-        let (bare, relay_cpu) = with_cpu(relay.mean_step(2000)).await?;
+        // The baselines are taken half before and half after the run, so that a change in the
+        // machine's load during the round falls on them as on the run.
+        let (rtt_before, (bare_before, cpu_before)) = (
+            ping.mean_rtt(1000).await?,
+            with_cpu(relay.mean_step(1000)).await?,
+        );
         let ((steps, secs, playing), cpu) = with_cpu(lockstep.run()).await?;
+        let ((bare_after, cpu_after), rtt_after) = (
+            with_cpu(relay.mean_step(1000)).await?,
+            ping.mean_rtt(1000).await?,
+        );
+        let rtt = (rtt_before + rtt_after).as_secs_f64() / 2.0 * 1e6;
+        let bare = (bare_before + bare_after) / 2;
+        let relay_cpu = cpu_before + cpu_after;
         let row = [
             rtt,
             bare.as_secs_f64() * 1e6,
