@@ -25,8 +25,21 @@ pub trait Store: Send {
     fn write(&mut self, rows: Vec<Row>) -> impl Future<Output = Result<(), StoreError>> + Send;
 }
 
-/// Rows per multi-row `INSERT`: well under SQLite's limit on bound parameters.
-const CHUNK: usize = 400;
+/// The row counts of the multi-row `INSERT`s: a batch is cut into statements of these sizes,
+/// largest first, so that a table has only these few statement texts and sqlx's statement cache
+/// keeps them prepared (with any row count, each statement was parsed and compiled anew: 12% of
+/// the recorder's CPU in `perf`). 256 rows stay well under SQLite's limit on bound parameters.
+const SHAPES: [usize; 5] = [256, 64, 16, 4, 1];
+
+/// `rows` cut into chunks whose lengths are in [`SHAPES`].
+fn shaped<T>(mut rows: &[T]) -> impl Iterator<Item = &[T]> {
+    std::iter::from_fn(move || {
+        let n = SHAPES.into_iter().find(|&n| n <= rows.len())?;
+        let (chunk, rest) = rows.split_at(n);
+        rows = rest;
+        Some(chunk)
+    })
+}
 
 pub struct SqliteStore {
     conn: SqliteConnection,
@@ -114,7 +127,7 @@ impl Store for SqliteStore {
         let c = &mut self.conn;
         sqlx::query("BEGIN IMMEDIATE").execute(&mut *c).await?;
         let result: Result<(), sqlx::Error> = async {
-            for chunk in experiments.chunks(CHUNK) {
+            for chunk in shaped(&experiments) {
                 let mut q = QueryBuilder::<Sqlite>::new("INSERT OR IGNORE INTO experiments (name, created_us) ");
                 q.push_values(chunk, |mut b, r| {
                     let Row::Experiment { name, at_us } = r else { unreachable!() };
@@ -122,7 +135,7 @@ impl Store for SqliteStore {
                 });
                 q.build().execute(&mut *c).await?;
             }
-            for chunk in runs.chunks(CHUNK) {
+            for chunk in shaped(&runs) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR REPLACE INTO runs (run_id, experiment, condition, strategy, strategy_params, environment, \
                      environment_params, learner, learner_params, teacher_model, teacher_params, teacher_index, seed, \
@@ -163,7 +176,7 @@ impl Store for SqliteStore {
                 });
                 q.build().execute(&mut *c).await?;
             }
-            for chunk in steps.chunks(CHUNK) {
+            for chunk in shaped(&steps) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR REPLACE INTO steps (run_id, step, phase, episode, state, action, action_name, chosen_by, \
                      strategy, next_state, outcome, env_reward, credited, decided_us, request, belief, confidence) ",
@@ -190,7 +203,7 @@ impl Store for SqliteStore {
                 });
                 q.build().execute(&mut *c).await?;
             }
-            for chunk in episodes.chunks(CHUNK) {
+            for chunk in shaped(&episodes) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR REPLACE INTO episodes (run_id, episode, phase, outcome, first_step, last_step, actions) ",
                 );
@@ -208,7 +221,7 @@ impl Store for SqliteStore {
                 });
                 q.build().execute(&mut *c).await?;
             }
-            for chunk in feedback.chunks(CHUNK) {
+            for chunk in shaped(&feedback) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR IGNORE INTO feedback (run_id, source, seq, step, reward, guidance, end_training, sent_us, \
                      received_us) ",
@@ -227,7 +240,7 @@ impl Store for SqliteStore {
                 });
                 q.build().execute(&mut *c).await?;
             }
-            for chunk in credits.chunks(CHUNK) {
+            for chunk in shaped(&credits) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR IGNORE INTO credits (run_id, source, feedback_seq, step, reward, credited_at) ",
                 );
@@ -242,7 +255,7 @@ impl Store for SqliteStore {
                 });
                 q.build().execute(&mut *c).await?;
             }
-            for chunk in changes.chunks(CHUNK) {
+            for chunk in shaped(&changes) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR IGNORE INTO strategy_changes (run_id, seq, step, from_strategy, to_strategy, to_params, \
                      received_us) ",
@@ -299,7 +312,7 @@ impl Store for SqliteStore {
                     .await?;
                 }
             }
-            for chunk in rejected.chunks(CHUNK) {
+            for chunk in shaped(&rejected) {
                 let mut q = QueryBuilder::<Sqlite>::new("INSERT INTO rejected (key, reason, received_us) ");
                 q.push_values(chunk, |mut b, r| {
                     let Row::Rejected { key, reason, received_us } = r else { unreachable!() };
@@ -319,6 +332,21 @@ impl Store for SqliteStore {
                 let _ = sqlx::query("ROLLBACK").execute(&mut *c).await;
                 Err(e.into())
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{shaped, SHAPES};
+
+    #[test]
+    fn a_batch_is_cut_into_the_statement_shapes_and_nothing_is_lost() {
+        for n in [0usize, 1, 3, 4, 5, 63, 64, 255, 256, 257, 1000] {
+            let rows: Vec<usize> = (0..n).collect();
+            let chunks: Vec<&[usize]> = shaped(&rows).collect();
+            assert!(chunks.iter().all(|c| SHAPES.contains(&c.len())), "{n}: {chunks:?}");
+            assert_eq!(chunks.concat(), rows, "{n}");
         }
     }
 }
