@@ -345,7 +345,10 @@ mod tests {
         for n in [0usize, 1, 3, 4, 5, 63, 64, 255, 256, 257, 1000] {
             let rows: Vec<usize> = (0..n).collect();
             let chunks: Vec<&[usize]> = shaped(&rows).collect();
-            assert!(chunks.iter().all(|c| SHAPES.contains(&c.len())), "{n}: {chunks:?}");
+            assert!(
+                chunks.iter().all(|c| SHAPES.contains(&c.len())),
+                "{n}: {chunks:?}"
+            );
             assert_eq!(chunks.concat(), rows, "{n}");
         }
     }
