@@ -70,7 +70,9 @@ impl crate::Logged {
 
 /// The key of one run's topic: `tutelage/run/{run}/{topic}`.
 pub fn run(run: &RunId, topic: Topic) -> String {
-    format!("{ROOT}/run/{run}/{}", topic.as_str())
+    let mut key = run_prefix(run);
+    key.push_str(topic.as_str());
+    key
 }
 
 /// The prefix of every key of one run: `tutelage/run/{run}/`.

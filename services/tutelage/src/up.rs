@@ -51,7 +51,7 @@ impl Services {
         // The teacher starts before the learner: Zenoh sends a sample to its subscribers in the
         // order they connected, and of the environment's observation the teacher's copy is on a
         // lockstep step's path (its answer is what the learner waits for), the learner's is not
-        // (`bench bus`: ≈25 µs a step, a fifth of it).
+        // (the README's performance section: 75 µs to the teacher before, 48 µs after).
         let mut earlier: Vec<String> = Vec::new();
         for service in [
             Service::Recorder,
