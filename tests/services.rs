@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use std::time::Duration;
 use tutelage::plan;
-use tutelage::runner::{run_session, run_session_with};
+use tutelage::runner::run_session_with;
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{codec, Feedback, FeedbackSource, PluginSpec, RunId};
 
@@ -37,10 +37,8 @@ async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
 
     let mut conn = open_db(&db).await;
     for spec in &runs {
-        let mem = run_session(spec).unwrap();
-        let recorded = steps(&mut conn, spec.run.as_str()).await;
-        assert!(!recorded.is_empty(), "{} has no steps", spec.run);
-        assert_eq!(recorded, memory_steps(&mem.record), "steps of {}", spec.run);
+        let mem = assert_steps_as_in_memory(&mut conn, spec).await;
+        assert!(!mem.record.steps().is_empty(), "{} has no steps", spec.run);
         assert_eq!(
             feedback(&mut conn, spec.run.as_str()).await,
             memory_feedback(&mem.record),
@@ -161,13 +159,7 @@ async fn bad_messages_are_counted_and_change_nothing() {
     // Read while the recorder still runs: "complete" means every row is committed.
     let mut conn = open_db(&db).await;
     for spec in &runs {
-        let mem = run_session(spec).unwrap();
-        assert_eq!(
-            steps(&mut conn, spec.run.as_str()).await,
-            memory_steps(&mem.record),
-            "steps of {}",
-            spec.run
-        );
+        let mem = assert_steps_as_in_memory(&mut conn, spec).await;
         assert_eq!(
             feedback(&mut conn, spec.run.as_str()).await,
             memory_feedback(&mem.record),
@@ -340,13 +332,7 @@ async fn a_second_learner_instance_takes_a_share_of_the_runs() {
     assert_eq!(learners.len(), 2, "{learners:?}");
     let (_, runs) = plan::load(&text).unwrap();
     for spec in &runs {
-        let mem = run_session(spec).unwrap();
-        assert_eq!(
-            steps(&mut conn, spec.run.as_str()).await,
-            memory_steps(&mem.record),
-            "steps of {}",
-            spec.run
-        );
+        assert_steps_as_in_memory(&mut conn, spec).await;
     }
 }
 
@@ -380,13 +366,7 @@ async fn leos_task_learning_runs_across_processes_as_in_one() {
     let (_, runs) = plan::load(&text).unwrap();
     let mut conn = open_db(&db).await;
     for spec in &runs {
-        let mem = run_session(spec).unwrap();
-        assert_eq!(
-            steps(&mut conn, spec.run.as_str()).await,
-            memory_steps(&mem.record),
-            "steps of {}",
-            spec.run
-        );
+        let mem = assert_steps_as_in_memory(&mut conn, spec).await;
         let beliefs: Vec<(Option<String>, Option<f64>)> =
             sqlx::query_as("SELECT belief, confidence FROM steps WHERE run_id = ? ORDER BY step")
                 .bind(spec.run.as_str())

@@ -273,3 +273,20 @@ strategy = "undo"
 "#
     )
 }
+
+/// Plays `spec` in the in-memory runner and asserts that the database recorded the same steps,
+/// timestamps aside (what every cross-process test relies on); returns the in-memory session
+/// for the comparisons a test adds.
+pub async fn assert_steps_as_in_memory(
+    db: &mut SqliteConnection,
+    spec: &tutelage_schemas::RunSpec,
+) -> tutelage::runner::RunResult {
+    let mem = tutelage::runner::run_session(spec).unwrap();
+    assert_eq!(
+        steps(db, spec.run.as_str()).await,
+        memory_steps(&mem.record),
+        "steps of {}",
+        spec.run
+    );
+    mem
+}
