@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use std::time::Duration;
 use tutelage::plan;
-use tutelage::runner::run_session_with;
+use tutelage::runner::{play, Hooks};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{codec, Feedback, FeedbackSource, PluginSpec, RunId};
 
@@ -296,9 +296,13 @@ strategy = "symmetric"
                 "{run}: no UNDO after the switch"
             );
         }
-        let swapped = run_session_with(spec, |o| {
-            (o.step == at as u64).then(|| PluginSpec::named("undo"))
-        })
+        let swapped = play(
+            spec,
+            Hooks {
+                swap: Some(&mut |o| (o.step == at as u64).then(|| PluginSpec::named("undo"))),
+                observe: None,
+            },
+        )
         .unwrap();
         assert_eq!(
             recorded,

@@ -24,8 +24,15 @@ pub enum Format {
     Json,
 }
 
-fn config() -> bincode::config::Configuration {
-    bincode::config::standard()
+/// Bincode's standard configuration, with a limit on what a decode may claim: a length prefix
+/// larger than the payload limit is refused before anything is allocated (without it, ten
+/// bytes claiming a terabyte-long string abort the process).
+fn config() -> bincode::config::Configuration<
+    bincode::config::LittleEndian,
+    bincode::config::Varint,
+    bincode::config::Limit<MAX_PAYLOAD>,
+> {
+    bincode::config::standard().with_limit::<MAX_PAYLOAD>()
 }
 
 /// Encodes a message: the version byte, then bincode.
@@ -190,6 +197,46 @@ mod tests {
             decode::<Feedback>(&vec![1; MAX_PAYLOAD + 1]),
             Err(Invalid::TooLarge { .. })
         ));
+    }
+
+    #[test]
+    fn a_length_prefix_larger_than_the_payload_is_refused_without_allocating_it() {
+        // The version byte, bincode's marker of a u64 length, then 2^40, 2^63 and u64::MAX:
+        // a run id that claims to be that long. Each once aborted the process.
+        for len in [1u64 << 40, 1u64 << 63, u64::MAX, MAX_PAYLOAD as u64 + 1] {
+            let mut v = vec![WIRE_VERSION, 0xfd];
+            v.extend_from_slice(&len.to_le_bytes());
+            assert!(
+                matches!(decode::<Feedback>(&v), Err(Invalid::Malformed(_))),
+                "length {len}"
+            );
+            assert!(matches!(
+                decode::<crate::message::LogBatch>(&v),
+                Err(Invalid::Malformed(_))
+            ));
+        }
+        // A claimed count of elements is refused the same way (a log batch's entries).
+        let batch = crate::message::LogBatch {
+            run: RunId::new("r1").unwrap(),
+            service: crate::message::Service::Teacher,
+            instance: "i".into(),
+            entries: Vec::new(),
+            last: false,
+        };
+        let good = encode(&batch);
+        assert!(decode::<crate::message::LogBatch>(&good).is_ok());
+        let (count, last) = (good.len() - 2, good.len() - 1);
+        assert_eq!((good[count], good[last]), (0, 0));
+        for n in [1u64 << 40, 1u64 << 63] {
+            let mut v = good[..count].to_vec();
+            v.push(0xfd);
+            v.extend_from_slice(&n.to_le_bytes());
+            v.push(0);
+            assert!(matches!(
+                decode::<crate::message::LogBatch>(&v),
+                Err(Invalid::Malformed(_))
+            ));
+        }
     }
 
     #[test]

@@ -301,6 +301,38 @@ impl Experiment {
         .expect("names are checked at parse time")
     }
 
+    /// The run id of a participant's session in a study: `{experiment}.{condition}.p{n}.r0`.
+    pub fn participant_run_id(&self, condition: &str, participant: u32) -> crate::ids::RunId {
+        crate::ids::RunId::new(format!(
+            "{}.{}.p{:03}.r0",
+            self.name, condition, participant
+        ))
+        .expect("names are checked at parse time")
+    }
+
+    /// The spec of one session of `condition` (which must be one of this experiment's).
+    pub fn run_spec(
+        &self,
+        run: crate::ids::RunId,
+        condition: &Condition,
+        teacher_index: u32,
+        replicate: u32,
+        teacher: PluginSpec,
+    ) -> crate::spec::RunSpec {
+        crate::spec::RunSpec {
+            run,
+            experiment: self.name.clone(),
+            condition: condition.name.clone(),
+            seed: self.run_seed(teacher_index, replicate),
+            teacher_index,
+            environment: self.environment.clone(),
+            learner: self.learner.clone(),
+            strategy: condition.strategy.clone(),
+            teacher,
+            protocol: self.protocol.clone(),
+        }
+    }
+
     /// The seed of one session: the same for every condition, so conditions differ only in
     /// their strategy. 63 bits, so that SQLite stores it as it is.
     pub fn run_seed(&self, teacher: u32, replicate: u32) -> u64 {

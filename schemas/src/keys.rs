@@ -122,6 +122,21 @@ pub fn parse_run_key(key: &str) -> Option<(&str, Topic)> {
     Some((run, topic))
 }
 
+/// The experiment and condition of a condition-control key.
+pub fn parse_condition_control(key: &str) -> Option<(&str, &str)> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix("/condition/")?;
+    let (experiment, rest) = rest.split_once('/')?;
+    let (condition, tail) = rest.split_once('/')?;
+    (tail == "control").then_some((experiment, condition))
+}
+
+/// The run of a status query's key.
+pub fn parse_status_query(key: &str) -> Option<&str> {
+    key.strip_prefix(ROOT)?
+        .strip_prefix("/recorder/status/")
+        .filter(|r| !r.is_empty() && !r.contains('/'))
+}
+
 /// The service and instance of a liveliness key.
 pub fn parse_alive(key: &str) -> Option<(Service, &str)> {
     let rest = key.strip_prefix(ROOT)?.strip_prefix("/alive/")?;
@@ -141,6 +156,16 @@ mod tests {
             assert_eq!(parse_run_key(&k), Some((r.as_str(), t)));
         }
         assert_eq!(parse_run_key("tutelage/run/x/nope"), None);
+        assert_eq!(
+            parse_condition_control(&condition_control("table1", "undo")),
+            Some(("table1", "undo"))
+        );
+        assert_eq!(
+            parse_condition_control("tutelage/condition/a/control"),
+            None
+        );
+        assert_eq!(parse_status_query(&status_query(&r)), Some(r.as_str()));
+        assert_eq!(parse_status_query("tutelage/recorder/status/a/b"), None);
         assert_eq!(
             parse_alive(&alive(Service::Learner, "abc")),
             Some((Service::Learner, "abc"))

@@ -304,6 +304,15 @@ impl Logged {
             Logged::StrategyChanged(m) => &m.run,
         }
     }
+
+    /// The service that publishes this kind of message (a person's feedback aside).
+    pub fn service(&self) -> Service {
+        match self {
+            Logged::Observation(_) => Service::Environment,
+            Logged::Feedback(_) => Service::Teacher,
+            Logged::Decision(_) | Logged::StrategyChanged(_) => Service::Learner,
+        }
+    }
 }
 
 /// A service's log of one run for the recorder: the messages it published since its last

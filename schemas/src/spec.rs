@@ -197,6 +197,51 @@ pub struct RunSpec {
     pub protocol: SessionProtocol,
 }
 
+/// The teacher model of a run taught by a person (through the gateway or any client): no
+/// simulated teacher plays it, and the environment does not wait for one.
+pub const HUMAN: &str = "human";
+
+impl RunSpec {
+    /// A lone session outside any experiment (experiment `e`, condition `c`, seed 1, the
+    /// default protocol): what unit tests and tools start from.
+    pub fn lone(
+        run: &str,
+        environment: PluginSpec,
+        learner: PluginSpec,
+        strategy: PluginSpec,
+        teacher: PluginSpec,
+    ) -> RunSpec {
+        RunSpec {
+            run: RunId::new(run).expect("a valid run id"),
+            experiment: "e".into(),
+            condition: "c".into(),
+            seed: 1,
+            teacher_index: 0,
+            environment,
+            learner,
+            strategy,
+            teacher,
+            protocol: SessionProtocol::default(),
+        }
+    }
+
+    /// Whether a person teaches this run.
+    pub fn taught_by_a_person(&self) -> bool {
+        self.teacher.name == HUMAN
+    }
+
+    /// The services that play this run: every one, except the teacher when a person teaches
+    /// (a person may join late, and the agent does not wait for one).
+    pub fn participants(&self) -> &'static [crate::message::Service] {
+        use crate::message::Service::*;
+        if self.taught_by_a_person() {
+            &[Environment, Learner, Recorder]
+        } else {
+            &[Environment, Learner, Teacher, Recorder]
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

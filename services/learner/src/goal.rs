@@ -10,23 +10,19 @@
 //! The strategy names the interpretation of "no": `refine` (the completion is a new example) or
 //! `mark-wrong` (the hypothesis is only marked wrong). Every decision reports the best hypothesis.
 
-use crate::core::{Agent, Inbound, LearnerError};
+use crate::agent::{Agent, Inbound, Learned, LearnerError};
 use crate::hypothesis::GoalLearner;
 use tutelage_environment::workspace::{describe, Goal};
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::{
-    ChosenBy, Command, Decision, Observation, Outcome, Phase, RunId, RunSpec, SessionStatus,
-    StateIndex, StrategyChanged,
+    ChosenBy, Command, ObjectId, Observation, Outcome, Phase, RunSpec, StateIndex,
 };
 
 pub const GOAL_STRATEGIES: &[&str] = &["refine", "mark-wrong"];
 
-pub struct GoalCore {
-    run: RunId,
+pub struct GoalAgent {
     learner: GoalLearner,
     refinement: bool,
-    seq: u64,
-    next_step: u64,
     episode: Option<u32>,
     start: StateIndex,
     /// The teacher guided a step of this episode.
@@ -37,7 +33,8 @@ pub struct GoalCore {
     attempted: Option<Goal>,
 }
 
-fn strategy(spec: &PluginSpec) -> Result<bool, ParamError> {
+/// A goal strategy: whether it is refinement.
+pub(crate) fn goal_strategy(spec: &PluginSpec) -> Result<bool, ParamError> {
     spec.params.reader(&spec.name).finish()?;
     match spec.name.as_str() {
         "refine" => Ok(true),
@@ -50,15 +47,14 @@ fn strategy(spec: &PluginSpec) -> Result<bool, ParamError> {
     }
 }
 
-impl GoalCore {
+impl GoalAgent {
+    pub const NAME: &'static str = "goal-hypothesis";
+
     pub fn new(spec: &RunSpec) -> Result<Self, LearnerError> {
-        spec.learner.params.reader("goal-hypothesis").finish()?;
-        Ok(GoalCore {
-            run: spec.run.clone(),
+        crate::registry::check_learner(&spec.learner)?;
+        Ok(GoalAgent {
             learner: GoalLearner::default(),
-            refinement: strategy(&spec.strategy)?,
-            seq: 0,
-            next_step: 0,
+            refinement: goal_strategy(&spec.strategy)?,
             episode: None,
             start: StateIndex(0),
             led: false,
@@ -66,39 +62,31 @@ impl GoalCore {
             attempted: None,
         })
     }
+}
 
-    fn name(&self) -> &'static str {
+impl Agent for GoalAgent {
+    fn strategy_name(&self) -> &'static str {
         if self.refinement {
             "refine"
         } else {
             "mark-wrong"
         }
     }
-}
 
-impl Agent for GoalCore {
-    fn next_step(&self) -> u64 {
-        self.next_step
+    fn strategy_spec(&self) -> PluginSpec {
+        PluginSpec::named(self.strategy_name())
     }
 
-    fn set_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError> {
-        self.refinement = strategy(spec)?;
+    fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), ParamError> {
+        self.refinement = goal_strategy(spec)?;
         Ok(())
     }
 
-    fn decide(
-        &mut self,
-        obs: &Observation,
-        feedback: &[Inbound],
-        now_us: u64,
-    ) -> Result<(Option<Decision>, Option<StrategyChanged>), LearnerError> {
-        if obs.step != self.next_step {
-            return Err(LearnerError::OutOfOrder {
-                expected: self.next_step,
-                got: obs.step,
-            });
-        }
-        self.next_step += 1;
+    fn belief(&self) -> Option<(String, f64)> {
+        self.learner.best().map(|(h, p)| (describe(&h), p))
+    }
+
+    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Learned {
         if obs.phase == Phase::Training
             && feedback
                 .iter()
@@ -128,95 +116,87 @@ impl Agent for GoalCore {
             self.negative = false;
             self.attempted = None;
         }
-        if matches!(obs.status, SessionStatus::Finished { .. }) {
-            return Ok((None, None));
-        }
-        let guidance = feedback.iter().rev().find_map(|f| f.feedback.guidance);
-        let end = feedback.iter().any(|f| f.feedback.end_training);
-        let best = self.learner.best();
-        let command = if end && obs.phase == Phase::Training {
-            Command::EndTraining
-        } else if let Some(a) = guidance.and_then(|o| obs.actions.iter().find(|a| a.involves(o))) {
+        Learned::default()
+    }
+
+    fn choose(
+        &mut self,
+        obs: &Observation,
+        guidance: Option<ObjectId>,
+        _now_us: u64,
+    ) -> Result<Command, LearnerError> {
+        if let Some(a) = guidance.and_then(|o| obs.actions.iter().find(|a| a.involves(o))) {
             self.led = true;
-            Command::Act {
+            return Ok(Command::Act {
                 action: a.id,
                 chosen_by: ChosenBy::Guidance,
-            }
-        } else {
-            match best {
-                None if obs.phase == Phase::Training => Command::AskGuidance,
-                None => Command::Act {
-                    action: obs.actions[0].id,
-                    chosen_by: ChosenBy::Greedy,
-                },
-                Some((h, _)) => {
-                    let by = if obs.phase == Phase::Test {
-                        ChosenBy::Greedy
-                    } else {
-                        ChosenBy::Policy
-                    };
-                    self.attempted = Some(h);
-                    match GoalLearner::plan(&h, obs.state).first() {
-                        Some(a) => Command::Act {
-                            action: *a,
-                            chosen_by: by,
-                        },
-                        None if obs.phase == Phase::Training => Command::AskGuidance,
-                        None => Command::Act {
-                            action: obs.actions[0].id,
-                            chosen_by: by,
-                        },
-                    }
+            });
+        }
+        let first = || {
+            obs.actions
+                .first()
+                .map(|a| a.id)
+                .ok_or(LearnerError::NoAction(obs.step))
+        };
+        Ok(match self.learner.best() {
+            None if obs.phase == Phase::Training => Command::AskGuidance,
+            None => Command::Act {
+                action: first()?,
+                chosen_by: ChosenBy::Greedy,
+            },
+            Some((h, _)) => {
+                let by = if obs.phase == Phase::Test {
+                    ChosenBy::Greedy
+                } else {
+                    ChosenBy::Policy
+                };
+                self.attempted = Some(h);
+                match GoalLearner::plan(&h, obs.state).first() {
+                    Some(a) => Command::Act {
+                        action: *a,
+                        chosen_by: by,
+                    },
+                    None if obs.phase == Phase::Training => Command::AskGuidance,
+                    None => Command::Act {
+                        action: first()?,
+                        chosen_by: by,
+                    },
                 }
             }
-        };
-        self.seq += 1;
-        let belief = self.learner.best().map(|(h, p)| (describe(&h), p));
-        Ok((
-            Some(Decision {
-                run: self.run.clone(),
-                seq: self.seq,
-                step: obs.step,
-                command,
-                strategy: self.name().to_owned(),
-                credited: None,
-                credits: Vec::new(),
-                decided_us: now_us,
-                belief,
-            }),
-            None,
-        ))
+        })
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Learner;
     use tutelage_environment::workspace::Workspace;
     use tutelage_environment::Model;
-    use tutelage_schemas::spec::{Params, SessionProtocol};
-    use tutelage_schemas::{Feedback, FeedbackSource, ObjectId, Transition};
+    use tutelage_schemas::spec::Params;
+    use tutelage_schemas::{Feedback, FeedbackSource, SessionStatus, Transition};
 
-    /// Plays one scripted dialog on "the first on, the others off" and returns Leo's beliefs.
-    fn dialog(strategy: &str) -> (GoalCore, Vec<Option<(String, f64)>>) {
+    /// Leo's run on "the first on, the others off" under `strategy`, and its world.
+    fn leo(strategy: &str) -> (RunSpec, Workspace) {
         let env = PluginSpec {
             name: "workspace".into(),
             params: Params::new().with("task", 1.0).with("start", 0.0),
         };
-        let spec = RunSpec {
-            run: RunId::new("leo").unwrap(),
-            experiment: "e".into(),
-            condition: "c".into(),
-            seed: 1,
-            teacher_index: 0,
-            environment: env.clone(),
-            learner: PluginSpec::named("goal-hypothesis"),
-            strategy: PluginSpec::named(strategy),
-            teacher: PluginSpec::named("workspace"),
-            protocol: SessionProtocol::default(),
-        };
         let w = Workspace::from_params(&env.params).unwrap();
-        let mut leo = GoalCore::new(&spec).unwrap();
+        let spec = RunSpec::lone(
+            "leo",
+            env,
+            PluginSpec::named("goal-hypothesis"),
+            PluginSpec::named(strategy),
+            PluginSpec::named("workspace"),
+        );
+        (spec, w)
+    }
+
+    /// Plays one scripted dialog on "the first on, the others off" and returns Leo's beliefs.
+    fn dialog(strategy: &str) -> (Learner<GoalAgent>, Vec<Option<(String, f64)>>) {
+        let (spec, w) = leo(strategy);
+        let mut leo = Learner::from_agent(&spec, Box::new(GoalAgent::new(&spec).unwrap()));
         let mut state = StateIndex(0b000);
         let (mut step, mut episode) = (0, 0);
         let mut beliefs = Vec::new();
@@ -299,7 +279,7 @@ mod tests {
     fn a_negative_answer_with_refinement_ends_in_a_new_example_that_teaches_the_goal() {
         let (leo, beliefs) = dialog("refine");
         assert_eq!(
-            leo.learner.examples(),
+            leo.agent().learner.examples(),
             2,
             "the demonstration, and the refined attempt"
         );
@@ -318,7 +298,7 @@ mod tests {
     fn without_refinement_the_negative_answer_only_marks_the_guess_wrong() {
         let (leo, beliefs) = dialog("mark-wrong");
         assert_eq!(
-            leo.learner.examples(),
+            leo.agent().learner.examples(),
             1,
             "the completed attempt is not an example"
         );
@@ -327,5 +307,41 @@ mod tests {
             "1:on 2:- 3:-",
             "the punished guess is gone"
         );
+    }
+
+    #[test]
+    fn a_strategy_change_takes_effect_at_the_next_step_and_is_recorded() {
+        let (spec, w) = leo("refine");
+        let mut leo = Learner::new(&spec).unwrap();
+        let obs = |step: u64| Observation {
+            run: spec.run.clone(),
+            seq: step + 1,
+            step,
+            phase: Phase::Training,
+            episode: 0,
+            state: StateIndex(0),
+            actions: w.available_actions(StateIndex(0)),
+            undo: None,
+            transition: None,
+            status: SessionStatus::Running,
+            asking: false,
+        };
+        let (d0, c0) = leo.decide(&obs(0), &[], 0).unwrap();
+        assert_eq!((d0.unwrap().strategy.as_str(), c0), ("refine", None));
+        // The Q-learner's strategies are not this learner's: refused at once.
+        assert!(leo.set_strategy(&PluginSpec::named("undo")).is_err());
+        leo.set_strategy(&PluginSpec::named("mark-wrong")).unwrap();
+        assert_eq!(
+            leo.strategy_name(),
+            "refine",
+            "not before the step boundary"
+        );
+        let (d1, c1) = leo.decide(&obs(1), &[], 0).unwrap();
+        let c1 = c1.expect("the change is reported");
+        assert_eq!(
+            (c1.step, c1.from.as_str(), c1.to.name.as_str()),
+            (1, "refine", "mark-wrong")
+        );
+        assert_eq!(d1.unwrap().strategy, "mark-wrong");
     }
 }

@@ -1,18 +1,30 @@
-//! The learner: a tabular Q-learner whose response to feedback is a pluggable strategy.
+//! The learner: plugins that learn from a teacher's feedback, inside one shared shell.
 //!
-//! [`QTable`] is the value function and its two action-selection rules (the softmax of
-//! Algorithm 1, line 5, and the greedy policy of the test). [`strategy`] holds the feedback
-//! strategies (the symmetric baseline, UNDO) behind one trait and a registry by name.
-//! [`LearnerCore`] turns observations and feedback into decisions, with no bus inside.
+//! [`agent`] holds the plugin interface and the shell every learner shares ([`Learner`]: step
+//! order, end of training, the step boundary of a strategy change, the decision's record);
+//! [`registry`] maps names to learners and tells which strategies each understands.
+//! [`qlearning`] is Algorithm 1's Q-learner, with its value function ([`qtable`]), its feedback
+//! strategies ([`strategy`]: the symmetric baseline, UNDO, refine) and credit assignment for
+//! real-time feedback ([`credit`]); [`goal`] is Leonardo's goal-hypothesis learner over the
+//! hypothesis set of [`hypothesis`]. [`session`] is a run's session protocol around
+//! the shell (pacing, early observations, duplicates, deadlines as data), driven alike by the
+//! learner service and by the in-memory runner on its virtual clock.
 
-pub mod core;
+pub mod agent;
 pub mod credit;
 pub mod goal;
 pub mod hypothesis;
+pub mod qlearning;
 pub mod qtable;
+pub mod registry;
+pub mod session;
 pub mod strategy;
 
-pub use crate::core::{make_agent, Agent, Inbound, LearnerCore, LearnerError};
+pub use agent::{Agent, Inbound, Learned, Learner, LearnerError};
 pub use credit::{make_credit, CreditAssignment, CREDIT_RULES};
 pub use qtable::{QParams, QTable, Update};
+pub use registry::{
+    check_learner, check_strategy, check_strategy_for_any, make_agent, strategies_for, LEARNERS,
+};
+pub use session::{LearnerSession, Output, Refused};
 pub use strategy::{make_strategy, Choice, Cycle, FeedbackStrategy, STRATEGIES};

@@ -26,18 +26,8 @@ impl Default for QParams {
     }
 }
 
-/// The learner plugins the registry knows.
-pub const LEARNERS: &[&str] = &["q-learning"];
-
 impl QParams {
     pub fn from_spec(spec: &PluginSpec) -> Result<Self, ParamError> {
-        if spec.name != "q-learning" {
-            return Err(ParamError::UnknownPlugin {
-                kind: "learner",
-                name: spec.name.clone(),
-                known: LEARNERS.join(", "),
-            });
-        }
         let d = QParams::default();
         let mut r = spec.params.reader("q-learning");
         let p = QParams {
@@ -230,6 +220,6 @@ mod tests {
         let spec = PluginSpec::named("q-learning").with("alpha", 0.5);
         assert_eq!(QParams::from_spec(&spec).unwrap().alpha, 0.5);
         assert!(QParams::from_spec(&PluginSpec::named("q-learning").with("alpha", 1.5)).is_err());
-        assert!(QParams::from_spec(&PluginSpec::named("sarsa")).is_err());
+        assert!(crate::registry::check_learner(&PluginSpec::named("sarsa")).is_err());
     }
 }

@@ -108,6 +108,17 @@ pub struct RunRecord {
 }
 
 impl RunRecord {
+    /// Folds in any of a run's messages.
+    pub fn logged(&mut self, m: &tutelage_schemas::Logged) {
+        use tutelage_schemas::Logged;
+        match m {
+            Logged::Observation(o) => self.observation(o),
+            Logged::Decision(d) => self.decision(d),
+            Logged::Feedback(f) => self.feedback(f),
+            Logged::StrategyChanged(c) => self.strategy_changed(c),
+        }
+    }
+
     pub fn observation(&mut self, o: &Observation) {
         self.environment_seq.see(o.seq);
         let row = self.rows.entry(o.step).or_default();

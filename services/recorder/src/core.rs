@@ -13,8 +13,8 @@ use std::sync::Arc;
 use tutelage_environment::{make_model, Model};
 use tutelage_schemas::spec::ParamError;
 use tutelage_schemas::{
-    Credit, Decision, Feedback, Observation, Outcome, Phase, RunId, RunSpec, RunState, RunStatus,
-    Service, StrategyChanged,
+    Credit, Decision, Feedback, Logged, Observation, Outcome, Phase, RunId, RunSpec, RunState,
+    RunStatus, Service, StrategyChanged,
 };
 
 /// How long a finished session may wait for stragglers before a gap is reported.
@@ -168,6 +168,17 @@ impl RecorderCore {
     pub fn log_ended(&mut self, run: &RunId, service: Service) {
         if let Some(live) = self.live.get_mut(run) {
             live.logs_open.remove(&service);
+        }
+    }
+
+    /// A message from a service's log (or the in-memory runner), received at `at_us`: the
+    /// rows it completes.
+    pub fn logged(&mut self, m: &Logged, at_us: u64) -> Vec<Row> {
+        match m {
+            Logged::Observation(o) => self.observation(o, at_us),
+            Logged::Decision(d) => self.decision(d),
+            Logged::Feedback(f) => self.feedback(f, at_us),
+            Logged::StrategyChanged(c) => self.strategy_changed(c, at_us),
         }
     }
 
@@ -364,7 +375,7 @@ mod tests {
     use rand::seq::SliceRandom;
     use rand::SeedableRng;
     use tutelage_environment::EnvironmentCore;
-    use tutelage_learner::{Inbound, LearnerCore};
+    use tutelage_learner::{Inbound, Learner};
     use tutelage_schemas::spec::{PluginSpec, SessionProtocol};
     use tutelage_teacher::TeacherCore;
 
@@ -376,25 +387,23 @@ mod tests {
 
     /// A short session's messages, played in memory.
     fn session() -> (RunSpec, Vec<Msg>) {
-        let spec = RunSpec {
-            run: RunId::new("r").unwrap(),
-            experiment: "e".into(),
-            condition: "c".into(),
-            seed: 3,
-            teacher_index: 0,
-            environment: PluginSpec::named("kitchen"),
-            learner: PluginSpec::named("q-learning"),
-            strategy: PluginSpec::named("undo"),
-            teacher: PluginSpec::named("oracle"),
-            protocol: SessionProtocol {
-                max_training_actions: 120,
-                max_test_actions: 20,
-                ..Default::default()
-            },
+        let named = PluginSpec::named;
+        let mut spec = RunSpec::lone(
+            "r",
+            named("kitchen"),
+            named("q-learning"),
+            named("undo"),
+            named("oracle"),
+        );
+        spec.seed = 3;
+        spec.protocol = SessionProtocol {
+            max_training_actions: 120,
+            max_test_actions: 20,
+            ..Default::default()
         };
         let (mut env, mut learner, mut teacher) = (
             EnvironmentCore::new(&spec).unwrap(),
-            LearnerCore::new(&spec).unwrap(),
+            Learner::new(&spec).unwrap(),
             TeacherCore::new(&spec).unwrap(),
         );
         let mut msgs = Vec::new();

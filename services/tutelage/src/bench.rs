@@ -569,7 +569,7 @@ const BENCH_BATCH: usize = 32;
 /// A session's messages as the three services would log them for the recorder, in the order
 /// lockstep produces them: (the key, the encoded batch, how many messages it carries).
 fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
-    use crate::runner::{run_session_observed, Message};
+    use crate::runner::{play, Hooks};
     use tutelage_schemas::{codec::encode, LogBatch, Logged};
     let key = keys::run(&spec.run, Topic::Log);
     let batch = |service: Service, entries: Vec<(u64, Logged)>, last: bool| {
@@ -589,21 +589,22 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
             .into_iter()
             .map(|s| (s, Vec::new()))
             .collect();
-    run_session_observed(
+    play(
         spec,
-        |_| None,
-        |m| {
-            let (i, logged) = match m {
-                Message::Observation(o) => (0, Logged::Observation(o.clone())),
-                Message::Decision(d) => (1, Logged::Decision(d.clone())),
-                Message::StrategyChanged(c) => (1, Logged::StrategyChanged(c.clone())),
-                Message::Feedback(f) => (2, Logged::Feedback(f.clone())),
-            };
-            let (service, entries) = &mut pending[i];
-            entries.push((crate::bus::now_us(), logged));
-            if entries.len() == BENCH_BATCH {
-                out.push(batch(*service, std::mem::take(entries), false));
-            }
+        Hooks {
+            swap: None,
+            observe: Some(&mut |m, _| {
+                let i = match m.service() {
+                    Service::Environment => 0,
+                    Service::Learner => 1,
+                    _ => 2,
+                };
+                let (service, entries) = &mut pending[i];
+                entries.push((crate::bus::now_us(), m.clone()));
+                if entries.len() == BENCH_BATCH {
+                    out.push(batch(*service, std::mem::take(entries), false));
+                }
+            }),
         },
     )?;
     for (service, entries) in pending {

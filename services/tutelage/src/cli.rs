@@ -770,7 +770,7 @@ async fn strategy_set(
     for (k, v) in params {
         spec = spec.with(&k, v);
     }
-    tutelage_learner::make_strategy(&spec).context("the strategy is refused")?;
+    tutelage_learner::check_strategy_for_any(&spec).context("the strategy is refused")?;
     let target = match (run, experiment, condition) {
         (Some(r), _, _) => StrategyTarget::Run(RunId::new(r)?),
         (None, Some(experiment), Some(condition)) => StrategyTarget::Condition {

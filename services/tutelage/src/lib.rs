@@ -17,6 +17,4 @@ pub mod stats;
 pub mod submit;
 pub mod up;
 
-/// The teacher model of a run taught by a person (through the gateway or any client): no
-/// simulated teacher plays it, and the environment does not wait for one.
-pub const HUMAN: &str = "human";
+pub use tutelage_schemas::spec::HUMAN;

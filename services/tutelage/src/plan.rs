@@ -5,7 +5,6 @@
 //! into an error that names the line of the experiment file it came from.
 
 use tutelage_environment::EnvironmentCore;
-use tutelage_learner::{make_strategy, QParams};
 use tutelage_schemas::experiment::{Experiment, ExperimentError};
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::RunSpec;
@@ -66,18 +65,13 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
     for c in &e.conditions {
         for (i, teacher) in teachers.iter().enumerate() {
             for r in 0..e.replicates {
-                runs.push(RunSpec {
-                    run: e.run_id(&c.name, i as u32, r),
-                    experiment: e.name.clone(),
-                    condition: c.name.clone(),
-                    seed: e.run_seed(i as u32, r),
-                    teacher_index: i as u32,
-                    environment: e.environment.clone(),
-                    learner: e.learner.clone(),
-                    strategy: c.strategy.clone(),
-                    teacher: teacher.clone(),
-                    protocol: e.protocol.clone(),
-                });
+                runs.push(e.run_spec(
+                    e.run_id(&c.name, i as u32, r),
+                    c,
+                    i as u32,
+                    r,
+                    teacher.clone(),
+                ));
             }
         }
         // Each plugin checks its parameters once per condition, before anything runs.
@@ -86,20 +80,9 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             line: e.lines.environment,
             reason: err.to_string(),
         })?;
-        if spec.learner.name == "goal-hypothesis" {
-            tutelage_learner::make_agent(spec).map_err(|err| ExperimentError {
-                line: c.strategy_line,
-                reason: err.to_string(),
-            })?;
-        } else {
-            QParams::from_spec(&spec.learner).map_err(at(e.lines.learner))?;
-        }
-        let q_strategy = if spec.learner.name == "goal-hypothesis" {
-            Ok(())
-        } else {
-            make_strategy(&spec.strategy).map(|_| ())
-        };
-        q_strategy.map_err(|err| {
+        // The learner and its parameters, then the condition's strategy for that learner.
+        tutelage_learner::check_learner(&spec.learner).map_err(at(e.lines.learner))?;
+        tutelage_learner::check_strategy(&spec.learner.name, &spec.strategy).map_err(|err| {
             let line = if matches!(err, ParamError::UnknownPlugin { .. }) {
                 c.strategy_line
             } else {

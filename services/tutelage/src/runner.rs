@@ -1,17 +1,18 @@
 //! The in-memory runner: a whole experiment in one process, with no bus.
 //!
-//! It moves the same messages between the same cores as the Zenoh services do, in the only
-//! order lockstep allows, and folds them into the same records. It is the reference the
-//! multi-process run is compared against, and the fast path for large sweeps.
+//! It moves the same messages between the same cores and the same learner session protocol as
+//! the Zenoh services do, on a virtual clock (lockstep and real time alike), and folds them
+//! into the same records. It is the reference the multi-process run is compared against, and
+//! the fast path for large sweeps.
 
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use tutelage_environment::{EnvError, EnvironmentCore};
-use tutelage_learner::{make_agent, Inbound, LearnerError};
+use tutelage_learner::{LearnerError, LearnerSession, Output};
 use tutelage_recorder::{measures, RunRecord};
-use tutelage_schemas::spec::{ParamError, PluginSpec};
-use tutelage_schemas::Measures;
-use tutelage_schemas::{Observation, RunSpec};
+use tutelage_schemas::spec::PluginSpec;
+use tutelage_schemas::{Feedback, Logged, Measures, Observation, Pacing, RunSpec};
 use tutelage_teacher::TeacherCore;
 
 #[derive(Debug, thiserror::Error)]
@@ -20,8 +21,12 @@ pub enum RunError {
     Environment { run: String, source: EnvError },
     #[error("run {run}: learner: {source}")]
     Learner { run: String, source: LearnerError },
-    #[error("run {run}: teacher: {source}")]
-    Teacher { run: String, source: ParamError },
+    #[error("run {run}: teacher: {reason}")]
+    Teacher { run: String, reason: String },
+    #[error("run {run}: recorder: {reason}")]
+    Recorder { run: String, reason: String },
+    #[error("run {0}: {1}")]
+    Protocol(String, String),
     #[error("run {0}: the session ended without a test result")]
     Unfinished(String),
 }
@@ -33,82 +38,204 @@ pub struct RunResult {
     pub measures: Measures,
 }
 
-/// A message of a session, as the bus would carry it.
-pub enum Message<'a> {
-    Observation(&'a Observation),
-    Feedback(&'a tutelage_schemas::Feedback),
-    Decision(&'a tutelage_schemas::Decision),
-    StrategyChanged(&'a tutelage_schemas::StrategyChanged),
+/// What a caller may do while a session plays.
+#[derive(Default)]
+pub struct Hooks<'a> {
+    /// Asked before the learner takes each observation; may return a strategy to hot-swap
+    /// in, as a control message would.
+    pub swap: Option<&'a mut dyn FnMut(&Observation) -> Option<PluginSpec>>,
+    /// Shown every message as it is published, with the virtual time (µs) it was published.
+    pub observe: Option<&'a mut dyn FnMut(&Logged, u64)>,
 }
 
-/// Plays one session. `swap` is asked before every decision and may return a strategy to
-/// hot-swap in, as a control message would.
-pub fn run_session_with(
-    spec: &RunSpec,
-    swap: impl FnMut(&Observation) -> Option<PluginSpec>,
-) -> Result<RunResult, RunError> {
-    run_session_observed(spec, swap, |_| {})
+/// A message in flight to the learner, delivered at its time.
+enum Delivery {
+    Observation(Observation),
+    /// The teacher's answer is published and reaches the learner at once.
+    Feedback(Feedback),
 }
 
-/// Like [`run_session_with`], showing every message to `observe` as it is produced.
-pub fn run_session_observed(
-    spec: &RunSpec,
-    mut swap: impl FnMut(&Observation) -> Option<PluginSpec>,
-    mut observe: impl FnMut(Message<'_>),
-) -> Result<RunResult, RunError> {
+/// Plays one session.
+pub fn run_session(spec: &RunSpec) -> Result<RunResult, RunError> {
+    play(spec, Hooks::default())
+}
+
+/// Plays one session on a virtual clock, with the same cores and session protocols as the
+/// services. Lockstep: every message is delivered at once, in the only order lockstep allows.
+/// Real time: the teacher's answer is published its delay after the observation, and the
+/// learner decides `wait_ms` after its previous decision; the clock jumps to the next delivery
+/// or deadline, so a real-time run is a pure function of its seed too (transport takes no time
+/// here; over the bus it takes tens of microseconds).
+pub fn play(spec: &RunSpec, hooks: Hooks<'_>) -> Result<RunResult, RunError> {
     let run = || spec.run.to_string();
-    let mut env = EnvironmentCore::new(spec)
-        .map_err(|source| RunError::Environment { run: run(), source })?;
-    let mut learner =
-        make_agent(spec).map_err(|source| RunError::Learner { run: run(), source })?;
-    let mut teacher =
-        TeacherCore::new(spec).map_err(|source| RunError::Teacher { run: run(), source })?;
-    let mut record = RunRecord::default();
-    let mut obs = env.start();
-    loop {
-        record.observation(&obs);
-        observe(Message::Observation(&obs));
-        let feedback = teacher.on_observation(&obs).map(|a| a.feedback);
-        if let Some(f) = &feedback {
-            record.feedback(f);
-            observe(Message::Feedback(f));
-        }
-        if let Some(s) = swap(&obs) {
-            learner
-                .set_strategy(&s)
-                .map_err(|source| RunError::Learner { run: run(), source })?;
-        }
-        let inbound: Vec<Inbound> = feedback
-            .into_iter()
-            .map(|feedback| Inbound {
-                feedback,
-                received_us: 0,
-            })
-            .collect();
-        let (decision, changed) = learner
-            .decide(&obs, &inbound, 0)
-            .map_err(|source| RunError::Learner { run: run(), source })?;
-        if let Some(c) = changed {
-            record.strategy_changed(&c);
-            observe(Message::StrategyChanged(&c));
-        }
-        let Some(d) = decision else { break };
-        record.decision(&d);
-        observe(Message::Decision(&d));
-        obs = env
-            .on_decision(&d)
-            .map_err(|source| RunError::Environment { run: run(), source })?;
-    }
-    let measures = measures(&record).ok_or_else(|| RunError::Unfinished(run()))?;
+    let mut s = Session {
+        env: EnvironmentCore::new(spec)
+            .map_err(|source| RunError::Environment { run: run(), source })?,
+        learner: LearnerSession::new(spec)
+            .map_err(|source| RunError::Learner { run: run(), source })?,
+        teacher: TeacherCore::new(spec).map_err(|e| RunError::Teacher {
+            run: run(),
+            reason: e.to_string(),
+        })?,
+        lockstep: spec.protocol.pacing == Pacing::Lockstep,
+        record: RunRecord::default(),
+        now: 0,
+        due: VecDeque::new(),
+        later: BTreeMap::new(),
+        sent: 0,
+        hooks,
+    };
+    s.play().map_err(|e| e.of(run()))?;
+    let measures = measures(&s.record).ok_or_else(|| RunError::Unfinished(run()))?;
     Ok(RunResult {
         spec: spec.clone(),
-        record,
+        record: s.record,
         measures,
     })
 }
 
-pub fn run_session(spec: &RunSpec) -> Result<RunResult, RunError> {
-    run_session_with(spec, |_| None)
+/// One session in play: the cores, the virtual clock and the messages in flight.
+struct Session<'a> {
+    env: EnvironmentCore,
+    learner: LearnerSession,
+    teacher: TeacherCore,
+    lockstep: bool,
+    record: RunRecord,
+    /// The virtual clock, µs.
+    now: u64,
+    /// Deliveries due now, in order.
+    due: VecDeque<Delivery>,
+    /// Deliveries due later, by (time, order of sending).
+    later: BTreeMap<(u64, u64), Delivery>,
+    sent: u64,
+    hooks: Hooks<'a>,
+}
+
+/// A session's failure, before it is told which run it was.
+enum Failure {
+    Environment(EnvError),
+    Learner(LearnerError),
+    Protocol(String),
+}
+
+impl Failure {
+    fn of(self, run: String) -> RunError {
+        match self {
+            Failure::Environment(source) => RunError::Environment { run, source },
+            Failure::Learner(source) => RunError::Learner { run, source },
+            Failure::Protocol(reason) => RunError::Protocol(run, reason),
+        }
+    }
+}
+
+impl Session<'_> {
+    fn play(&mut self) -> Result<(), Failure> {
+        let first = self.env.start();
+        self.observation(first);
+        loop {
+            match self.due.pop_front() {
+                Some(d) => self.deliver(d)?,
+                None => {
+                    // The clock jumps to the next delivery, or to the learner's deadline if
+                    // that comes first (a delivery at the deadline is delivered before it).
+                    let deadline = self.learner.poll_timeout();
+                    let next = self
+                        .later
+                        .first_key_value()
+                        .map(|(&(t, _), _)| t)
+                        .filter(|&t| deadline.is_none_or(|d| t <= d));
+                    if let Some(t) = next {
+                        self.now = self.now.max(t);
+                        let (_, d) = self.later.pop_first().expect("just seen");
+                        self.deliver(d)?;
+                    } else if let Some(d) = deadline {
+                        self.now = self.now.max(d);
+                        self.learner.handle_timeout(self.now);
+                    } else {
+                        return Ok(());
+                    }
+                }
+            }
+            self.take_outputs()?;
+        }
+    }
+
+    /// Records a published message and shows it to the observer.
+    fn publish(&mut self, m: Logged) -> Logged {
+        self.record.logged(&m);
+        if let Some(o) = self.hooks.observe.as_mut() {
+            o(&m, self.now);
+        }
+        m
+    }
+
+    /// An observation goes out: the teacher hears it first (as on the bus, where it is the
+    /// first subscriber), and its answer follows the observation to the learner — at once in
+    /// lockstep, after the teacher's delay in real time.
+    fn observation(&mut self, obs: Observation) {
+        let Logged::Observation(obs) = self.publish(Logged::Observation(obs)) else {
+            unreachable!()
+        };
+        let answer = self.teacher.on_observation(&obs);
+        self.due.push_back(Delivery::Observation(obs));
+        if let Some(answer) = answer {
+            let mut f = answer.feedback;
+            if self.lockstep {
+                self.due.push_back(Delivery::Feedback(f));
+            } else {
+                let at = self.now + answer.delay.as_micros() as u64;
+                f.sent_at_us = at;
+                self.sent += 1;
+                self.later.insert((at, self.sent), Delivery::Feedback(f));
+            }
+        }
+    }
+
+    fn deliver(&mut self, d: Delivery) -> Result<(), Failure> {
+        match d {
+            Delivery::Observation(obs) => {
+                if let Some(s) = self.hooks.swap.as_mut().and_then(|swap| swap(&obs)) {
+                    self.learner.set_strategy(&s).map_err(Failure::Learner)?;
+                }
+                self.learner
+                    .handle_observation(obs, self.now)
+                    .map_err(|e| Failure::Protocol(e.to_string()))
+            }
+            Delivery::Feedback(f) => {
+                let Logged::Feedback(f) = self.publish(Logged::Feedback(f)) else {
+                    unreachable!()
+                };
+                // A late answer to a finished session is published and heard by nobody.
+                if self.learner.is_finished() {
+                    return Ok(());
+                }
+                self.learner
+                    .handle_feedback(f, self.now)
+                    .map_err(|e| Failure::Protocol(e.to_string()))
+            }
+        }
+    }
+
+    /// Publishes what the learner decided, and the environment's answers to it.
+    fn take_outputs(&mut self) -> Result<(), Failure> {
+        while let Some(out) = self.learner.poll_output() {
+            match out {
+                Output::StrategyChanged(c) => {
+                    self.publish(Logged::StrategyChanged(c));
+                }
+                Output::Decision(d) => {
+                    let Logged::Decision(d) = self.publish(Logged::Decision(d)) else {
+                        unreachable!()
+                    };
+                    let obs = self.env.on_decision(&d).map_err(Failure::Environment)?;
+                    self.observation(obs);
+                }
+                Output::Refused(e) => return Err(Failure::Learner(e)),
+                Output::Finished => {}
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Plays every run in this process and writes them to the database at `db` exactly as the
@@ -127,22 +254,15 @@ pub async fn record_with(
     let mut store = SqliteStore::open(db).await?;
     let mut core = RecorderCore::new();
     for spec in runs {
-        let mut rows = core
-            .start(spec, None, 0)
-            .map_err(|source| RunError::Teacher {
-                run: spec.run.to_string(),
-                source,
-            })?;
-        run_session_observed(
+        let mut rows = core.start(spec, None, 0).map_err(|e| RunError::Recorder {
+            run: spec.run.to_string(),
+            reason: e.to_string(),
+        })?;
+        play(
             spec,
-            |o| swap(spec, o),
-            |m| {
-                rows.extend(match m {
-                    Message::Observation(o) => core.observation(o, 0),
-                    Message::Feedback(f) => core.feedback(f, 0),
-                    Message::Decision(d) => core.decision(d),
-                    Message::StrategyChanged(c) => core.strategy_changed(c, 0),
-                })
+            Hooks {
+                swap: Some(&mut |o| swap(spec, o)),
+                observe: Some(&mut |m, at| rows.extend(core.logged(m, at))),
             },
         )?;
         rows.extend(core.poll(0).0);
@@ -329,8 +449,14 @@ mod tests {
             .into_iter()
             .find(|r| r.condition == "baseline")
             .unwrap();
-        let r =
-            run_session_with(&spec, |o| (o.step == 50).then(|| PluginSpec::named("undo"))).unwrap();
+        let r = play(
+            &spec,
+            Hooks {
+                swap: Some(&mut |o| (o.step == 50).then(|| PluginSpec::named("undo"))),
+                observe: None,
+            },
+        )
+        .unwrap();
         let changes = &r.record.strategy_changes;
         assert_eq!(changes.len(), 1);
         assert_eq!(

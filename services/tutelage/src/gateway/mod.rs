@@ -146,19 +146,13 @@ impl Gateway {
                 .iter()
                 .find(|c| c.name == condition)
                 .expect("assigned a condition of the study");
-            RunSpec {
-                run: RunId::new(format!("{}.{}.p{:03}.r0", e.name, condition, n))
-                    .map_err(|e| e.to_string())?,
-                experiment: e.name.clone(),
-                condition,
-                seed: e.run_seed(n, 0),
-                teacher_index: n,
-                environment: e.environment.clone(),
-                learner: e.learner.clone(),
-                strategy: c.strategy.clone(),
-                teacher: tutelage_schemas::PluginSpec::named(crate::HUMAN),
-                protocol: e.protocol.clone(),
-            }
+            e.run_spec(
+                e.participant_run_id(&condition, n),
+                c,
+                n,
+                0,
+                tutelage_schemas::PluginSpec::named(crate::HUMAN),
+            )
         };
         let found = crate::bus::discover(&self.bus.session, std::time::Duration::from_secs(1))
             .await

@@ -1,58 +1,28 @@
-//! The learner service: one learner core (`make_agent`: Q-learning or Leo's goal learner) per run.
+//! The learner service: one [`LearnerSession`] (Q-learning or Leo's goal learner inside the
+//! learner shell) per run it plays.
 //!
-//! Lockstep: decision `k` is taken once observation `k` and the simulated teacher's answer to
-//! it have both arrived, in whatever order. Real time: decision `k` is taken `wait_ms` after
-//! action `k - 1` was published (Algorithm 1, line 7), with whatever feedback arrived by then;
-//! the credit-assignment rule decides which action each reward is about. Strategy changes
-//! (per run, or per condition) are queued in the core and take effect at the next decision.
+//! The session protocol (lockstep and real-time pacing, early observations, duplicates, the
+//! real-time deadline) is the core's ([`tutelage_learner::session`]); this adapter only
+//! decodes, hands each message to its run's session with the time it arrived, publishes what
+//! the session emits, and sleeps until the earliest deadline of its runs. Strategy changes
+//! (per run, or per condition) are queued in the session and take effect at the next decision.
 
 use super::Runs;
 use crate::bus::{now_us, shutdown_signal, Bus, BusError, Raw};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use tokio::sync::Notify;
 use tokio::time::{Duration, Instant};
 use tracing::{error, info, info_span, warn, Instrument};
-use tutelage_learner::{make_agent, Agent, Inbound};
+use tutelage_learner::{LearnerSession, Output};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{
-    Control, ControlMsg, FeedbackSource, Observation, Pacing, Ready, RunId, Service,
-};
+use tutelage_schemas::{Control, ControlMsg, Observation, Ready, RunId, Service};
 
 struct Live {
-    core: Box<dyn Agent>,
+    session: LearnerSession,
     experiment: String,
     condition: String,
-    pacing: Pacing,
-    observations: BTreeMap<u64, Observation>,
-    /// Feedback not yet consumed, with its arrival time.
-    feedback: Vec<Inbound>,
-    /// Real time: the earliest moment of the next decision.
-    not_before: Option<Instant>,
-}
-
-impl Live {
-    /// Whether the next decision can be taken now; if it must wait for time, until when.
-    fn ready(&self, now: Instant) -> Result<bool, Instant> {
-        let k = self.core.next_step();
-        let Some(obs) = self.observations.get(&k) else {
-            return Ok(false);
-        };
-        if !obs.expects_feedback() {
-            return Ok(true);
-        }
-        match self.pacing {
-            Pacing::Lockstep => Ok(self
-                .feedback
-                .iter()
-                .any(|f| f.feedback.source == FeedbackSource::Simulated && f.feedback.step == k)),
-            Pacing::RealTime { .. } => match self.not_before {
-                Some(t) if t > now => Err(t),
-                _ => Ok(true),
-            },
-        }
-    }
 }
 
 /// What the callbacks and the task share.
@@ -91,9 +61,12 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
         loop {
             let wake = {
                 let st = state.lock().unwrap();
-                st.live.values().filter_map(|l| l.not_before).min()
+                st.live.values().filter_map(|l| l.session.poll_timeout()).min()
             }
-            .unwrap_or_else(|| Instant::now() + Duration::from_secs(3600));
+            .map_or_else(
+                || Instant::now() + Duration::from_secs(3600),
+                |t| Instant::now() + Duration::from_micros(t.saturating_sub(now_us())),
+            );
             tokio::select! {
                 _ = &mut stop => break,
                 _ = tokio::time::sleep_until(wake) => {}
@@ -105,17 +78,13 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                     match msg.control {
                         Control::Start { spec, assignment } => {
                             if runs.start(&spec.run, &assignment, Service::Learner, &bus.instance) {
-                                match make_agent(&spec) {
-                                    Ok(core) => {
+                                match LearnerSession::new(&spec) {
+                                    Ok(session) => {
                                         bus.follow(&spec.run, &[Topic::Obs, Topic::Feedback])?;
                                         live.insert(spec.run.clone(), Live {
-                                            core,
+                                            session,
                                             experiment: spec.experiment.clone(),
                                             condition: spec.condition.clone(),
-                                            pacing: spec.protocol.pacing,
-                                            observations: BTreeMap::new(),
-                                            feedback: Vec::new(),
-                                            not_before: None,
                                         });
                                         let ready = Ready { run: spec.run.clone(), service: Service::Learner, instance: bus.instance.clone() };
                                         bus.put(&keys::run(&spec.run, Topic::Ready), &ready)?;
@@ -126,7 +95,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                         }
                         Control::SetStrategy { strategy } => {
                             if let Some(l) = live.get_mut(&msg.run) {
-                                match l.core.set_strategy(&strategy) {
+                                match l.session.set_strategy(&strategy) {
                                     Ok(()) => info!(run = %msg.run, strategy = %strategy.name, "strategy change queued"),
                                     Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                                 }
@@ -137,11 +106,10 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                 Some(raw) = condition_control.recv() => {
                     let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
                     let Control::SetStrategy { strategy } = msg.control else { continue };
-                    let parts: Vec<&str> = raw.key.split('/').collect();
-                    let (exp, cond) = (parts.get(2).copied().unwrap_or(""), parts.get(3).copied().unwrap_or(""));
+                    let Some((exp, cond)) = keys::parse_condition_control(&raw.key) else { continue };
                     let mut st = state.lock().unwrap();
                     for (run, l) in st.live.iter_mut().filter(|(_, l)| l.experiment == exp && l.condition == cond) {
-                        match l.core.set_strategy(&strategy) {
+                        match l.session.set_strategy(&strategy) {
                             Ok(()) => info!(run = %run, strategy = %strategy.name, "strategy change queued"),
                             Err(e) => { bus.reject(&raw.key, &Invalid::Refused(e.to_string())); break }
                         }
@@ -150,15 +118,18 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
             }
             // Every real-time run whose wait is over.
             let mut st = state.lock().unwrap();
-            let now = Instant::now();
+            let now = now_us();
             let due: Vec<RunId> = st
                 .live
                 .iter()
-                .filter(|(_, l)| l.not_before.is_some_and(|t| t <= now))
+                .filter(|(_, l)| l.session.poll_timeout().is_some_and(|t| t <= now))
                 .map(|(r, _)| r.clone())
                 .collect();
             for run in due {
-                advance(&bus, &mut st, &run)?;
+                if let Some(l) = st.live.get_mut(&run) {
+                    l.session.handle_timeout(now);
+                }
+                publish(&bus, &mut st, &run)?;
             }
         }
         // Nothing is published after the last log: the callbacks stop, and the one under way
@@ -174,10 +145,10 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
     .await
 }
 
-/// Takes an observation or a feedback message (in Zenoh's callback) and every decision of its
-/// run that can then be taken; whether the run now waits for a time (real-time pacing).
+/// Takes an observation or a feedback message (in Zenoh's callback) and publishes every
+/// decision of its run that it made possible; whether the run now waits for a time.
 fn on_step_message(bus: &Bus, st: &mut State, raw: &Raw, topic: Topic) -> Result<bool, BusError> {
-    let run = match topic {
+    let (run, handled) = match topic {
         Topic::Obs => {
             let Some(o) = bus.decode::<Observation>(raw) else {
                 return Ok(false);
@@ -185,17 +156,9 @@ fn on_step_message(bus: &Bus, st: &mut State, raw: &Raw, topic: Topic) -> Result
             if !st.runs.admit(bus, &raw.key, &o.run, &st.live) {
                 return Ok(false);
             }
-            let l = st.live.get_mut(&o.run).expect("mine");
-            if o.step < l.core.next_step() || l.observations.contains_key(&o.step) {
-                bus.reject(
-                    &raw.key,
-                    &Invalid::Refused(format!("duplicate observation {}", o.step)),
-                );
-                return Ok(false);
-            }
             let run = o.run.clone();
-            l.observations.insert(o.step, o);
-            run
+            let l = st.live.get_mut(&run).expect("mine");
+            (run, l.session.handle_observation(o, raw.received_us))
         }
         _ => {
             let Some(f) = bus.decode_feedback(raw) else {
@@ -204,89 +167,43 @@ fn on_step_message(bus: &Bus, st: &mut State, raw: &Raw, topic: Topic) -> Result
             if !st.runs.admit(bus, &raw.key, &f.run, &st.live) {
                 return Ok(false);
             }
-            let l = st.live.get_mut(&f.run).expect("mine");
-            if l.pacing == Pacing::Lockstep
-                && f.source == FeedbackSource::Simulated
-                && (f.step < l.core.next_step()
-                    || l.feedback
-                        .iter()
-                        .any(|g| g.feedback.source == f.source && g.feedback.step == f.step))
-            {
-                bus.reject(
-                    &raw.key,
-                    &Invalid::Refused(format!("duplicate answer to observation {}", f.step)),
-                );
-                return Ok(false);
-            }
             let run = f.run.clone();
-            l.feedback.push(Inbound {
-                feedback: f,
-                received_us: raw.received_us,
-            });
-            run
+            let l = st.live.get_mut(&run).expect("mine");
+            (run, l.session.handle_feedback(f, raw.received_us))
         }
     };
-    advance(bus, st, &run)?;
-    Ok(st.live.get(&run).is_some_and(|l| l.not_before.is_some()))
+    if let Err(e) = handled {
+        bus.reject(&raw.key, &Invalid::Refused(e.to_string()));
+        return Ok(false);
+    }
+    publish(bus, st, &run)?;
+    Ok(st
+        .live
+        .get(&run)
+        .is_some_and(|l| l.session.poll_timeout().is_some()))
 }
 
-/// Takes every decision of `run` that can be taken now.
-fn advance(bus: &Bus, st: &mut State, run: &RunId) -> Result<(), BusError> {
+/// Publishes what `run`'s session emitted; ends the run when its session is over.
+fn publish(bus: &Bus, st: &mut State, run: &RunId) -> Result<(), BusError> {
     let State { live, runs } = st;
-    loop {
-        let Some(l) = live.get_mut(run) else {
-            return Ok(());
-        };
-        let now = Instant::now();
-        match l.ready(now) {
-            Ok(true) => {}
-            Ok(false) => return Ok(()),
-            Err(t) => {
-                l.not_before = Some(t);
-                return Ok(());
+    let Some(l) = live.get_mut(run) else {
+        return Ok(());
+    };
+    while let Some(out) = l.session.poll_output() {
+        match out {
+            Output::StrategyChanged(c) => {
+                info!(run = %run, step = c.step, from = %c.from, to = %c.to.name, "strategy changed");
+                bus.publish(c)?;
             }
-        }
-        l.not_before = None;
-        let k = l.core.next_step();
-        let obs = l.observations.remove(&k).expect("ready");
-        let inbound: Vec<Inbound> = match l.pacing {
-            // Lockstep: the answers to this observation and any earlier, unconsumed feedback.
-            Pacing::Lockstep => {
-                let (now_due, later): (Vec<Inbound>, Vec<Inbound>) =
-                    std::mem::take(&mut l.feedback)
-                        .into_iter()
-                        .partition(|f| f.feedback.step <= k);
-                l.feedback = later;
-                now_due
-            }
-            Pacing::RealTime { .. } => std::mem::take(&mut l.feedback),
-        };
-        match l.core.decide(&obs, &inbound, now_us()) {
-            Ok((decision, changed)) => {
-                if let Some(c) = changed {
-                    info!(run = %run, step = c.step, from = %c.from, to = %c.to.name, "strategy changed");
-                    bus.publish(c)?;
-                }
-                match decision {
-                    Some(d) => {
-                        bus.publish(d)?;
-                        if let Pacing::RealTime { wait_ms } = l.pacing {
-                            l.not_before =
-                                Some(Instant::now() + Duration::from_millis(u64::from(wait_ms)));
-                        }
-                    }
-                    None => {
-                        live.remove(run);
-                        runs.finish(run);
-                        bus.end_run(run)?;
-                        return Ok(());
-                    }
-                }
-            }
-            Err(e) => {
-                warn!(run = %run, error = %e, "observation refused");
+            Output::Decision(d) => bus.publish(d)?,
+            Output::Refused(e) => warn!(run = %run, error = %e, "observation refused"),
+            Output::Finished => {
+                live.remove(run);
+                runs.finish(run);
+                bus.end_run(run)?;
                 return Ok(());
             }
         }
     }
+    Ok(())
 }

@@ -25,7 +25,7 @@ use tutelage_recorder::{RecorderCore, Row, SqliteStore, Store, StoreError};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
-    codec, Control, ControlMsg, LogBatch, Logged, Ready, RunId, RunState, RunStatus, Service,
+    codec, Control, ControlMsg, LogBatch, Ready, RunId, RunState, RunStatus, Service,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -202,7 +202,7 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
                 }
                 Some(q) = queries.recv() => {
                     let key = q.key_expr().as_str().to_owned();
-                    let status = key.rsplit('/').next().and_then(|run| RunId::new(run).ok()).map(|run| match finishing.get(&run) {
+                    let status = keys::parse_status_query(&key).and_then(|run| RunId::new(run).ok()).map(|run| match finishing.get(&run) {
                         Some(&steps) => RunStatus { run, state: RunState::Running, steps },
                         None => r.core.status(&run),
                     });
@@ -302,12 +302,7 @@ impl Recorder {
                     return Ok(());
                 };
                 for (at, m) in &batch.entries {
-                    rows.extend(match m {
-                        Logged::Observation(o) => self.core.observation(o, *at),
-                        Logged::Decision(d) => self.core.decision(d),
-                        Logged::Feedback(f) => self.core.feedback(f, *at),
-                        Logged::StrategyChanged(c) => self.core.strategy_changed(c, *at),
-                    });
+                    rows.extend(self.core.logged(m, *at));
                 }
                 if batch.last {
                     self.core.log_ended(&run, batch.service);

@@ -1,0 +1,182 @@
+//! The learner plugin interface ([`Agent`]) and the shell every learner shares ([`Learner`]).
+//!
+//! A learner plugin only learns and chooses. What is the same for every learner lives once,
+//! here: the order of observations, the end of the session, the teacher's "that's enough"
+//! (end of training), the step boundary at which a queued strategy change takes effect (and
+//! its [`StrategyChanged`] record), sequence numbers and the assembly of the [`Decision`].
+//! Time is an input (microseconds), so the shell stays free of clocks.
+
+use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::{
+    Command, Credit, Decision, Feedback, ObjectId, Observation, Phase, RunId, RunSpec,
+    SessionStatus, StrategyChanged,
+};
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LearnerError {
+    #[error(transparent)]
+    Param(#[from] ParamError),
+    #[error("observation {got} arrived while {expected} was expected")]
+    OutOfOrder { expected: u64, got: u64 },
+    #[error("observation {0} offers no action")]
+    NoAction(u64),
+}
+
+/// A feedback message as the learner received it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Inbound {
+    pub feedback: Feedback,
+    /// When it arrived, µs on the learner's clock (the virtual clock in memory).
+    pub received_us: u64,
+}
+
+/// What learning from one observation gave, for the decision's record.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Learned {
+    /// The total reward credited to the latest action (environment and teacher), if any.
+    pub credited: Option<f64>,
+    /// Each teacher reward and the step it was credited to.
+    pub credits: Vec<Credit>,
+}
+
+/// A learner plugin: a value function or a hypothesis set, and its feedback strategy.
+pub trait Agent: Send {
+    /// Learns from an observation (the outcome of the previous action) and the feedback
+    /// received for it.
+    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Learned;
+    /// Chooses the next command of a running session, given the teacher's latest guidance.
+    /// Ending training is the shell's (the teacher said so); the agent acts or asks.
+    fn choose(
+        &mut self,
+        obs: &Observation,
+        guidance: Option<ObjectId>,
+        now_us: u64,
+    ) -> Result<Command, LearnerError>;
+    /// The active strategy's registry name.
+    fn strategy_name(&self) -> &'static str;
+    /// The active strategy's name and parameters, with defaults filled in.
+    fn strategy_spec(&self) -> PluginSpec;
+    /// Builds `spec` as this learner's strategy and makes it the active one.
+    fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), ParamError>;
+    /// What the agent believes the task is, with its confidence (Leo's best hypothesis).
+    fn belief(&self) -> Option<(String, f64)> {
+        None
+    }
+}
+
+/// One run's learner: a plugin inside the shell that every learner shares (`A` is known in
+/// the plugin's own tests, `dyn Agent` everywhere else).
+pub struct Learner<A: Agent + ?Sized = dyn Agent> {
+    run: RunId,
+    learner: String,
+    agent: Box<A>,
+    /// A strategy change waiting for the next step boundary (already checked).
+    pending: Option<PluginSpec>,
+    seq: u64,
+    /// The next observation expected.
+    next_step: u64,
+}
+
+impl Learner {
+    /// The run's learner plugin, from the registry.
+    pub fn new(spec: &RunSpec) -> Result<Self, LearnerError> {
+        Ok(Learner::from_agent(
+            spec,
+            crate::registry::make_agent(spec)?,
+        ))
+    }
+}
+
+impl<A: Agent + ?Sized> Learner<A> {
+    /// The shell around an agent already built for `spec`.
+    pub fn from_agent(spec: &RunSpec, agent: Box<A>) -> Self {
+        Learner {
+            run: spec.run.clone(),
+            learner: spec.learner.name.clone(),
+            agent,
+            pending: None,
+            seq: 0,
+            next_step: 0,
+        }
+    }
+
+    pub fn agent(&self) -> &A {
+        &self.agent
+    }
+
+    /// The next observation this learner expects.
+    pub fn next_step(&self) -> u64 {
+        self.next_step
+    }
+
+    pub fn strategy_name(&self) -> &'static str {
+        self.agent.strategy_name()
+    }
+
+    /// Queues a strategy change for the next decision. The spec is checked now against this
+    /// learner's registry, so a bad change is refused at once and the running strategy stays.
+    pub fn set_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError> {
+        crate::registry::check_strategy(&self.learner, spec)?;
+        self.pending = Some(spec.clone());
+        Ok(())
+    }
+
+    /// Answers an observation given the feedback received for it (in lockstep: the teacher's
+    /// one answer; in real time: everything received since the last decision), at `now_us`.
+    /// Returns the decision (none once the session is finished) and the strategy change that
+    /// took effect at this step.
+    pub fn decide(
+        &mut self,
+        obs: &Observation,
+        feedback: &[Inbound],
+        now_us: u64,
+    ) -> Result<(Option<Decision>, Option<StrategyChanged>), LearnerError> {
+        if obs.step != self.next_step {
+            return Err(LearnerError::OutOfOrder {
+                expected: self.next_step,
+                got: obs.step,
+            });
+        }
+        self.next_step += 1;
+        let learned = self.agent.learn(obs, feedback);
+        if matches!(obs.status, SessionStatus::Finished { .. }) {
+            return Ok((None, None));
+        }
+        // The step boundary: a queued strategy takes over here.
+        let changed = match self.pending.take() {
+            Some(spec) => {
+                let from = self.agent.strategy_name();
+                self.agent.replace_strategy(&spec)?;
+                self.seq += 1;
+                Some(StrategyChanged {
+                    run: self.run.clone(),
+                    seq: self.seq,
+                    step: obs.step,
+                    from: from.to_owned(),
+                    to: self.agent.strategy_spec(),
+                })
+            }
+            None => None,
+        };
+        let end = feedback.iter().any(|f| f.feedback.end_training);
+        let command = if end && obs.phase == Phase::Training {
+            Command::EndTraining
+        } else {
+            let guidance = feedback.iter().rev().find_map(|f| f.feedback.guidance);
+            self.agent.choose(obs, guidance, now_us)?
+        };
+        self.seq += 1;
+        let decision = Decision {
+            run: self.run.clone(),
+            seq: self.seq,
+            step: obs.step,
+            command,
+            strategy: self.agent.strategy_name().to_owned(),
+            credited: learned.credited,
+            credits: learned.credits,
+            decided_us: now_us,
+            belief: self.agent.belief(),
+        };
+        Ok((Some(decision), changed))
+    }
+}

@@ -1,0 +1,110 @@
+//! The learner registry: every learner plugin and the strategies each one understands, by name.
+//!
+//! The one place that maps a run's `learner` and `strategy` names to implementations; the
+//! planner and the command line ask it whether a strategy suits a learner, instead of keeping
+//! lists of their own.
+
+use crate::agent::{Agent, LearnerError};
+use crate::goal::{GoalAgent, GOAL_STRATEGIES};
+use crate::qlearning::QLearner;
+use crate::strategy::STRATEGIES;
+use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::RunSpec;
+
+/// The learner plugins, each with the strategies it understands.
+pub const LEARNERS: &[(&str, &[&str])] = &[
+    (QLearner::NAME, STRATEGIES),
+    (GoalAgent::NAME, GOAL_STRATEGIES),
+];
+
+fn unknown(name: &str) -> ParamError {
+    ParamError::UnknownPlugin {
+        kind: "learner",
+        name: name.to_owned(),
+        known: LEARNERS
+            .iter()
+            .map(|(n, _)| *n)
+            .collect::<Vec<_>>()
+            .join(", "),
+    }
+}
+
+/// The run's learner plugin, with its parameters and strategy checked.
+pub fn make_agent(spec: &RunSpec) -> Result<Box<dyn Agent>, LearnerError> {
+    Ok(match spec.learner.name.as_str() {
+        QLearner::NAME => Box::new(QLearner::new(spec)?),
+        GoalAgent::NAME => Box::new(GoalAgent::new(spec)?),
+        other => return Err(unknown(other).into()),
+    })
+}
+
+/// Whether the learner plugin exists and takes these parameters.
+pub fn check_learner(learner: &PluginSpec) -> Result<(), ParamError> {
+    match learner.name.as_str() {
+        QLearner::NAME => crate::qtable::QParams::from_spec(learner).map(|_| ()),
+        GoalAgent::NAME => learner.params.reader(GoalAgent::NAME).finish(),
+        other => Err(unknown(other)),
+    }
+}
+
+/// The strategies a learner understands.
+pub fn strategies_for(learner: &str) -> Result<&'static [&'static str], ParamError> {
+    LEARNERS
+        .iter()
+        .find(|(n, _)| *n == learner)
+        .map(|(_, s)| *s)
+        .ok_or_else(|| unknown(learner))
+}
+
+/// Whether `strategy` (its name and parameters) is one that `learner` understands.
+pub fn check_strategy(learner: &str, strategy: &PluginSpec) -> Result<(), ParamError> {
+    match learner {
+        QLearner::NAME => crate::strategy::make_strategy(strategy).map(|_| ()),
+        GoalAgent::NAME => crate::goal::goal_strategy(strategy).map(|_| ()),
+        other => Err(unknown(other)),
+    }
+}
+
+/// Whether some learner understands `strategy`; the error of the first learner that knows its
+/// name, or a list of every strategy when none does.
+pub fn check_strategy_for_any(strategy: &PluginSpec) -> Result<(), ParamError> {
+    for (learner, names) in LEARNERS {
+        if names.contains(&strategy.name.as_str()) {
+            return check_strategy(learner, strategy);
+        }
+    }
+    let mut known: Vec<&str> = LEARNERS
+        .iter()
+        .flat_map(|(_, s)| s.iter().copied())
+        .collect();
+    known.sort_unstable();
+    known.dedup();
+    Err(ParamError::UnknownPlugin {
+        kind: "strategy",
+        name: strategy.name.clone(),
+        known: known.join(", "),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_learner_knows_its_own_strategies_and_refuses_the_others() {
+        assert!(check_strategy("q-learning", &PluginSpec::named("undo")).is_ok());
+        assert!(check_strategy("q-learning", &PluginSpec::named("mark-wrong")).is_err());
+        assert!(check_strategy("goal-hypothesis", &PluginSpec::named("mark-wrong")).is_ok());
+        assert!(check_strategy("goal-hypothesis", &PluginSpec::named("undo")).is_err());
+        assert!(check_strategy("sarsa", &PluginSpec::named("undo")).is_err());
+        // `refine` is both learners' name for refinement; its parameters are the learner's.
+        assert!(check_strategy_for_any(&PluginSpec::named("mark-wrong")).is_ok());
+        assert!(check_strategy_for_any(&PluginSpec::named("undo").with("threshold", -0.5)).is_ok());
+        assert!(check_strategy_for_any(&PluginSpec::named("undo").with("treshold", -0.5)).is_err());
+        let e = check_strategy_for_any(&PluginSpec::named("undoo")).unwrap_err();
+        assert!(
+            e.to_string().contains("mark-wrong") && e.to_string().contains("undo"),
+            "{e}"
+        );
+    }
+}

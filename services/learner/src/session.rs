@@ -1,0 +1,352 @@
+//! A run's learner session: when a decision may be taken, as a state machine with timers as
+//! data (the shape of quinn-proto's `handle_*` / `poll_timeout` / `poll_*`).
+//!
+//! Lockstep: decision `k` is taken once observation `k` and the simulated teacher's answer to
+//! it have both arrived, in whatever order. Real time: decision `k` is taken `wait_ms` after
+//! decision `k - 1` (Algorithm 1, line 7), with whatever feedback arrived by then; the
+//! credit-assignment rule decides which action each reward is about. Observations that arrive
+//! early wait for their turn; a duplicate observation, or a second lockstep answer to the same
+//! observation, is refused. The driver (the learner service, or the in-memory runner on its
+//! virtual clock) feeds messages in with the time they arrived, publishes what
+//! [`LearnerSession::poll_output`] gives, and calls [`LearnerSession::handle_timeout`] at
+//! [`LearnerSession::poll_timeout`]. No clock is read here.
+
+use crate::agent::{Inbound, Learner, LearnerError};
+use std::collections::VecDeque;
+use tutelage_schemas::spec::PluginSpec;
+use tutelage_schemas::{
+    Decision, Feedback, FeedbackSource, Observation, Pacing, RunSpec, StrategyChanged,
+};
+
+/// What the session asks its driver to publish, in order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Output {
+    StrategyChanged(StrategyChanged),
+    Decision(Decision),
+    /// The session is over (the environment finished it): the driver ends the run's log.
+    Finished,
+    /// The learner refused an observation (its log line); the session waits.
+    Refused(LearnerError),
+}
+
+/// A message the session turned away (the driver counts and logs it).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum Refused {
+    #[error("duplicate observation {0}")]
+    DuplicateObservation(u64),
+    #[error("duplicate answer to observation {0}")]
+    DuplicateAnswer(u64),
+    #[error("the session is over")]
+    Finished,
+}
+
+pub struct LearnerSession {
+    learner: Learner,
+    pacing: Pacing,
+    /// Observations not yet answered (at most a few: a plain vector, which keeps its
+    /// allocation from step to step).
+    observations: Vec<Observation>,
+    /// Feedback not yet consumed, with its arrival time.
+    feedback: Vec<Inbound>,
+    /// The feedback handed to the next decision (kept to reuse its allocation).
+    consumed: Vec<Inbound>,
+    /// Real time: the earliest moment (µs) of the next decision.
+    not_before: Option<u64>,
+    out: VecDeque<Output>,
+    finished: bool,
+}
+
+impl LearnerSession {
+    pub fn new(spec: &RunSpec) -> Result<Self, LearnerError> {
+        Ok(LearnerSession {
+            learner: Learner::new(spec)?,
+            pacing: spec.protocol.pacing,
+            observations: Vec::new(),
+            feedback: Vec::new(),
+            consumed: Vec::new(),
+            not_before: None,
+            out: VecDeque::new(),
+            finished: false,
+        })
+    }
+
+    pub fn learner(&self) -> &Learner {
+        &self.learner
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.finished
+    }
+
+    /// Queues a strategy change for the next decision (refused at once if this learner does
+    /// not understand it).
+    pub fn set_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError> {
+        self.learner.set_strategy(spec)
+    }
+
+    /// An observation from the environment, arrived at `now_us`.
+    pub fn handle_observation(&mut self, obs: Observation, now_us: u64) -> Result<(), Refused> {
+        if self.finished {
+            return Err(Refused::Finished);
+        }
+        if obs.step < self.learner.next_step()
+            || self.observations.iter().any(|o| o.step == obs.step)
+        {
+            return Err(Refused::DuplicateObservation(obs.step));
+        }
+        self.observations.push(obs);
+        self.advance(now_us);
+        Ok(())
+    }
+
+    /// A feedback message (simulated or a person's), arrived at `received_us`.
+    pub fn handle_feedback(&mut self, f: Feedback, received_us: u64) -> Result<(), Refused> {
+        if self.finished {
+            return Err(Refused::Finished);
+        }
+        if self.pacing == Pacing::Lockstep
+            && f.source == FeedbackSource::Simulated
+            && (f.step < self.learner.next_step()
+                || self
+                    .feedback
+                    .iter()
+                    .any(|g| g.feedback.source == f.source && g.feedback.step == f.step))
+        {
+            return Err(Refused::DuplicateAnswer(f.step));
+        }
+        self.feedback.push(Inbound {
+            feedback: f,
+            received_us,
+        });
+        self.advance(received_us);
+        Ok(())
+    }
+
+    /// The moment (µs) at which [`Self::handle_timeout`] should be called, if any.
+    pub fn poll_timeout(&self) -> Option<u64> {
+        self.not_before
+    }
+
+    /// Takes every decision that is due at `now_us`.
+    pub fn handle_timeout(&mut self, now_us: u64) {
+        if self.not_before.is_some_and(|t| t <= now_us) {
+            self.advance(now_us);
+        }
+    }
+
+    /// The next message to publish.
+    pub fn poll_output(&mut self) -> Option<Output> {
+        self.out.pop_front()
+    }
+
+    /// Whether decision `next_step` can be taken at `now_us`; `Err(t)` when it must wait
+    /// until `t`.
+    fn ready(&self, now_us: u64) -> Result<bool, u64> {
+        let k = self.learner.next_step();
+        let Some(obs) = self.observations.iter().find(|o| o.step == k) else {
+            return Ok(false);
+        };
+        if !obs.expects_feedback() {
+            return Ok(true);
+        }
+        match self.pacing {
+            Pacing::Lockstep => Ok(self
+                .feedback
+                .iter()
+                .any(|f| f.feedback.source == FeedbackSource::Simulated && f.feedback.step == k)),
+            Pacing::RealTime { .. } => match self.not_before {
+                Some(t) if t > now_us => Err(t),
+                _ => Ok(true),
+            },
+        }
+    }
+
+    /// Takes every decision that can be taken now.
+    fn advance(&mut self, now_us: u64) {
+        while !self.finished {
+            match self.ready(now_us) {
+                Ok(true) => {}
+                Ok(false) => return,
+                Err(t) => {
+                    self.not_before = Some(t);
+                    return;
+                }
+            }
+            self.not_before = None;
+            let k = self.learner.next_step();
+            let at = self
+                .observations
+                .iter()
+                .position(|o| o.step == k)
+                .expect("ready");
+            let obs = self.observations.swap_remove(at);
+            // Lockstep: the answers to this observation and any earlier, unconsumed feedback;
+            // later answers wait for their own observation. Real time: all of it.
+            self.consumed.clear();
+            let lockstep = self.pacing == Pacing::Lockstep;
+            let mut i = 0;
+            while i < self.feedback.len() {
+                if lockstep && self.feedback[i].feedback.step > k {
+                    i += 1;
+                } else {
+                    self.consumed.push(self.feedback.remove(i));
+                }
+            }
+            match self.learner.decide(&obs, &self.consumed, now_us) {
+                Ok((decision, changed)) => {
+                    if let Some(c) = changed {
+                        self.out.push_back(Output::StrategyChanged(c));
+                    }
+                    match decision {
+                        Some(d) => {
+                            self.out.push_back(Output::Decision(d));
+                            if let Pacing::RealTime { wait_ms } = self.pacing {
+                                self.not_before = Some(now_us + u64::from(wait_ms) * 1000);
+                            }
+                        }
+                        None => {
+                            self.finished = true;
+                            self.observations.clear();
+                            self.feedback.clear();
+                            self.out.push_back(Output::Finished);
+                        }
+                    }
+                }
+                Err(e) => {
+                    self.out.push_back(Output::Refused(e));
+                    return;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use tutelage_schemas::{ActionId, AvailableAction, Phase, RunId, SessionStatus, StateIndex};
+
+    fn spec(pacing: Pacing) -> RunSpec {
+        let named = PluginSpec::named;
+        let mut spec = RunSpec::lone(
+            "r",
+            named("kitchen"),
+            named("q-learning"),
+            named("symmetric"),
+            named("oracle"),
+        );
+        spec.protocol.pacing = pacing;
+        spec
+    }
+
+    fn obs(step: u64) -> Observation {
+        Observation {
+            run: RunId::new("r").unwrap(),
+            seq: step + 1,
+            step,
+            phase: Phase::Training,
+            episode: 0,
+            state: StateIndex(3),
+            actions: vec![AvailableAction {
+                id: ActionId(0),
+                objects: 0,
+            }],
+            undo: None,
+            transition: None,
+            status: SessionStatus::Running,
+            asking: false,
+        }
+    }
+
+    fn answer(step: u64, source: FeedbackSource) -> Feedback {
+        Feedback {
+            run: RunId::new("r").unwrap(),
+            seq: step + 1,
+            step,
+            reward: None,
+            guidance: None,
+            end_training: false,
+            source,
+            sent_at_us: 0,
+        }
+    }
+
+    fn decisions(s: &mut LearnerSession) -> Vec<u64> {
+        std::iter::from_fn(|| s.poll_output())
+            .filter_map(|o| match o {
+                Output::Decision(d) => Some(d.step),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn lockstep_decides_once_the_observation_and_its_answer_are_both_in_whatever_their_order() {
+        let mut s = LearnerSession::new(&spec(Pacing::Lockstep)).unwrap();
+        // The answer to observation 1 before observation 1, and observation 1 before 0's answer.
+        s.handle_observation(obs(0), 0).unwrap();
+        s.handle_feedback(answer(1, FeedbackSource::Simulated), 0)
+            .unwrap();
+        s.handle_observation(obs(1), 0).unwrap();
+        assert_eq!(decisions(&mut s), Vec::<u64>::new());
+        s.handle_feedback(answer(0, FeedbackSource::Simulated), 0)
+            .unwrap();
+        assert_eq!(decisions(&mut s), vec![0, 1]);
+        assert_eq!(s.poll_timeout(), None, "lockstep sets no timer");
+        // Duplicates are refused, and change nothing.
+        assert_eq!(
+            s.handle_observation(obs(1), 0),
+            Err(Refused::DuplicateObservation(1))
+        );
+        assert_eq!(
+            s.handle_feedback(answer(1, FeedbackSource::Simulated), 0),
+            Err(Refused::DuplicateAnswer(1))
+        );
+        // A person's feedback in a lockstep run is not an answer: it waits for the next one.
+        s.handle_observation(obs(2), 0).unwrap();
+        s.handle_feedback(answer(2, FeedbackSource::Human), 0)
+            .unwrap();
+        assert_eq!(decisions(&mut s), Vec::<u64>::new());
+    }
+
+    #[test]
+    fn real_time_decides_wait_ms_after_the_previous_decision_with_what_arrived_by_then() {
+        let mut s = LearnerSession::new(&spec(Pacing::RealTime { wait_ms: 1000 })).unwrap();
+        s.handle_observation(obs(0), 5_000).unwrap();
+        assert_eq!(
+            decisions(&mut s),
+            vec![0],
+            "the first decision waits for nothing"
+        );
+        s.handle_observation(obs(1), 5_100).unwrap();
+        assert_eq!(s.poll_timeout(), Some(1_005_000));
+        s.handle_feedback(answer(0, FeedbackSource::Human), 400_000)
+            .unwrap();
+        s.handle_timeout(1_004_999);
+        assert_eq!(decisions(&mut s), Vec::<u64>::new(), "not yet");
+        s.handle_timeout(1_005_000);
+        let out: Vec<Output> = std::iter::from_fn(|| s.poll_output()).collect();
+        let [Output::Decision(d)] = &out[..] else {
+            panic!("{out:?}")
+        };
+        assert_eq!((d.step, d.decided_us), (1, 1_005_000));
+        assert_eq!(s.poll_timeout(), Some(2_005_000));
+    }
+
+    #[test]
+    fn a_finished_session_says_so_once_and_refuses_what_comes_after() {
+        let mut s = LearnerSession::new(&spec(Pacing::Lockstep)).unwrap();
+        let mut last = obs(0);
+        last.status = SessionStatus::Finished {
+            test_success: true,
+            test_actions: 1,
+        };
+        last.phase = Phase::Test;
+        s.handle_observation(last, 0).unwrap();
+        assert_eq!(s.poll_output(), Some(Output::Finished));
+        assert_eq!(s.poll_output(), None);
+        assert!(s.is_finished());
+        assert_eq!(s.handle_observation(obs(1), 0), Err(Refused::Finished));
+    }
+}
