@@ -20,16 +20,7 @@ async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
         "[[condition]]\nname = \"undo\"",
         "[[condition]]\nname = \"refine\"\nstrategy = \"refine\"\n\n[[condition]]\nname = \"undo\"",
     );
-    let file = write(&dir, "det.toml", &text);
-    let db = dir.join("det.db");
-    let mut p = Proc::start(&[
-        "experiment",
-        file.to_str().unwrap(),
-        "--db",
-        db.to_str().unwrap(),
-        "--connect",
-        &free_endpoint(),
-    ]);
+    let (mut p, db) = experiment_alone(&dir, "det", &text);
     assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
     assert!(p.log().contains("9/9 sessions recorded"), "{}", p.log());
     let (_, runs) = plan::load(&text).unwrap();
@@ -37,14 +28,8 @@ async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
 
     let mut conn = open_db(&db).await;
     for spec in &runs {
-        let mem = assert_steps_as_in_memory(&mut conn, spec).await;
+        let mem = assert_recorded_as_in_memory(&mut conn, spec).await;
         assert!(!mem.record.steps().is_empty(), "{} has no steps", spec.run);
-        assert_eq!(
-            feedback(&mut conn, spec.run.as_str()).await,
-            memory_feedback(&mem.record),
-            "feedback of {}",
-            spec.run
-        );
         let status: String = sqlx::query_scalar("SELECT status FROM runs WHERE run_id = ?")
             .bind(spec.run.as_str())
             .fetch_one(&mut conn)
@@ -62,16 +47,7 @@ fn a_mistaken_experiment_file_is_refused_before_anything_runs() {
         "strategy = \"undo\"",
         "strategy = \"undo\"\nparams = { treshold = -0.5 }",
     );
-    let file = write(&dir, "bad.toml", &text);
-    let db = dir.join("bad.db");
-    let mut p = Proc::start(&[
-        "experiment",
-        file.to_str().unwrap(),
-        "--db",
-        db.to_str().unwrap(),
-        "--connect",
-        &free_endpoint(),
-    ]);
+    let (mut p, db) = experiment_alone(&dir, "bad", &text);
     let status = p.wait(Duration::from_secs(30));
     assert!(!status.success());
     let log = p.log();
@@ -159,13 +135,7 @@ async fn bad_messages_are_counted_and_change_nothing() {
     // Read while the recorder still runs: "complete" means every row is committed.
     let mut conn = open_db(&db).await;
     for spec in &runs {
-        let mem = assert_steps_as_in_memory(&mut conn, spec).await;
-        assert_eq!(
-            feedback(&mut conn, spec.run.as_str()).await,
-            memory_feedback(&mem.record),
-            "feedback of {}",
-            spec.run
-        );
+        assert_recorded_as_in_memory(&mut conn, spec).await;
     }
     assert!(up.terminate().success(), "{}", up.log());
     let log = up.log();
@@ -336,7 +306,7 @@ async fn a_second_learner_instance_takes_a_share_of_the_runs() {
     assert_eq!(learners.len(), 2, "{learners:?}");
     let (_, runs) = plan::load(&text).unwrap();
     for spec in &runs {
-        assert_steps_as_in_memory(&mut conn, spec).await;
+        assert_recorded_as_in_memory(&mut conn, spec).await;
     }
 }
 
@@ -351,16 +321,7 @@ async fn leos_task_learning_runs_across_processes_as_in_one() {
     ))
     .unwrap()
     .replace("teachers = 50", "teachers = 4");
-    let file = write(&dir, "ws.toml", &text);
-    let db = dir.join("ws.db");
-    let mut p = Proc::start(&[
-        "experiment",
-        file.to_str().unwrap(),
-        "--db",
-        db.to_str().unwrap(),
-        "--connect",
-        &free_endpoint(),
-    ]);
+    let (mut p, db) = experiment_alone(&dir, "ws", &text);
     assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
     assert!(
         p.log().contains("# demonstrations"),
@@ -370,7 +331,7 @@ async fn leos_task_learning_runs_across_processes_as_in_one() {
     let (_, runs) = plan::load(&text).unwrap();
     let mut conn = open_db(&db).await;
     for spec in &runs {
-        let mem = assert_steps_as_in_memory(&mut conn, spec).await;
+        let mem = assert_recorded_as_in_memory(&mut conn, spec).await;
         let beliefs: Vec<(Option<String>, Option<f64>)> =
             sqlx::query_as("SELECT belief, confidence FROM steps WHERE run_id = ? ORDER BY step")
                 .bind(spec.run.as_str())
@@ -391,4 +352,72 @@ async fn leos_task_learning_runs_across_processes_as_in_one() {
         assert_eq!(beliefs, expected, "beliefs of {}", spec.run);
         assert!(expected.iter().any(|b| b.0.is_some()));
     }
+}
+
+/// A real-time run across four processes equals the same run on the in-memory runner's virtual
+/// clock. The learner decides `wait_ms` (300 ms) after its previous decision with whatever
+/// feedback has arrived; the teacher answers each observation after its own delay (50–100 ms
+/// here); the delay-window rule credits each reward to the action taken 0.2–0.5 s before it
+/// arrived. On the virtual clock these times are exact; over the bus each is late by the
+/// scheduling of a few processes (milliseconds). So what must be equal is everything that
+/// depends on which side of a boundary a message falls — every choice, every credit (which
+/// step each reward went to), every reward, the feedback itself — as long as no delay comes
+/// within the scheduling noise of a boundary: here the nearest boundary is 100 ms away (an
+/// answer arrives 200–250 ms before the next decision; a reward is 350–400 ms after the action
+/// it is credited to, inside 200–500 ms). Timestamps themselves are not compared.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_real_time_run_across_processes_equals_the_same_run_on_the_virtual_clock() {
+    let dir = scratch("real-time");
+    let text = small_experiment(
+        "rt",
+        2,
+        "population = { delay_mean_s = [0.06, 0.08], delay_sd_s = [0.0, 0.005] }",
+    )
+    .replace("max_training_actions = 400", "max_training_actions = 30")
+    .replace(
+        "max_test_actions = 50",
+        "max_test_actions = 20\nwait_ms = 300\ncredit = \"delay-window\"\ncredit_params = { min_s = 0.2, max_s = 0.5 }",
+    );
+    let (mut p, db) = experiment_alone(&dir, "rt", &text);
+    assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
+    let (_, runs) = plan::load(&text).unwrap();
+    let mut conn = open_db(&db).await;
+    let mut credited_late = 0;
+    for spec in &runs {
+        let mem = assert_recorded_as_in_memory(&mut conn, spec).await;
+        let credits: Vec<(i64, i64)> = sqlx::query_as(
+            "SELECT feedback_seq, step FROM credits WHERE run_id = ? AND source = 'simulated' ORDER BY feedback_seq",
+        )
+        .bind(spec.run.as_str())
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+        let mut expected: Vec<(i64, i64)> = mem
+            .record
+            .feedback
+            .iter()
+            .filter_map(|f| {
+                mem.record
+                    .credited_step(f.source, f.seq)
+                    .map(|s| (f.seq as i64, s as i64))
+            })
+            .collect();
+        expected.sort_unstable();
+        assert_eq!(credits, expected, "credits of {}", spec.run);
+        // The window is doing its work: rewards go to the action before the latest.
+        credited_late += mem
+            .record
+            .feedback
+            .iter()
+            .filter(|f| {
+                mem.record
+                    .credited_step(f.source, f.seq)
+                    .is_some_and(|s| s + 1 < f.step)
+            })
+            .count();
+    }
+    assert!(
+        credited_late > 0,
+        "no reward was credited to an older action"
+    );
 }

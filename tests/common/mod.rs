@@ -245,6 +245,23 @@ pub fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     p
 }
 
+/// Writes `text` as `{name}.toml` in `dir` and starts `tutelage experiment` on it, with no
+/// services found at its endpoint (so it starts four of its own) and the database
+/// `{name}.db` in `dir`.
+pub fn experiment_alone(dir: &Path, name: &str, text: &str) -> (Proc, PathBuf) {
+    let file = write(dir, &format!("{name}.toml"), text);
+    let db = dir.join(format!("{name}.db"));
+    let p = Proc::start(&[
+        "experiment",
+        file.to_str().unwrap(),
+        "--db",
+        db.to_str().unwrap(),
+        "--connect",
+        &free_endpoint(),
+    ]);
+    (p, db)
+}
+
 /// A small experiment: both conditions, `teachers` teachers, short sessions.
 pub fn small_experiment(name: &str, teachers: u32, extra: &str) -> String {
     format!(
@@ -274,10 +291,10 @@ strategy = "undo"
     )
 }
 
-/// Plays `spec` in the in-memory runner and asserts that the database recorded the same steps,
-/// timestamps aside (what every cross-process test relies on); returns the in-memory session
-/// for the comparisons a test adds.
-pub async fn assert_steps_as_in_memory(
+/// Plays `spec` in the in-memory runner and asserts that the database recorded the same steps
+/// and the same feedback, timestamps aside (what every cross-process test relies on); returns
+/// the in-memory session for the comparisons a test adds.
+pub async fn assert_recorded_as_in_memory(
     db: &mut SqliteConnection,
     spec: &tutelage_schemas::RunSpec,
 ) -> tutelage::runner::RunResult {
@@ -286,6 +303,12 @@ pub async fn assert_steps_as_in_memory(
         steps(db, spec.run.as_str()).await,
         memory_steps(&mem.record),
         "steps of {}",
+        spec.run
+    );
+    assert_eq!(
+        feedback(db, spec.run.as_str()).await,
+        memory_feedback(&mem.record),
+        "feedback of {}",
         spec.run
     );
     mem

@@ -10,8 +10,8 @@ use crate::registry::make_model;
 use crate::EnvError;
 use tutelage_schemas::seed::derive;
 use tutelage_schemas::{
-    Command, Decision, Observation, Outcome, Phase, RunId, RunSpec, SessionProtocol, SessionStatus,
-    Transition,
+    Command, Decision, Observation, Outcome, Phase, RunId, RunSpec, Service, SessionProtocol,
+    SessionStatus, Transition,
 };
 
 pub struct EnvironmentCore {
@@ -30,6 +30,9 @@ pub struct EnvironmentCore {
     status: SessionStatus,
     /// The undo offered by the latest observation, kept while the learner asks for guidance.
     undo: Option<tutelage_schemas::ActionId>,
+    /// The services that must say they are ready before the first observation goes out.
+    waiting: Vec<Service>,
+    started: bool,
 }
 
 impl EnvironmentCore {
@@ -48,7 +51,23 @@ impl EnvironmentCore {
             test_actions: 0,
             status: SessionStatus::Running,
             undo: None,
+            waiting: spec
+                .participants()
+                .iter()
+                .copied()
+                .filter(|s| *s != Service::Environment)
+                .collect(),
+            started: false,
         })
+    }
+
+    /// A service of the run says it is ready (it has subscribed to the run's keys). The first
+    /// observation, once every participant of the run is ready: none of them can miss it. A
+    /// person is not waited for (they may join late); a service that says so twice, or one
+    /// that does not play the run, changes nothing.
+    pub fn handle_ready(&mut self, service: Service) -> Option<Observation> {
+        self.waiting.retain(|s| *s != service);
+        (self.waiting.is_empty() && !self.started).then(|| self.start())
     }
 
     pub fn model(&self) -> &dyn crate::Model {
@@ -57,6 +76,7 @@ impl EnvironmentCore {
 
     /// The first observation of the session.
     pub fn start(&mut self) -> Observation {
+        self.started = true;
         self.sim.reset(derive(self.seed, "episode-0"));
         self.observe(None, None, false)
     }
@@ -178,5 +198,43 @@ impl EnvironmentCore {
             status: self.status,
             asking,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tutelage_schemas::PluginSpec;
+
+    fn spec(teacher: &str) -> RunSpec {
+        let named = PluginSpec::named;
+        RunSpec::lone(
+            "r",
+            named("kitchen"),
+            named("q-learning"),
+            named("undo"),
+            named(teacher),
+        )
+    }
+
+    #[test]
+    fn the_first_observation_goes_out_once_every_participant_is_ready_and_only_once() {
+        let mut env = EnvironmentCore::new(&spec("oracle")).unwrap();
+        assert!(env.handle_ready(Service::Learner).is_none());
+        assert!(
+            env.handle_ready(Service::Learner).is_none(),
+            "twice is once"
+        );
+        assert!(env.handle_ready(Service::Recorder).is_none());
+        let first = env.handle_ready(Service::Teacher).expect("all ready");
+        assert_eq!(first.step, 0);
+        assert!(env.handle_ready(Service::Teacher).is_none(), "never twice");
+    }
+
+    #[test]
+    fn a_person_is_not_waited_for() {
+        let mut env = EnvironmentCore::new(&spec(tutelage_schemas::spec::HUMAN)).unwrap();
+        assert!(env.handle_ready(Service::Recorder).is_none());
+        assert!(env.handle_ready(Service::Learner).is_some());
     }
 }

@@ -1,8 +1,8 @@
 //! The environment service: one [`EnvironmentCore`] per run it plays.
 //!
 //! A run starts when its `Start` control names this instance; the first observation is
-//! published once the learner, the teacher and the recorder have said they are ready (so none
-//! of them can miss it); each decision is answered with the next observation, in Zenoh's
+//! published when the core says every participant is ready
+//! ([`EnvironmentCore::handle_ready`]); each decision is answered with the next observation, in Zenoh's
 //! callback (see [`super`]). A service may say it is ready before this one has seen the
 //! `Start` (they all receive it independently): such early words are kept until the run
 //! starts here.
@@ -17,15 +17,10 @@ use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{Control, ControlMsg, Decision, Ready, RunId, Service, SessionStatus};
 
-struct Live {
-    core: EnvironmentCore,
-    waiting: HashSet<Service>,
-}
-
 /// What the callback and the task share.
 #[derive(Default)]
 struct State {
-    live: HashMap<RunId, Live>,
+    live: HashMap<RunId, EnvironmentCore>,
     /// Services ready for a run this instance has not seen start yet.
     early: HashMap<RunId, HashSet<Service>>,
     runs: Runs,
@@ -61,22 +56,15 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                         continue;
                     }
                     match EnvironmentCore::new(&spec) {
-                        Ok(core) => {
+                        Ok(mut core) => {
                             info!(run = %spec.run, "run started");
                             bus.follow(&spec.run, &[Topic::Decision])?;
-                            // A person may join late: the agent does not wait for one.
-                            let mut waiting = HashSet::from([Service::Learner, Service::Recorder]);
-                            if spec.teacher.name != crate::HUMAN {
-                                waiting.insert(Service::Teacher);
-                            }
                             for s in st.early.remove(&spec.run).unwrap_or_default() {
-                                waiting.remove(&s);
+                                if let Some(first) = core.handle_ready(s) {
+                                    bus.publish(first)?;
+                                }
                             }
-                            let mut l = Live { core, waiting };
-                            if l.waiting.is_empty() {
-                                bus.publish(l.core.start())?;
-                            }
-                            st.live.insert(spec.run.clone(), l);
+                            st.live.insert(spec.run.clone(), core);
                         }
                         Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                     }
@@ -91,8 +79,8 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
                         }
                         continue;
                     };
-                    if l.waiting.remove(&r.service) && l.waiting.is_empty() {
-                        bus.publish(l.core.start())?;
+                    if let Some(first) = l.handle_ready(r.service) {
+                        bus.publish(first)?;
                     }
                 }
             }
@@ -118,8 +106,8 @@ fn on_decision(bus: &Bus, st: &mut State, raw: &Raw) -> Result<(), BusError> {
     if !st.runs.admit(bus, &raw.key, &d.run, &st.live) {
         return Ok(());
     }
-    let l = st.live.get_mut(&d.run).expect("mine");
-    match l.core.on_decision(&d) {
+    let core = st.live.get_mut(&d.run).expect("mine");
+    match core.on_decision(&d) {
         Ok(obs) => {
             let (status, step) = (obs.status, obs.step);
             bus.publish(obs)?;
