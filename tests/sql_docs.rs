@@ -92,7 +92,7 @@ async fn every_query_in_the_sql_docs_runs_and_gives_the_right_answer() {
     .await
     .unwrap();
 
-    let mut store = tutelage_recorder::SqliteStore::open(&db).await.unwrap();
+    let mut store = tutelage_store::SqliteStore::open(&db).await.unwrap();
     let conn = store.connection();
     let cmp = compare(conn, Some("table1"), Some("baseline"))
         .await

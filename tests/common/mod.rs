@@ -4,8 +4,7 @@
 
 #![allow(dead_code)]
 
-use sqlx::sqlite::SqliteConnectOptions;
-use sqlx::{ConnectOptions, Row, SqliteConnection};
+use sqlx::{Row, SqliteConnection};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -133,10 +132,7 @@ impl Drop for Proc {
 }
 
 pub async fn open_db(path: &Path) -> SqliteConnection {
-    SqliteConnectOptions::new()
-        .filename(path)
-        .read_only(true)
-        .connect()
+    tutelage_store::open_read_only(path)
         .await
         .expect("open the database")
 }
@@ -178,7 +174,7 @@ pub async fn steps(db: &mut SqliteConnection, run: &str) -> Vec<StepTuple> {
 
 /// The in-memory runner's step rows in the same shape.
 pub fn memory_steps(record: &tutelage_recorder::RunRecord) -> Vec<StepTuple> {
-    use tutelage_recorder::store::{outcome, phase};
+    use tutelage_store::{outcome, phase};
     record
         .steps()
         .into_iter()
@@ -226,7 +222,7 @@ pub fn memory_feedback(
         .iter()
         .map(|f| {
             (
-                tutelage_recorder::store::source(f.source).to_owned(),
+                tutelage_store::source(f.source).to_owned(),
                 f.seq as i64,
                 f.step as i64,
                 f.reward,

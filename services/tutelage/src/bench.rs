@@ -412,9 +412,7 @@ impl Lockstep {
         let secs = t0.elapsed().as_secs_f64();
         let m = done[0].1;
         let mut conn = sqlx::ConnectOptions::connect(
-            &sqlx::sqlite::SqliteConnectOptions::new()
-                .filename(&self.services.db)
-                .read_only(true),
+            &tutelage_store::options(&self.services.db).read_only(true),
         )
         .await?;
         let (first, last, decisions): (i64, i64, i64) = sqlx::query_as(
@@ -616,13 +614,7 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
 /// A plain multi-row insert of `n` step-shaped rows, 100 per statement, in one transaction.
 async fn plain_insert(path: &Path, n: usize) -> Result<f64> {
     use sqlx::{ConnectOptions, QueryBuilder, Sqlite};
-    let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
-        .filename(path)
-        .create_if_missing(true)
-        .journal_mode(sqlx::sqlite::SqliteJournalMode::Wal)
-        .synchronous(sqlx::sqlite::SqliteSynchronous::Normal)
-        .connect()
-        .await?;
+    let mut conn = tutelage_store::writable(path).connect().await?;
     sqlx::query("CREATE TABLE t (run_id TEXT, step INTEGER, phase TEXT, episode INTEGER, state INTEGER, action INTEGER, \
                  action_name TEXT, chosen_by TEXT, strategy TEXT, next_state INTEGER, outcome TEXT, env_reward REAL, credited REAL, \
                  PRIMARY KEY (run_id, step)) WITHOUT ROWID")
@@ -755,9 +747,7 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
         libc::kill(child.id().unwrap_or(0) as i32, libc::SIGTERM);
     }
     let _ = child.wait().await;
-    let mut conn =
-        sqlx::ConnectOptions::connect(&sqlx::sqlite::SqliteConnectOptions::new().filename(&db))
-            .await?;
+    let mut conn = tutelage_store::open_read_only(&db).await?;
     let mut rows = 0i64;
     for t in ["steps", "feedback", "credits", "episodes", "runs"] {
         let n: i64 = sqlx::query_scalar(&format!("SELECT COUNT(*) FROM {t}"))
@@ -813,7 +803,7 @@ pub async fn compare(sessions: u32) -> Result<()> {
     let mut best = f64::INFINITY;
     for rep in 1..=5 {
         let t = Instant::now();
-        let mut store = tutelage_recorder::SqliteStore::open(&db).await?;
+        let mut store = tutelage_store::SqliteStore::open(&db).await?;
         let c = crate::compare::compare(store.connection(), None, None).await?;
         let _ = crate::compare::render(&c, crate::compare::Format::Table);
         store.close().await?;

@@ -333,13 +333,9 @@ pub fn main() -> Result<()> {
             baseline,
             format,
         } => runtime()?.block_on(async move {
-            let mut store = open_existing(&db).await?;
-            let c = crate::compare::compare(
-                store.connection(),
-                experiment.as_deref(),
-                baseline.as_deref(),
-            )
-            .await?;
+            let mut conn = open_existing(&db).await?;
+            let c = crate::compare::compare(&mut conn, experiment.as_deref(), baseline.as_deref())
+                .await?;
             print!("{}", crate::compare::render(&c, format));
             Ok(())
         }),
@@ -348,9 +344,9 @@ pub fn main() -> Result<()> {
             experiment,
             out,
         } => runtime()?.block_on(async move {
-            let mut store = open_existing(&db).await?;
-            let e = only_experiment(store.connection(), experiment).await?;
-            for p in crate::plot::plot(store.connection(), &e, &out).await? {
+            let mut conn = open_existing(&db).await?;
+            let e = only_experiment(&mut conn, experiment).await?;
+            for p in crate::plot::plot(&mut conn, &e, &out).await? {
                 println!("{}", p.display());
             }
             Ok(())
@@ -360,9 +356,9 @@ pub fn main() -> Result<()> {
             experiment,
             out,
         } => runtime()?.block_on(async move {
-            let mut store = open_existing(&db).await?;
-            let e = only_experiment(store.connection(), experiment).await?;
-            for (p, n) in crate::export::export(store.connection(), &e, &out).await? {
+            let mut conn = open_existing(&db).await?;
+            let e = only_experiment(&mut conn, experiment).await?;
+            for (p, n) in crate::export::export(&mut conn, &e, &out).await? {
                 println!("{} ({n} rows)", p.display());
             }
             Ok(())
@@ -689,9 +685,8 @@ async fn experiment(
         .collect();
     print!("{}", report::summary(&sessions, &conditions));
     if started_here && conditions.len() > 1 {
-        let mut store = open_existing(&db).await?;
-        let c =
-            crate::compare::compare(store.connection(), Some(&e.name), Some(&e.baseline)).await?;
+        let mut conn = open_existing(&db).await?;
+        let c = crate::compare::compare(&mut conn, Some(&e.name), Some(&e.baseline)).await?;
         print!(
             "{}",
             crate::compare::render(&c, crate::compare::Format::Table)
@@ -710,10 +705,9 @@ async fn experiment(
     Ok(())
 }
 
-/// Opens a database that must already exist (applying any newer migrations).
-async fn open_existing(db: &std::path::Path) -> Result<tutelage_recorder::SqliteStore> {
-    anyhow::ensure!(db.exists(), "no database at {}", db.display());
-    Ok(tutelage_recorder::SqliteStore::open(db).await?)
+/// Opens an existing Tutelage database for reading (refusing a file that is not one).
+async fn open_existing(db: &std::path::Path) -> Result<sqlx::SqliteConnection> {
+    Ok(tutelage_store::open_read_only(db).await?)
 }
 
 async fn only_experiment(

@@ -250,7 +250,8 @@ pub async fn record_with(
     db: &std::path::Path,
     swap: impl Fn(&RunSpec, &Observation) -> Option<PluginSpec>,
 ) -> Result<(), RecordError> {
-    use tutelage_recorder::{RecorderCore, SqliteStore, Store};
+    use tutelage_recorder::RecorderCore;
+    use tutelage_store::{SqliteStore, Store};
     let mut store = SqliteStore::open(db).await?;
     let mut core = RecorderCore::new();
     for spec in runs {
@@ -277,7 +278,7 @@ pub enum RecordError {
     #[error(transparent)]
     Run(#[from] RunError),
     #[error(transparent)]
-    Store(#[from] tutelage_recorder::StoreError),
+    Store(#[from] tutelage_store::StoreError),
 }
 
 /// Plays every run on `threads` threads, reporting progress on standard error when

@@ -21,12 +21,13 @@ use std::path::PathBuf;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tracing::{error, info, info_span, Instrument};
-use tutelage_recorder::{RecorderCore, Row, SqliteStore, Store, StoreError};
+use tutelage_recorder::{RecorderCore, Row};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
     codec, Control, ControlMsg, LogBatch, Ready, RunId, RunState, RunStatus, Service,
 };
+use tutelage_store::{SqliteStore, Store, StoreError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecorderError {
@@ -370,13 +371,9 @@ mod tests {
             .await
             .expect("a status")
             .expect("open");
-        let mut conn = sqlx::ConnectOptions::connect(
-            &sqlx::sqlite::SqliteConnectOptions::new()
-                .filename(&db)
-                .read_only(true),
-        )
-        .await
-        .unwrap();
+        let mut conn = sqlx::ConnectOptions::connect(&tutelage_store::options(&db).read_only(true))
+            .await
+            .unwrap();
         let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM experiments WHERE name = 'w'")
             .fetch_one(&mut conn)
             .await

@@ -5,11 +5,11 @@
 //! (an immediate transaction takes the write lock up front, so a reader cannot make it fail
 //! half-way with SQLITE_BUSY).
 
-use crate::core::Row;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqliteSynchronous};
 use sqlx::{ConnectOptions, Connection, QueryBuilder, Sqlite, SqliteConnection};
 use std::future::Future;
 use std::path::Path;
+use tutelage_recorder::Row;
 use tutelage_schemas::{FeedbackSource, Outcome, Pacing, Phase, RunState};
 
 #[derive(Debug, thiserror::Error)]
@@ -18,6 +18,75 @@ pub enum StoreError {
     Sql(#[from] sqlx::Error),
     #[error("migrations: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("there is no database at {0}")]
+    Missing(std::path::PathBuf),
+    #[error("{path} is not a Tutelage database ({reason}); nothing was changed in it")]
+    NotOurs {
+        path: std::path::PathBuf,
+        reason: String,
+    },
+}
+
+/// The schema, embedded at build time.
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../../migrations");
+
+/// The options every connection to a Tutelage database starts from: the file, and a wait of
+/// up to 10 s for another connection's write lock instead of failing at once.
+pub fn options(path: &Path) -> SqliteConnectOptions {
+    SqliteConnectOptions::new()
+        .filename(path)
+        .busy_timeout(std::time::Duration::from_secs(10))
+}
+
+/// Options for writing: created if missing, WAL, `synchronous = NORMAL` (a commit survives a
+/// crash of the process; the last ones may be lost only if the machine loses power).
+pub fn writable(path: &Path) -> SqliteConnectOptions {
+    options(path)
+        .create_if_missing(true)
+        .journal_mode(SqliteJournalMode::Wal)
+        .synchronous(SqliteSynchronous::Normal)
+}
+
+/// Opens an existing Tutelage database for reading only, as the analysis does: a file that is
+/// missing, or that is not Tutelage's (no schema of ours, or another version of it), is
+/// refused and left as it was.
+pub async fn open_read_only(path: &Path) -> Result<SqliteConnection, StoreError> {
+    if !path.exists() {
+        return Err(StoreError::Missing(path.to_owned()));
+    }
+    let not_ours = |reason: String| StoreError::NotOurs {
+        path: path.to_owned(),
+        reason,
+    };
+    let mut conn = options(path)
+        .read_only(true)
+        .connect()
+        .await
+        .map_err(|e| not_ours(e.to_string()))?;
+    let applied: Vec<(i64, Vec<u8>)> = sqlx::query_as(
+        "SELECT version, checksum FROM _sqlx_migrations WHERE success ORDER BY version",
+    )
+    .fetch_all(&mut conn)
+    .await
+    .map_err(|_| not_ours("it has no Tutelage schema".into()))?;
+    for m in MIGRATOR.iter() {
+        match applied.iter().find(|(v, _)| *v == m.version) {
+            Some((_, sum)) if *sum == *m.checksum => {}
+            Some(_) => {
+                return Err(not_ours(format!(
+                    "its migration {} differs from this Tutelage's",
+                    m.version
+                )))
+            }
+            None => {
+                return Err(not_ours(format!(
+                    "migration {} ({}) is not applied: a recorder of this version upgrades it",
+                    m.version, m.description
+                )))
+            }
+        }
+    }
+    Ok(conn)
 }
 
 /// A place rows can be written to, one batch at a time.
@@ -75,15 +144,8 @@ fn json(p: &tutelage_schemas::Params) -> String {
 impl SqliteStore {
     /// Opens (creating if missing) the database at `path` and applies the migrations.
     pub async fn open(path: &Path) -> Result<Self, StoreError> {
-        let mut conn = SqliteConnectOptions::new()
-            .filename(path)
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
-            .busy_timeout(std::time::Duration::from_secs(10))
-            .connect()
-            .await?;
-        sqlx::migrate!("../../migrations").run(&mut conn).await?;
+        let mut conn = writable(path).connect().await?;
+        MIGRATOR.run(&mut conn).await?;
         Ok(SqliteStore { conn })
     }
 
@@ -338,7 +400,44 @@ impl Store for SqliteStore {
 
 #[cfg(test)]
 mod tests {
-    use super::{shaped, SHAPES};
+    use super::*;
+
+    #[tokio::test]
+    async fn the_analysis_refuses_a_file_that_is_not_tutelages_and_leaves_it_as_it_was() {
+        let dir = std::env::temp_dir().join(format!("tutelage-store-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let theirs = dir.join("theirs.db");
+        let _ = std::fs::remove_file(&theirs);
+        let mut conn = writable(&theirs).connect().await.unwrap();
+        sqlx::query("CREATE TABLE participants (id INTEGER PRIMARY KEY, name TEXT)")
+            .execute(&mut conn)
+            .await
+            .unwrap();
+        conn.close().await.unwrap();
+        let before = std::fs::read(&theirs).unwrap();
+        let e = open_read_only(&theirs).await.unwrap_err();
+        assert!(matches!(e, StoreError::NotOurs { .. }), "{e}");
+        assert!(e.to_string().contains("not a Tutelage database"), "{e}");
+        assert_eq!(std::fs::read(&theirs).unwrap(), before, "the file changed");
+
+        let missing = dir.join("nothing-here.db");
+        assert!(matches!(
+            open_read_only(&missing).await,
+            Err(StoreError::Missing(_))
+        ));
+        assert!(!missing.exists(), "a missing database was created");
+
+        let ours = dir.join("ours.db");
+        let _ = std::fs::remove_file(&ours);
+        SqliteStore::open(&ours)
+            .await
+            .unwrap()
+            .close()
+            .await
+            .unwrap();
+        open_read_only(&ours).await.unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn a_batch_is_cut_into_the_statement_shapes_and_nothing_is_lost() {
