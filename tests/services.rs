@@ -5,10 +5,10 @@ mod common;
 
 use common::*;
 use std::time::Duration;
-use tutelage::plan;
-use tutelage::runner::{play, Hooks};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{codec, Feedback, FeedbackSource, PluginSpec, RunId};
+use tutelage_sim::plan;
+use tutelage_sim::runner::{play, Hooks};
 
 /// The central test: the same experiment in the in-memory runner and across four service
 /// processes gives identical step tables and feedback, timestamps aside.

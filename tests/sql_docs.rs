@@ -7,9 +7,9 @@ mod common;
 use sqlx::{Column, Row};
 use std::collections::BTreeMap;
 use tutelage::compare::compare;
-use tutelage::plan;
-use tutelage::runner::record_with;
+use tutelage::record::record_with;
 use tutelage_schemas::PluginSpec;
+use tutelage_sim::plan;
 
 fn queries() -> BTreeMap<String, String> {
     let doc =
@@ -81,7 +81,11 @@ async fn every_query_in_the_sql_docs_runs_and_gives_the_right_answer() {
         .iter()
         .find(|r| {
             r.condition == "baseline"
-                && tutelage::runner::run_session(r).unwrap().measures.actions > 800
+                && tutelage_sim::runner::run_session(r)
+                    .unwrap()
+                    .measures
+                    .actions
+                    > 800
         })
         .unwrap()
         .run

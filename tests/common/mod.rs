@@ -293,8 +293,8 @@ strategy = "undo"
 pub async fn assert_recorded_as_in_memory(
     db: &mut SqliteConnection,
     spec: &tutelage_schemas::RunSpec,
-) -> tutelage::runner::RunResult {
-    let mem = tutelage::runner::run_session(spec).unwrap();
+) -> tutelage_sim::runner::RunResult {
+    let mem = tutelage_sim::runner::run_session(spec).unwrap();
     assert_eq!(
         steps(db, spec.run.as_str()).await,
         memory_steps(&mem.record),

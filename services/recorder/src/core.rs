@@ -374,19 +374,10 @@ mod tests {
     use super::*;
     use rand::seq::SliceRandom;
     use rand::SeedableRng;
-    use tutelage_environment::EnvironmentCore;
-    use tutelage_learner::{Inbound, Learner};
     use tutelage_schemas::spec::{PluginSpec, SessionProtocol};
-    use tutelage_teacher::TeacherCore;
-
-    enum Msg {
-        O(Observation),
-        D(Decision),
-        F(Feedback),
-    }
 
     /// A short session's messages, played in memory.
-    fn session() -> (RunSpec, Vec<Msg>) {
+    fn session() -> (RunSpec, Vec<Logged>) {
         let named = PluginSpec::named;
         let mut spec = RunSpec::lone(
             "r",
@@ -401,45 +392,21 @@ mod tests {
             max_test_actions: 20,
             ..Default::default()
         };
-        let (mut env, mut learner, mut teacher) = (
-            EnvironmentCore::new(&spec).unwrap(),
-            Learner::new(&spec).unwrap(),
-            TeacherCore::new(&spec).unwrap(),
-        );
+        // The reference session of the in-memory runner, every message as it was published.
         let mut msgs = Vec::new();
-        let mut obs = env.start();
-        loop {
-            msgs.push(Msg::O(obs.clone()));
-            let fb = teacher.on_observation(&obs).map(|a| a.feedback);
-            if let Some(f) = &fb {
-                msgs.push(Msg::F(f.clone()));
-            }
-            let inbound: Vec<Inbound> = fb
-                .into_iter()
-                .map(|feedback| Inbound {
-                    feedback,
-                    received_us: 0,
-                })
-                .collect();
-            let Some(d) = learner.decide(&obs, &inbound, 0).unwrap().0 else {
-                break;
-            };
-            msgs.push(Msg::D(d.clone()));
-            obs = env.on_decision(&d).unwrap();
-        }
+        tutelage_sim::runner::play(
+            &spec,
+            tutelage_sim::runner::Hooks {
+                swap: None,
+                observe: Some(&mut |m, _| msgs.push(m.clone())),
+            },
+        )
+        .unwrap();
         (spec, msgs)
     }
 
-    fn feed(core: &mut RecorderCore, msgs: &[Msg]) -> Vec<Row> {
-        let mut rows = Vec::new();
-        for m in msgs {
-            rows.extend(match m {
-                Msg::O(o) => core.observation(o, 1),
-                Msg::D(d) => core.decision(d),
-                Msg::F(f) => core.feedback(f, 1),
-            });
-        }
-        rows
+    fn feed(core: &mut RecorderCore, msgs: &[Logged]) -> Vec<Row> {
+        msgs.iter().flat_map(|m| core.logged(m, 1)).collect()
     }
 
     fn step_rows(rows: &[Row]) -> Vec<StepRow> {
@@ -464,7 +431,7 @@ mod tests {
         a.start(&spec, None, 0).unwrap();
         let mut rows_a = feed(&mut a, &msgs);
         rows_a.extend(a.poll(10).0);
-        let mut shuffled: Vec<&Msg> = msgs.iter().collect();
+        let mut shuffled: Vec<&Logged> = msgs.iter().collect();
         shuffled.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
         let mut b = RecorderCore::new();
         b.start(&spec, None, 0).unwrap();
@@ -488,7 +455,7 @@ mod tests {
         let (spec, mut msgs) = session();
         let i = msgs
             .iter()
-            .position(|m| matches!(m, Msg::D(d) if d.step == 30))
+            .position(|m| matches!(m, Logged::Decision(d) if d.step == 30))
             .unwrap();
         msgs.remove(i);
         let mut core = RecorderCore::new();
@@ -529,7 +496,10 @@ mod tests {
                 .count()
         };
         // The teacher's last feedback is still on its way.
-        let last_f = msgs.iter().rposition(|m| matches!(m, Msg::F(_))).unwrap();
+        let last_f = msgs
+            .iter()
+            .rposition(|m| matches!(m, Logged::Feedback(_)))
+            .unwrap();
         let (early, late) = (&msgs[..last_f], &msgs[last_f..]);
         let mut rows = feed(&mut core, early);
         rows.extend(feed(&mut core, &late[1..]));
@@ -545,7 +515,10 @@ mod tests {
         let (more, statuses) = core.poll(20);
         rows.extend(more);
         assert!(matches!(statuses[0].state, RunState::Complete { .. }));
-        let all = msgs.iter().filter(|m| matches!(m, Msg::F(_))).count();
+        let all = msgs
+            .iter()
+            .filter(|m| matches!(m, Logged::Feedback(_)))
+            .count();
         assert_eq!(feedback_rows(&rows), all, "the late feedback was lost");
     }
 }

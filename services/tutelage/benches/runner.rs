@@ -4,8 +4,8 @@
 //! steps per second for each repetition and the best. No assertion: the figure is printed.
 
 use std::time::Instant;
-use tutelage::{plan, runner};
 use tutelage_schemas::experiment::Experiment;
+use tutelage_sim::{plan, runner};
 
 fn main() {
     let teachers = std::env::var("TEACHERS")

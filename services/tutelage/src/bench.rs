@@ -14,8 +14,6 @@
 //! Nothing here asserts: the machines are noisy, so the figures are printed for a person.
 
 use crate::bus::{free_loopback_endpoint, Bus, BusOptions};
-use crate::plan;
-use crate::runner::run_session;
 use crate::up::{exe, Services};
 use anyhow::{Context, Result};
 use std::collections::HashMap;
@@ -27,6 +25,8 @@ use tokio::process::Command;
 use tokio::sync::Notify;
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{Assignment, Control, ControlMsg, RunSpec, RunState, RunStatus, Service};
+use tutelage_sim::plan;
+use tutelage_sim::runner::run_session;
 
 const PING: &str = "tutelage/bench/ping";
 const PONG: &str = "tutelage/bench/pong";
@@ -567,8 +567,8 @@ const BENCH_BATCH: usize = 32;
 /// A session's messages as the three services would log them for the recorder, in the order
 /// lockstep produces them: (the key, the encoded batch, how many messages it carries).
 fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
-    use crate::runner::{play, Hooks};
     use tutelage_schemas::{codec::encode, LogBatch, Logged};
+    use tutelage_sim::runner::{play, Hooks};
     let key = keys::run(&spec.run, Topic::Log);
     let batch = |service: Service, entries: Vec<(u64, Logged)>, last: bool| {
         let n = entries.len();
@@ -794,7 +794,7 @@ pub async fn compare(sessions: u32) -> Result<()> {
     );
     let (_, runs) = plan::load(&text)?;
     let t0 = Instant::now();
-    crate::runner::record(&runs, &db).await?;
+    crate::record::record(&runs, &db).await?;
     println!(
         "bench compare: a database of {} sessions written in {:.1} s",
         runs.len(),

@@ -6,7 +6,7 @@
 use crate::bus::{shutdown_signal, Bus, BusOptions, DEFAULT_HUB};
 use crate::submit::StrategyTarget;
 use crate::up::{is_listening, Services};
-use crate::{plan, report, runner, serve, submit};
+use crate::{report, serve, submit};
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -16,6 +16,7 @@ use tutelage_environment::kitchen::Kitchen;
 use tutelage_environment::Model;
 use tutelage_schemas::experiment::Experiment;
 use tutelage_schemas::{Outcome, PluginSpec, RunId};
+use tutelage_sim::{plan, runner};
 
 #[derive(Parser)]
 #[command(
@@ -506,7 +507,7 @@ fn simulate(
             "{} exists already: simulate writes a new database",
             db.display()
         );
-        runtime()?.block_on(runner::record(&runs, &db))?;
+        runtime()?.block_on(crate::record::record(&runs, &db))?;
         eprintln!("  every session written to {}", db.display());
     }
     Ok(())

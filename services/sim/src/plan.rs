@@ -6,6 +6,7 @@
 
 use tutelage_environment::EnvironmentCore;
 use tutelage_schemas::experiment::{Experiment, ExperimentError};
+use tutelage_schemas::spec::HUMAN;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::RunSpec;
 use tutelage_teacher::{Population, TeacherCore};
@@ -21,23 +22,20 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             reason: err.to_string(),
         }
     };
-    if e.teacher_model == crate::HUMAN && e.protocol.pacing == tutelage_schemas::Pacing::Lockstep {
+    if e.teacher_model == HUMAN && e.protocol.pacing == tutelage_schemas::Pacing::Lockstep {
         return Err(ExperimentError {
             line: e.lines.teacher,
             reason: "a human teacher needs real-time pacing: set [session] wait_ms".into(),
         });
     }
-    if e.teacher_model != "oracle"
-        && e.teacher_model != crate::HUMAN
-        && e.teacher_model != "workspace"
-    {
+    if e.teacher_model != "oracle" && e.teacher_model != HUMAN && e.teacher_model != "workspace" {
         return Err(ExperimentError {
             line: e.lines.teacher,
             reason: format!(
                 "unknown teacher model {:?} (known: {}, {})",
                 e.teacher_model,
                 tutelage_teacher::TEACHERS.join(", "),
-                crate::HUMAN
+                HUMAN
             ),
         });
     }
@@ -47,7 +45,7 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             .set(name, *lo, *hi)
             .map_err(at(e.lines.teacher))?;
     }
-    let teachers = if e.teacher_model == crate::HUMAN || e.teacher_model == "workspace" {
+    let teachers = if e.teacher_model == HUMAN || e.teacher_model == "workspace" {
         // Leo's workspace teacher: the population's ranges give its parameters (their low ends).
         let mut t = PluginSpec::named(&e.teacher_model);
         if e.teacher_model == "workspace" {
@@ -93,7 +91,7 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
                 reason: err.to_string(),
             }
         })?;
-        if e.teacher_model != crate::HUMAN {
+        if e.teacher_model != HUMAN {
             TeacherCore::new(spec).map_err(at(e.lines.teacher))?;
         }
     }

@@ -238,49 +238,6 @@ impl Session<'_> {
     }
 }
 
-/// Plays every run in this process and writes them to the database at `db` exactly as the
-/// recorder service would: the same core folds the same messages into the same rows.
-pub async fn record(runs: &[RunSpec], db: &std::path::Path) -> Result<(), RecordError> {
-    record_with(runs, db, |_, _| None).await
-}
-
-/// Like [`record`], with `swap(spec, observation)` as a hot-swap hook.
-pub async fn record_with(
-    runs: &[RunSpec],
-    db: &std::path::Path,
-    swap: impl Fn(&RunSpec, &Observation) -> Option<PluginSpec>,
-) -> Result<(), RecordError> {
-    use tutelage_recorder::RecorderCore;
-    use tutelage_store::{SqliteStore, Store};
-    let mut store = SqliteStore::open(db).await?;
-    let mut core = RecorderCore::new();
-    for spec in runs {
-        let mut rows = core.start(spec, None, 0).map_err(|e| RunError::Recorder {
-            run: spec.run.to_string(),
-            reason: e.to_string(),
-        })?;
-        play(
-            spec,
-            Hooks {
-                swap: Some(&mut |o| swap(spec, o)),
-                observe: Some(&mut |m, at| rows.extend(core.logged(m, at))),
-            },
-        )?;
-        rows.extend(core.poll(0).0);
-        store.write(rows).await?;
-    }
-    store.close().await?;
-    Ok(())
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum RecordError {
-    #[error(transparent)]
-    Run(#[from] RunError),
-    #[error(transparent)]
-    Store(#[from] tutelage_store::StoreError),
-}
-
 /// Plays every run on `threads` threads, reporting progress on standard error when
 /// `progress` is set. Results come back in the order of `runs`, whatever the threads did.
 pub fn run_all(
@@ -394,10 +351,10 @@ mod tests {
             .iter()
             .filter_map(|r| r.measures.first_quarter_positive)
             .collect();
-        let (mean, sd) = crate::report::mean_sd(&shares);
+        let mean = shares.iter().sum::<f64>() / shares.len() as f64;
         assert!(
             (mean - 0.698).abs() <= 0.05,
-            "mean positive share {mean:.3} (sd {sd:.3})"
+            "mean positive share {mean:.3}"
         );
     }
 
