@@ -6,8 +6,8 @@ mod common;
 
 use sqlx::{Column, Row};
 use std::collections::BTreeMap;
-use tutelage::compare::compare;
 use tutelage::record::record_with;
+use tutelage_analysis::compare::compare;
 use tutelage_schemas::PluginSpec;
 use tutelage_sim::plan;
 

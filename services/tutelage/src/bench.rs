@@ -804,8 +804,8 @@ pub async fn compare(sessions: u32) -> Result<()> {
     for rep in 1..=5 {
         let t = Instant::now();
         let mut store = tutelage_store::SqliteStore::open(&db).await?;
-        let c = crate::compare::compare(store.connection(), None, None).await?;
-        let _ = crate::compare::render(&c, crate::compare::Format::Table);
+        let c = tutelage_analysis::compare::compare(store.connection(), None, None).await?;
+        let _ = tutelage_analysis::compare::render(&c, tutelage_analysis::compare::Format::Table);
         store.close().await?;
         let secs = t.elapsed().as_secs_f64();
         best = best.min(secs);

@@ -6,11 +6,12 @@
 use crate::bus::{shutdown_signal, Bus, BusOptions, DEFAULT_HUB};
 use crate::submit::StrategyTarget;
 use crate::up::{is_listening, Services};
-use crate::{report, serve, submit};
+use crate::{serve, submit};
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::time::Instant;
+use tutelage_analysis::summary as report;
 use tutelage_environment::graph::StateGraph;
 use tutelage_environment::kitchen::Kitchen;
 use tutelage_environment::Model;
@@ -164,7 +165,7 @@ enum Command {
         #[arg(long)]
         baseline: Option<String>,
         #[arg(long, value_enum, default_value = "table")]
-        format: crate::compare::Format,
+        format: FormatArg,
     },
     /// Write the figures of an experiment as SVG files.
     Plot {
@@ -335,9 +336,13 @@ pub fn main() -> Result<()> {
             format,
         } => runtime()?.block_on(async move {
             let mut conn = open_existing(&db).await?;
-            let c = crate::compare::compare(&mut conn, experiment.as_deref(), baseline.as_deref())
-                .await?;
-            print!("{}", crate::compare::render(&c, format));
+            let c = tutelage_analysis::compare::compare(
+                &mut conn,
+                experiment.as_deref(),
+                baseline.as_deref(),
+            )
+            .await?;
+            print!("{}", tutelage_analysis::compare::render(&c, format.into()));
             Ok(())
         }),
         Command::Plot {
@@ -347,7 +352,7 @@ pub fn main() -> Result<()> {
         } => runtime()?.block_on(async move {
             let mut conn = open_existing(&db).await?;
             let e = only_experiment(&mut conn, experiment).await?;
-            for p in crate::plot::plot(&mut conn, &e, &out).await? {
+            for p in tutelage_analysis::plot::plot(&mut conn, &e, &out).await? {
                 println!("{}", p.display());
             }
             Ok(())
@@ -359,7 +364,7 @@ pub fn main() -> Result<()> {
         } => runtime()?.block_on(async move {
             let mut conn = open_existing(&db).await?;
             let e = only_experiment(&mut conn, experiment).await?;
-            for (p, n) in crate::export::export(&mut conn, &e, &out).await? {
+            for (p, n) in tutelage_analysis::export::export(&mut conn, &e, &out).await? {
                 println!("{} ({n} rows)", p.display());
             }
             Ok(())
@@ -687,10 +692,11 @@ async fn experiment(
     print!("{}", report::summary(&sessions, &conditions));
     if started_here && conditions.len() > 1 {
         let mut conn = open_existing(&db).await?;
-        let c = crate::compare::compare(&mut conn, Some(&e.name), Some(&e.baseline)).await?;
+        let c = tutelage_analysis::compare::compare(&mut conn, Some(&e.name), Some(&e.baseline))
+            .await?;
         print!(
             "{}",
-            crate::compare::render(&c, crate::compare::Format::Table)
+            tutelage_analysis::compare::render(&c, tutelage_analysis::compare::Format::Table)
         );
         println!(
             "\nThe database is {}; `tutelage compare --db {}` prints this again.",
@@ -879,4 +885,25 @@ async fn router(config: PathBuf, listen: Vec<String>) -> Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
     Ok(())
+}
+
+/// How `compare` prints ([`tutelage_analysis::compare::Format`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum FormatArg {
+    Table,
+    Markdown,
+    Csv,
+    Json,
+}
+
+impl From<FormatArg> for tutelage_analysis::compare::Format {
+    fn from(f: FormatArg) -> Self {
+        use tutelage_analysis::compare::Format;
+        match f {
+            FormatArg::Table => Format::Table,
+            FormatArg::Markdown => Format::Markdown,
+            FormatArg::Csv => Format::Csv,
+            FormatArg::Json => Format::Json,
+        }
+    }
 }

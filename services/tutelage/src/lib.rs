@@ -5,14 +5,9 @@
 pub mod bench;
 pub mod bus;
 pub mod cli;
-pub mod compare;
-pub mod export;
 pub mod gateway;
-pub mod plot;
 pub mod record;
-pub mod report;
 pub mod serve;
-pub mod stats;
 pub mod submit;
 pub mod up;
 

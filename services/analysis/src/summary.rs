@@ -1,21 +1,16 @@
 //! Per-condition summaries of finished sessions, as the terminal shows them.
 
+use crate::stats::mean_sd;
 use std::fmt::Write;
 use tutelage_schemas::Measures;
 
-/// Mean and sample standard deviation.
-pub fn mean_sd(xs: &[f64]) -> (f64, f64) {
-    let n = xs.len() as f64;
-    if xs.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = xs.iter().sum::<f64>() / n;
-    let var = if xs.len() > 1 {
-        xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)
+/// `mean ±sd`, with `-` for a deviation that does not exist (fewer than two sessions).
+fn pm(m: f64, sd: f64) -> String {
+    if sd.is_nan() {
+        format!("{m:.2} ±-")
     } else {
-        0.0
-    };
-    (m, var.sqrt())
+        format!("{m:.2} ±{sd:.1}")
+    }
 }
 
 /// One line per condition: the means (± sd) of the five measures of Table I and the test score.
@@ -44,7 +39,7 @@ pub fn summary(sessions: &[(String, Measures)], conditions: &[String]) -> String
             .collect();
         let col = |f: &dyn Fn(&Measures) -> f64| {
             let (m, sd) = mean_sd(&ms.iter().map(|r| f(r)).collect::<Vec<_>>());
-            format!("{m:.2} ±{sd:.1}")
+            pm(m, sd)
         };
         let reached: Vec<f64> = ms
             .iter()
@@ -61,7 +56,7 @@ pub fn summary(sessions: &[(String, Measures)], conditions: &[String]) -> String
             col(&|m| f64::from(m.unique_states)),
             col(&|m| f64::from(m.failures)),
             col(&|m| f64::from(m.failures_before_goal)),
-            format!("{g:.2} ±{gsd:.1} ({})", reached.len()),
+            format!("{} ({})", pm(g, gsd), reached.len()),
             col(&|m| f64::from(m.actions)),
             format!("{ok}/{}", ms.len()),
             col(&|m| f64::from(m.test_actions)),

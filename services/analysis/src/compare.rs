@@ -5,7 +5,7 @@
 //! its degrees of freedom with plain SQL. Every measure of Table I is better when lower, so the
 //! one-tailed tests ask whether a condition is *below* the baseline.
 
-use crate::stats::{cohen_d, mann_whitney, mean, variance, welch, Tail};
+use crate::stats::{cohen_d, mann_whitney, mean, sd, welch, Tail};
 use serde::Serialize;
 use sqlx::{Row as _, SqliteConnection};
 use std::collections::BTreeMap;
@@ -130,13 +130,6 @@ pub async fn compare(
             if b.is_empty() || x.is_empty() {
                 continue;
             }
-            let sd = |v: &[f64]| {
-                if v.len() > 1 {
-                    variance(v).sqrt()
-                } else {
-                    f64::NAN
-                }
-            };
             let w = welch(x, b, Tail::Less);
             lines.push(Line {
                 measure: (*measure).into(),
@@ -176,7 +169,8 @@ fn p(v: Option<f64>) -> String {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+/// How a comparison is printed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     Table,
     Markdown,

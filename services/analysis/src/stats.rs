@@ -17,6 +17,20 @@ pub fn mean(x: &[f64]) -> f64 {
     x.iter().sum::<f64>() / x.len() as f64
 }
 
+/// The sample standard deviation; NaN for fewer than two values.
+pub fn sd(x: &[f64]) -> f64 {
+    if x.len() > 1 {
+        variance(x).sqrt()
+    } else {
+        f64::NAN
+    }
+}
+
+/// The mean (NaN for no values) and the sample standard deviation.
+pub fn mean_sd(x: &[f64]) -> (f64, f64) {
+    (mean(x), sd(x))
+}
+
 /// The sample variance (n − 1 in the denominator).
 pub fn variance(x: &[f64]) -> f64 {
     let m = mean(x);
