@@ -13,7 +13,6 @@
 //!
 //! Nothing here asserts: the machines are noisy, so the figures are printed for a person.
 
-use crate::bus::{free_loopback_endpoint, Bus, BusOptions};
 use crate::up::{exe, Services};
 use anyhow::{Context, Result};
 use std::collections::HashMap;
@@ -23,6 +22,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::process::Command;
 use tokio::sync::Notify;
+use tutelage_bus::{free_loopback_endpoint, Bus, BusConfig};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{Assignment, Control, ControlMsg, RunSpec, RunState, RunStatus, Service};
 use tutelage_sim::plan;
@@ -43,7 +43,7 @@ fn bench_experiment(name: &str, teachers: u32, actions: u32) -> String {
 /// callback, as the services answer a step's messages.
 pub async fn pong(connect: String) -> Result<()> {
     let bus = Bus::open(
-        &BusOptions {
+        &BusConfig {
             connect: vec![connect],
             listen: vec![free_loopback_endpoint()?],
             ..Default::default()
@@ -67,7 +67,7 @@ pub async fn pong(connect: String) -> Result<()> {
 const RELAY: &str = "tutelage/bench/relay";
 
 /// A role of the bare relay: a step's message pattern without the services' work.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RelayRole {
     /// Answers each observation with feedback.
     Teacher,
@@ -77,7 +77,20 @@ pub enum RelayRole {
     Recorder,
 }
 
-/// What a relay process published since its last log, sent on every [`crate::bus::LOG_PERIOD`]
+impl RelayRole {
+    pub const NAMES: [&'static str; 3] = ["teacher", "learner", "recorder"];
+
+    pub fn parse(name: &str) -> Option<RelayRole> {
+        match name {
+            "teacher" => Some(RelayRole::Teacher),
+            "learner" => Some(RelayRole::Learner),
+            "recorder" => Some(RelayRole::Recorder),
+            _ => None,
+        }
+    }
+}
+
+/// What a relay process published since its last log, sent on every [`tutelage_bus::LOG_PERIOD`]
 /// as the services send theirs to the recorder.
 type RelayLog = Arc<Mutex<Vec<u8>>>;
 
@@ -85,7 +98,7 @@ fn relay_log(bus: &Bus) -> RelayLog {
     let log = RelayLog::default();
     let (bus, l) = (bus.clone(), log.clone());
     tokio::spawn(async move {
-        let mut tick = tokio::time::interval(crate::bus::LOG_PERIOD);
+        let mut tick = tokio::time::interval(tutelage_bus::LOG_PERIOD);
         loop {
             tick.tick().await;
             let batch = std::mem::take(&mut *l.lock().unwrap());
@@ -110,7 +123,7 @@ fn relay_key(topic: &str) -> String {
     format!("{RELAY}/{topic}")
 }
 
-fn seq_of(raw: &crate::bus::Raw) -> u64 {
+fn seq_of(raw: &tutelage_bus::Raw) -> u64 {
     raw.payload
         .get(..8)
         .map_or(0, |b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
@@ -134,7 +147,7 @@ async fn token(bus: &Bus, key: String) -> Result<zenoh::liveliness::LivelinessTo
 /// the learner answer in Zenoh's callbacks, as the services do.
 pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Result<()> {
     let bus = Bus::open(
-        &BusOptions {
+        &BusConfig {
             connect,
             listen: vec![listen],
             ..Default::default()
@@ -203,7 +216,7 @@ pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Res
 async fn hub_bus(name: &'static str) -> Result<(Bus, String)> {
     let hub = free_loopback_endpoint()?;
     let bus = Bus::open(
-        &BusOptions {
+        &BusConfig {
             listen: vec![hub.clone()],
             ..Default::default()
         },
@@ -373,7 +386,7 @@ impl Lockstep {
         let (_, runs) = plan::load(&bench_experiment("benchbus", 1, actions))?;
         let services = Services::spawn(None, &dir.join("bench-bus.db"), true).await?;
         let bus = Bus::open(
-            &BusOptions {
+            &BusConfig {
                 connect: vec![services.hub.clone()],
                 listen: vec![free_loopback_endpoint()?],
                 ..Default::default()
@@ -598,7 +611,7 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
                     _ => 2,
                 };
                 let (service, entries) = &mut pending[i];
-                entries.push((crate::bus::now_us(), m.clone()));
+                entries.push((tutelage_bus::now_us(), m.clone()));
                 if entries.len() == BENCH_BATCH {
                     out.push(batch(*service, std::mem::take(entries), false));
                 }
@@ -665,7 +678,7 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
         .spawn()?;
     crate::up::wait_listening(&hub, Duration::from_secs(20)).await;
     let bus = Bus::open(
-        &BusOptions {
+        &BusConfig {
             connect: vec![hub],
             listen: vec![free_loopback_endpoint()?],
             ..Default::default()
@@ -674,7 +687,7 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     )
     .await?;
     let recorder = loop {
-        let found = crate::bus::discover(&bus.session, Duration::from_millis(500)).await?;
+        let found = tutelage_bus::discover(&bus.session, Duration::from_millis(500)).await?;
         if let Some(r) = found.get(&Service::Recorder).and_then(|v| v.first()) {
             break r.clone();
         }

@@ -3,7 +3,6 @@
 //! them together.
 
 pub mod bench;
-pub mod bus;
 pub mod cli;
 pub mod gateway;
 pub mod record;

@@ -4,9 +4,9 @@
 //! takes a share), started a window at a time, and counted done only when the recorder
 //! announces them complete: every step recorded, no sequence gap.
 
-use crate::bus::{discover, Bus, BusError};
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
+use tutelage_bus::{discover, Bus, BusError};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{
     Assignment, Control, ControlMsg, Measures, RunId, RunSpec, RunState, RunStatus, Service,
@@ -33,6 +33,19 @@ pub async fn instances(bus: &Bus) -> Result<HashMap<Service, Vec<String>>, Submi
         }
     }
     Ok(found)
+}
+
+/// Waits up to `limit` until every service has a live instance on the bus (a fresh session
+/// hears the liveliness tokens after a moment).
+pub async fn wait_for_instances(bus: &Bus, limit: Duration) -> Result<(), SubmitError> {
+    let t0 = Instant::now();
+    loop {
+        match instances(bus).await {
+            Ok(_) => return Ok(()),
+            Err(e) if t0.elapsed() > limit => return Err(e),
+            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    }
 }
 
 /// Plays every run on the services, `window` at a time; returns each run's measures.

@@ -5,12 +5,12 @@
 //! directly (Zenoh's gossip adds whoever joins later, such as `tutelage experiment`). Each
 //! child's log lines are printed with its name in front.
 
-use crate::bus::{discover, free_loopback_endpoint, BusError};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
+use tutelage_bus::{discover, free_loopback_endpoint, BusError};
 use tutelage_schemas::Service;
 
 #[derive(Debug, thiserror::Error)]

@@ -13,7 +13,6 @@
 
 pub mod view;
 
-use crate::bus::{Bus, BusError};
 use axum::extract::{Query, State};
 use axum::http::StatusCode;
 use axum::response::{Html, IntoResponse, Redirect, Response};
@@ -23,6 +22,7 @@ use rand::{Rng, SeedableRng};
 use serde::Deserialize;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
+use tutelage_bus::{Bus, BusError};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{
     Assignment, Control, ControlMsg, Feedback, FeedbackSource, ObjectId, Observation, RunId,
@@ -154,7 +154,7 @@ impl Gateway {
                 tutelage_schemas::PluginSpec::named(crate::HUMAN),
             )
         };
-        let found = crate::bus::discover(&self.bus.session, std::time::Duration::from_secs(1))
+        let found = tutelage_bus::discover(&self.bus.session, std::time::Duration::from_secs(1))
             .await
             .map_err(|e| e.to_string())?;
         let pick = |s: Service| {
@@ -215,7 +215,7 @@ impl Gateway {
                 guidance: guidance.map(ObjectId),
                 end_training,
                 source: FeedbackSource::Human,
-                sent_at_us: crate::bus::now_us(),
+                sent_at_us: tutelage_bus::now_us(),
             }
         };
         self.bus
@@ -313,14 +313,19 @@ async fn test(State(g): State<Arc<Gateway>>, Json(b): Json<TokenQuery>) -> Respo
 }
 
 /// Serves the gateway on `listen` until the process is asked to stop.
-pub async fn serve(gateway: Arc<Gateway>, listen: &str) -> Result<(), GatewayError> {
+/// Serves the pages until `shutdown` completes.
+pub async fn serve(
+    gateway: Arc<Gateway>,
+    listen: &str,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), GatewayError> {
     let listener = tokio::net::TcpListener::bind(listen)
         .await
         .map_err(|e| GatewayError::Listen(listen.into(), e))?;
     tracing::info!(listen = %listener.local_addr().map(|a| a.to_string()).unwrap_or_default(), "teaching page served");
     tokio::spawn(gateway.clone().follow());
     axum::serve(listener, gateway.router())
-        .with_graceful_shutdown(crate::bus::shutdown_signal())
+        .with_graceful_shutdown(shutdown)
         .await
         .map_err(|e| GatewayError::Listen(listen.into(), e))
 }

@@ -62,7 +62,7 @@ impl RunView {
             }
         }
         self.latest = Some(o.clone());
-        self.updated_us = crate::bus::now_us();
+        self.updated_us = tutelage_bus::now_us();
     }
 
     pub fn sent(&mut self, _f: &Feedback) {

@@ -8,10 +8,10 @@
 //! starts here.
 
 use super::Runs;
-use crate::bus::{shutdown_signal, Bus, BusError, Raw};
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use tracing::{error, info, info_span, warn, Instrument};
+use tutelage_bus::{Bus, BusError, Raw};
 use tutelage_environment::EnvironmentCore;
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
@@ -26,7 +26,12 @@ struct State {
     runs: Runs,
 }
 
-pub async fn run(bus: Bus) -> Result<(), BusError> {
+/// Serves until `shutdown` completes; then what was received is handled and logged, and the
+/// logs are flushed to the recorder.
+pub async fn run(
+    bus: Bus,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), BusError> {
     let span = info_span!("environment", instance = %bus.instance);
     async move {
         let state: Arc<Mutex<State>> = Arc::default();
@@ -42,7 +47,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
             .await?;
         let _token = bus.announce(Service::Environment).await?;
         info!("ready");
-        let stop = shutdown_signal();
+        let stop = shutdown;
         tokio::pin!(stop);
         loop {
             tokio::select! {

@@ -8,12 +8,12 @@
 //! (per run, or per condition) are queued in the session and take effect at the next decision.
 
 use super::Runs;
-use crate::bus::{now_us, shutdown_signal, Bus, BusError, Raw};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use tokio::sync::Notify;
 use tokio::time::{Duration, Instant};
 use tracing::{error, info, info_span, warn, Instrument};
+use tutelage_bus::{now_us, Bus, BusError, Raw};
 use tutelage_learner::{LearnerSession, Output};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
@@ -32,7 +32,12 @@ struct State {
     runs: Runs,
 }
 
-pub async fn run(bus: Bus) -> Result<(), BusError> {
+/// Serves until `shutdown` completes; then what was received is handled and logged, and the
+/// logs are flushed to the recorder.
+pub async fn run(
+    bus: Bus,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), BusError> {
     let span = info_span!("learner", instance = %bus.instance);
     async move {
         let state: Arc<Mutex<State>> = Arc::default();
@@ -56,7 +61,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
         }
         let _token = bus.announce(Service::Learner).await?;
         info!("ready");
-        let stop = shutdown_signal();
+        let stop = shutdown;
         tokio::pin!(stop);
         loop {
             let wake = {

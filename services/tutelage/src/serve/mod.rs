@@ -2,7 +2,7 @@
 //!
 //! Every adapter has the same shape: subscribe to its keys, announce itself with a liveliness
 //! token, then take messages — decode (rejections are counted and logged by
-//! [`crate::bus::Bus::decode`]), hand the message to the core of its run, publish what the core
+//! [`tutelage_bus::Bus::decode`]), hand the message to the core of its run, publish what the core
 //! returns — until SIGINT or SIGTERM.
 //!
 //! A step's messages (observation, feedback, decision) are taken in Zenoh's callback, on the
@@ -74,7 +74,7 @@ impl Runs {
     /// plays); a message for a run nobody started is rejected (counted and logged) on the way.
     pub fn admit<V>(
         &self,
-        bus: &crate::bus::Bus,
+        bus: &tutelage_bus::Bus,
         key: &str,
         run: &RunId,
         live: &HashMap<RunId, V>,

@@ -15,12 +15,12 @@
 //! messages, writes what it has and closes the database.
 
 use super::{unknown, Runs, Whose};
-use crate::bus::{now_us, shutdown_signal, Bus, BusError, Raw};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tracing::{error, info, info_span, Instrument};
+use tutelage_bus::{now_us, Bus, BusError, Raw};
 use tutelage_recorder::{RecorderCore, Row};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
@@ -103,7 +103,7 @@ pub async fn writer(
 
 /// How much of the CPU the recorder claims. It is on no step's path, so by default it takes
 /// only what the services leave.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Priority {
     /// `SCHED_IDLE`: any other thread that wakes takes the core at once, and a core running
     /// only the recorder counts as free when the kernel places a woken thread.
@@ -147,7 +147,12 @@ struct Recorder {
     people: HashMap<RunId, zenoh::pubsub::Subscriber<()>>,
 }
 
-pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
+/// Records until `shutdown` completes; then everything received is committed before it returns.
+pub async fn run(
+    bus: Bus,
+    db: PathBuf,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), RecorderError> {
     let span = info_span!("recorder", instance = %bus.instance, db = %db.display());
     async move {
         let store = SqliteStore::open(&db).await?;
@@ -180,7 +185,7 @@ pub async fn run(bus: Bus, db: PathBuf) -> Result<(), RecorderError> {
         let mut tick = tokio::time::interval(Duration::from_millis(50));
         let mut drain = tokio::time::interval(DRAIN);
         drain.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let stop = shutdown_signal();
+        let stop = shutdown;
         tokio::pin!(stop);
         loop {
             tokio::select! {
@@ -331,7 +336,7 @@ impl Recorder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bus::{free_loopback_endpoint, BusOptions};
+    use tutelage_bus::{free_loopback_endpoint, BusConfig};
 
     /// Whoever hears that a run is over finds its rows in the database: the writer publishes
     /// the status after the transaction holding the rows has committed.
@@ -341,7 +346,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let db = dir.join("writer.db");
         let _ = std::fs::remove_file(&db);
-        let opts = BusOptions {
+        let opts = BusConfig {
             listen: vec![free_loopback_endpoint().unwrap()],
             ..Default::default()
         };

@@ -5,10 +5,10 @@
 //! published at once; in real time after the teacher model's delay, as a person's would arrive.
 
 use super::Runs;
-use crate::bus::{shutdown_signal, Bus, BusError, Raw};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use tracing::{error, info, info_span, Instrument};
+use tutelage_bus::{Bus, BusError, Raw};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
@@ -23,7 +23,12 @@ struct State {
     runs: Runs,
 }
 
-pub async fn run(bus: Bus) -> Result<(), BusError> {
+/// Serves until `shutdown` completes; then what was received is handled and logged, and the
+/// logs are flushed to the recorder.
+pub async fn run(
+    bus: Bus,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), BusError> {
     let span = info_span!("teacher", instance = %bus.instance);
     async move {
         let state: Arc<Mutex<State>> = Arc::default();
@@ -38,7 +43,7 @@ pub async fn run(bus: Bus) -> Result<(), BusError> {
             .await?;
         let _token = bus.announce(Service::Teacher).await?;
         info!("ready");
-        let stop = shutdown_signal();
+        let stop = shutdown;
         tokio::pin!(stop);
         loop {
             tokio::select! {
@@ -97,7 +102,7 @@ fn on_observation(
                 rt.spawn(async move {
                     tokio::time::sleep(answer.delay).await;
                     let mut f = answer.feedback;
-                    f.sent_at_us = crate::bus::now_us();
+                    f.sent_at_us = tutelage_bus::now_us();
                     if let Err(e) = bus.publish(f) {
                         error!(error = %e, "publishing a delayed answer");
                     }

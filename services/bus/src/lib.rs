@@ -38,20 +38,15 @@ pub enum BusError {
 
 /// How a process joins the bus. The embedded default is a peer on loopback that listens on a
 /// port the OS picks and connects to the endpoints it is given.
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct BusOptions {
-    /// Endpoints to listen on, e.g. tcp/127.0.0.1:7450 (repeatable). Default for services: a
-    /// free loopback port.
-    #[arg(long = "listen")]
+#[derive(Debug, Clone, Default)]
+pub struct BusConfig {
+    /// Endpoints to listen on, e.g. tcp/127.0.0.1:7450.
     pub listen: Vec<String>,
-    /// Endpoints to connect to (repeatable).
-    #[arg(long = "connect")]
+    /// Endpoints to connect to.
     pub connect: Vec<String>,
     /// Join as a Zenoh client of a router instead of as a peer.
-    #[arg(long)]
     pub client: bool,
     /// A Zenoh configuration file (JSON5) to start from: credentials, TLS, a router's address.
-    #[arg(long = "zenoh-config")]
     pub zenoh_config: Option<PathBuf>,
 }
 
@@ -81,12 +76,12 @@ fn list(v: &[String]) -> String {
     serde_json::to_string(v).expect("strings serialise")
 }
 
-pub async fn open_session(opts: &BusOptions) -> Result<Session, BusError> {
+pub async fn open_session(opts: &BusConfig) -> Result<Session, BusError> {
     open_as(opts, if opts.client { "client" } else { "peer" }).await
 }
 
 /// Opens a session in `mode` ("peer", "client" or "router").
-pub async fn open_as(opts: &BusOptions, mode: &str) -> Result<Session, BusError> {
+pub async fn open_as(opts: &BusConfig, mode: &str) -> Result<Session, BusError> {
     let mut config = match &opts.zenoh_config {
         Some(p) => zenoh::Config::from_file(p)?,
         None => zenoh::Config::default(),
@@ -148,7 +143,7 @@ const LOG_CHUNK: usize = 256;
 impl Bus {
     /// Opens a session named `service`. The four services (named as [`Service::as_str`])
     /// also keep a log of what they publish and send it to the recorder every [`LOG_PERIOD`].
-    pub async fn open(opts: &BusOptions, service: &'static str) -> Result<Bus, BusError> {
+    pub async fn open(opts: &BusConfig, service: &'static str) -> Result<Bus, BusError> {
         let session = open_session(opts).await?;
         let instance = format!("{service}-{}", session.zid());
         let bus = Bus {

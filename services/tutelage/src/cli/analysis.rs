@@ -1,0 +1,133 @@
+//! `tutelage compare | plot | export`: the analysis of a database, opened read-only.
+
+use super::{runtime, Execute};
+use anyhow::Result;
+use sqlx::SqliteConnection;
+use std::path::{Path, PathBuf};
+use tutelage_analysis::{compare, export, plot};
+
+/// The database an analysis reads, and the experiment in it.
+#[derive(clap::Args)]
+pub struct Source {
+    #[arg(long, default_value = "tutelage.db")]
+    db: PathBuf,
+    /// The experiment (default: the only one in the database).
+    #[arg(long)]
+    experiment: Option<String>,
+}
+
+/// Table I for an experiment in the database: each condition against the baseline.
+#[derive(clap::Args)]
+pub struct Compare {
+    #[command(flatten)]
+    source: Source,
+    /// The condition the others are compared with.
+    #[arg(long)]
+    baseline: Option<String>,
+    #[arg(long, value_enum, default_value = "table")]
+    format: FormatArg,
+}
+
+/// Write the figures of an experiment as SVG files.
+#[derive(clap::Args)]
+pub struct Plot {
+    #[command(flatten)]
+    source: Source,
+    #[arg(long, default_value = "figures")]
+    out: PathBuf,
+}
+
+/// Write the per-session measures and the raw events of an experiment as CSV files.
+#[derive(clap::Args)]
+pub struct Export {
+    #[command(flatten)]
+    source: Source,
+    #[arg(long, default_value = "export")]
+    out: PathBuf,
+}
+
+/// How `compare` prints ([`compare::Format`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum FormatArg {
+    Table,
+    Markdown,
+    Csv,
+    Json,
+}
+
+impl From<FormatArg> for compare::Format {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::Table => compare::Format::Table,
+            FormatArg::Markdown => compare::Format::Markdown,
+            FormatArg::Csv => compare::Format::Csv,
+            FormatArg::Json => compare::Format::Json,
+        }
+    }
+}
+
+/// Opens an existing Tutelage database for reading (refusing a file that is not one).
+pub async fn open_existing(db: &Path) -> Result<SqliteConnection> {
+    Ok(tutelage_store::open_read_only(db).await?)
+}
+
+impl Source {
+    /// The database, and the experiment named or the only one in it.
+    async fn open(&self) -> Result<(SqliteConnection, String)> {
+        let mut conn = open_existing(&self.db).await?;
+        if let Some(e) = &self.experiment {
+            return Ok((conn, e.clone()));
+        }
+        let all: Vec<String> = sqlx::query_scalar("SELECT name FROM experiments ORDER BY 1")
+            .fetch_all(&mut conn)
+            .await?;
+        match all.as_slice() {
+            [one] => Ok((conn, one.clone())),
+            [] => anyhow::bail!("the database {} holds no experiment", self.db.display()),
+            many => anyhow::bail!(
+                "the database holds several experiments ({}): name one with --experiment",
+                many.join(", ")
+            ),
+        }
+    }
+}
+
+impl Execute for Compare {
+    fn execute(self) -> Result<()> {
+        runtime()?.block_on(async move {
+            let mut conn = open_existing(&self.source.db).await?;
+            let c = compare::compare(
+                &mut conn,
+                self.source.experiment.as_deref(),
+                self.baseline.as_deref(),
+            )
+            .await?;
+            print!("{}", compare::render(&c, self.format.into()));
+            Ok(())
+        })
+    }
+}
+
+impl Execute for Plot {
+    fn execute(self) -> Result<()> {
+        runtime()?.block_on(async move {
+            let (mut conn, e) = self.source.open().await?;
+            for p in plot::plot(&mut conn, &e, &self.out).await? {
+                println!("{}", p.display());
+            }
+            Ok(())
+        })
+    }
+}
+
+impl Execute for Export {
+    fn execute(self) -> Result<()> {
+        runtime()?.block_on(async move {
+            let (mut conn, e) = self.source.open().await?;
+            for (p, n) in export::export(&mut conn, &e, &self.out).await? {
+                println!("{} ({n} rows)", p.display());
+            }
+            Ok(())
+        })
+    }
+}

@@ -1,0 +1,74 @@
+//! `tutelage bench …`: benchmarks that start real processes and print their figures.
+
+use super::{runtime, Execute};
+use crate::bench::{self, RelayRole};
+use anyhow::{Context, Result};
+
+/// Benchmarks that start real processes and print their figures.
+#[derive(clap::Args)]
+pub struct Bench {
+    #[command(subcommand)]
+    what: What,
+}
+
+#[derive(clap::Subcommand)]
+enum What {
+    /// Steps per second of one lockstep run across processes, in memory, and the transport's limit.
+    Bus {
+        /// Training actions of each lockstep run.
+        #[arg(long, default_value_t = 5000)]
+        actions: u32,
+        /// Rounds of (ping-pongs, one run); the medians are compared.
+        #[arg(long, default_value_t = 5)]
+        rounds: u32,
+    },
+    /// Recorder ingest under concurrent runs, against a plain multi-row insert.
+    Recorder {
+        #[arg(long, default_value_t = 64)]
+        runs: u32,
+        #[arg(long, default_value_t = 1000)]
+        actions: u32,
+    },
+    /// `tutelage compare` on a database of many sessions.
+    Compare {
+        #[arg(long, default_value_t = 1000)]
+        sessions: u32,
+    },
+    /// The echo side of the ping-pong (started by `bench bus`).
+    #[command(hide = true)]
+    Pong {
+        #[arg(long)]
+        connect: String,
+    },
+    /// One role of the bare relay (started by `bench bus`).
+    #[command(hide = true)]
+    Relay {
+        #[arg(long, value_parser = RelayRole::NAMES)]
+        role: String,
+        #[arg(long)]
+        connect: Vec<String>,
+        #[arg(long)]
+        listen: String,
+    },
+}
+
+impl Execute for Bench {
+    fn execute(self) -> Result<()> {
+        runtime()?.block_on(async move {
+            match self.what {
+                What::Bus { actions, rounds } => bench::bus(actions, rounds).await,
+                What::Recorder { runs, actions } => bench::recorder(runs, actions).await,
+                What::Compare { sessions } => bench::compare(sessions).await,
+                What::Pong { connect } => bench::pong(connect).await,
+                What::Relay {
+                    role,
+                    connect,
+                    listen,
+                } => {
+                    let role = RelayRole::parse(&role).context("a relay role")?;
+                    bench::relay(role, connect, listen).await
+                }
+            }
+        })
+    }
+}

@@ -1,0 +1,120 @@
+//! `tutelage experiment FILE`: an experiment played on the services (the running ones, or four
+//! started for it), its summary and, on a database of its own, Table I.
+
+use super::analysis::open_existing;
+use super::bus_args::HubArgs;
+use super::{close, load_experiment, runtime, Execute};
+use crate::submit;
+use crate::up::{is_listening, Services};
+use anyhow::Result;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use tutelage_analysis::compare;
+use tutelage_analysis::summary::summary;
+use tutelage_bus::Bus;
+
+/// Run an experiment file on the services: the running ones at --connect, or, when none
+/// answer there, four started for it. Prints each condition's summary.
+#[derive(clap::Args)]
+pub struct ExperimentCmd {
+    file: PathBuf,
+    #[command(flatten)]
+    hub: HubArgs,
+    /// The database, when the services are started for this experiment.
+    #[arg(long, default_value = "tutelage.db")]
+    db: PathBuf,
+    /// Sessions played at once.
+    #[arg(long, default_value_t = 16)]
+    window: usize,
+    /// Override the file's number of teachers per condition.
+    #[arg(long)]
+    teachers: Option<u32>,
+}
+
+/// Waits until the services are on the bus: the ones started here, or any instance of each.
+pub async fn services_ready(bus: &Bus, started: Option<&Services>) -> Result<()> {
+    match started {
+        Some(s) => Ok(s.wait_ready(&bus.session, Duration::from_secs(30)).await?),
+        None => Ok(submit::wait_for_instances(bus, Duration::from_secs(10)).await?),
+    }
+}
+
+impl Execute for ExperimentCmd {
+    fn execute(self) -> Result<()> {
+        runtime()?.block_on(self.run())
+    }
+}
+
+impl ExperimentCmd {
+    async fn run(self) -> Result<()> {
+        let (_, e, runs) = load_experiment(Some(&self.file), self.teachers, None)?;
+        let connect = &self.hub.connect;
+        let started_here = !is_listening(connect);
+        let mut hub = self.hub.clone();
+        let services = if started_here {
+            eprintln!(
+                "tutelage: no services at {connect}; starting four for this experiment (database {})",
+                self.db.display()
+            );
+            let s = Services::spawn(None, &self.db, true).await?;
+            hub.connect = s.hub.clone();
+            Some(s)
+        } else {
+            eprintln!("tutelage: using the services at {connect}");
+            None
+        };
+        let bus = hub.open("experiment").await?;
+        let result = async {
+            services_ready(&bus, services.as_ref()).await?;
+            eprintln!(
+                "{}: {} conditions x {} teachers x {} replicates = {} sessions",
+                e.name,
+                e.conditions.len(),
+                e.teachers,
+                e.replicates,
+                runs.len()
+            );
+            let t0 = Instant::now();
+            let results =
+                submit::run_all(&bus, &runs, self.window, true, Duration::from_secs(120)).await?;
+            let steps: u64 = results
+                .iter()
+                .map(|(_, m)| u64::from(m.actions + m.test_actions))
+                .sum();
+            eprintln!(
+                "  {} sessions, {steps} actions recorded in {:.1} s",
+                results.len(),
+                t0.elapsed().as_secs_f64()
+            );
+            anyhow::Ok(results)
+        }
+        .await;
+        if let Some(s) = services {
+            s.stop().await;
+        }
+        close(&bus.session).await?;
+        let results = result?;
+        let conditions: Vec<String> = e.conditions.iter().map(|c| c.name.clone()).collect();
+        let sessions: Vec<_> = results
+            .iter()
+            .map(|(s, m)| (s.condition.clone(), *m))
+            .collect();
+        print!("{}", summary(&sessions, &conditions));
+        if started_here && conditions.len() > 1 {
+            let mut conn = open_existing(&self.db).await?;
+            let c = compare::compare(&mut conn, Some(&e.name), Some(&e.baseline)).await?;
+            print!("{}", compare::render(&c, compare::Format::Table));
+            println!(
+                "\nThe database is {}; `tutelage compare --db {}` prints this again.",
+                self.db.display(),
+                self.db.display()
+            );
+        } else {
+            println!(
+                "\n`tutelage compare --experiment {}` on the services' database prints Table I.",
+                e.name
+            );
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,108 @@
+//! `tutelage environment | learner | teacher | recorder`: one service, until SIGINT or SIGTERM.
+
+use super::bus_args::BusArgs;
+use super::{close, runtime, Execute};
+use crate::serve;
+use anyhow::Result;
+use std::path::PathBuf;
+use tutelage_bus::{shutdown_signal, Bus};
+
+/// Run the environment service.
+#[derive(clap::Args)]
+pub struct Environment {
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+/// Run the learner service.
+#[derive(clap::Args)]
+pub struct Learner {
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+/// Run the teacher service (simulated teachers).
+#[derive(clap::Args)]
+pub struct Teacher {
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+/// Run the recorder service, writing every run to a SQLite file.
+#[derive(clap::Args)]
+pub struct Recorder {
+    #[command(flatten)]
+    bus: BusArgs,
+    #[arg(long, default_value = "tutelage.db")]
+    db: PathBuf,
+    /// How much of the CPU the recorder claims. It is on no step's path: by default it
+    /// takes only what the services leave (see the README's performance section), and
+    /// confirms a run complete once it is written, however far behind it is.
+    #[arg(long, value_enum, default_value_t = PriorityArg::Idle)]
+    priority: PriorityArg,
+}
+
+/// [`serve::recorder::Priority`] on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum PriorityArg {
+    /// `SCHED_IDLE`: it runs only when a core has nothing else to do.
+    Idle,
+    /// nice 19.
+    Low,
+    /// The system's default.
+    Normal,
+}
+
+/// Runs one service until it is asked to stop, then closes its session.
+fn service<F, Fut>(args: BusArgs, name: &'static str, body: F) -> Result<()>
+where
+    F: FnOnce(Bus) -> Fut,
+    Fut: std::future::Future<Output = Result<()>>,
+{
+    runtime()?.block_on(async move {
+        let config = args.config()?;
+        let bus = Bus::open(&config, name).await?;
+        tracing::info!(service = name, instance = %bus.instance, listen = ?config.listen, connect = ?config.connect, "joined the bus");
+        body(bus.clone()).await?;
+        close(&bus.session).await
+    })
+}
+
+impl Execute for Environment {
+    fn execute(self) -> Result<()> {
+        service(self.bus, "environment", |b| async move {
+            Ok(serve::environment::run(b, shutdown_signal()).await?)
+        })
+    }
+}
+
+impl Execute for Learner {
+    fn execute(self) -> Result<()> {
+        service(self.bus, "learner", |b| async move {
+            Ok(serve::learner::run(b, shutdown_signal()).await?)
+        })
+    }
+}
+
+impl Execute for Teacher {
+    fn execute(self) -> Result<()> {
+        service(self.bus, "teacher", |b| async move {
+            Ok(serve::teacher::run(b, shutdown_signal()).await?)
+        })
+    }
+}
+
+impl Execute for Recorder {
+    fn execute(self) -> Result<()> {
+        use serve::recorder::Priority;
+        serve::recorder::set_priority(match self.priority {
+            PriorityArg::Idle => Priority::Idle,
+            PriorityArg::Low => Priority::Low,
+            PriorityArg::Normal => Priority::Normal,
+        })?;
+        let db = self.db;
+        service(self.bus, "recorder", |b| async move {
+            Ok(serve::recorder::run(b, db, shutdown_signal()).await?)
+        })
+    }
+}

@@ -1,0 +1,91 @@
+//! `tutelage study FILE` and `tutelage teach --run R`: the teaching page for people.
+
+use super::bus_args::HubArgs;
+use super::experiment::services_ready;
+use super::{load_experiment, runtime, Execute};
+use crate::gateway::{serve, Gateway, Study as StudyMode};
+use crate::up::{is_listening, Services};
+use anyhow::Result;
+use std::path::PathBuf;
+use tutelage_bus::shutdown_signal;
+use tutelage_schemas::spec::HUMAN;
+use tutelage_schemas::{PluginSpec, RunId};
+
+/// Run a study with people: each participant who opens the address consents, then teaches a
+/// fresh run of a condition chosen by balanced randomization, in real time.
+#[derive(clap::Args)]
+pub struct Study {
+    file: PathBuf,
+    /// Where the web page is served, e.g. 127.0.0.1:8080 (0.0.0.0:8080 for other machines).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    listen: String,
+    /// Running services are found at --connect; without any there, four are started.
+    #[command(flatten)]
+    hub: HubArgs,
+    #[arg(long, default_value = "tutelage.db")]
+    db: PathBuf,
+}
+
+/// Serve the teaching page for one running run (for a remote teacher).
+#[derive(clap::Args)]
+pub struct Teach {
+    #[arg(long)]
+    run: String,
+    /// Where the web page is served.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    listen: String,
+    #[command(flatten)]
+    hub: HubArgs,
+}
+
+impl Execute for Study {
+    fn execute(self) -> Result<()> {
+        runtime()?.block_on(async move {
+            let (name, e, _) = load_experiment(Some(&self.file), None, None)?;
+            anyhow::ensure!(
+                e.teacher_model == HUMAN,
+                "{name}: a study needs [teacher] model = \"{HUMAN}\""
+            );
+            let connect = &self.hub.connect;
+            let services = if is_listening(connect) {
+                None
+            } else {
+                eprintln!(
+                    "tutelage: no services at {connect}; starting four for this study (database {})",
+                    self.db.display()
+                );
+                Some(Services::spawn(Some(connect.clone()), &self.db, false).await?)
+            };
+            let bus = self.hub.open("gateway").await?;
+            services_ready(&bus, services.as_ref()).await?;
+            eprintln!(
+                "tutelage: study {} ({} conditions) open at http://{}/",
+                e.name,
+                e.conditions.len(),
+                self.listen
+            );
+            let gateway = Gateway::new(bus, Some(StudyMode::new(e)));
+            let served = serve(gateway, &self.listen, shutdown_signal()).await;
+            if let Some(s) = services {
+                s.stop().await;
+            }
+            Ok(served?)
+        })
+    }
+}
+
+impl Execute for Teach {
+    fn execute(self) -> Result<()> {
+        runtime()?.block_on(async move {
+            let run = RunId::new(self.run)?;
+            let bus = self.hub.open("gateway").await?;
+            let gateway = Gateway::new(bus, None);
+            let token = gateway.serve_run(run.clone(), &PluginSpec::named("kitchen"))?;
+            eprintln!(
+                "tutelage: teaching page for {run} at http://{}/teach?token={token}",
+                self.listen
+            );
+            Ok(serve(gateway, &self.listen, shutdown_signal()).await?)
+        })
+    }
+}

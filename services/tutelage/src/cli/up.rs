@@ -1,0 +1,57 @@
+//! `tutelage up`: the four services as child processes on loopback, until SIGINT or SIGTERM.
+
+use super::{runtime, Execute};
+use crate::up::{is_listening, Services};
+use anyhow::Result;
+use std::path::PathBuf;
+use tutelage_bus::{shutdown_signal, Bus, BusConfig, DEFAULT_HUB};
+
+/// Start the four services as separate processes on loopback, until SIGINT or SIGTERM.
+#[derive(clap::Args)]
+pub struct Up {
+    /// Where the recorder listens and the others (and `tutelage experiment`) connect.
+    #[arg(long, default_value = DEFAULT_HUB)]
+    listen: String,
+    #[arg(long, default_value = "tutelage.db")]
+    db: PathBuf,
+}
+
+impl Execute for Up {
+    fn execute(self) -> Result<()> {
+        runtime()?.block_on(self.run())
+    }
+}
+
+impl Up {
+    async fn run(self) -> Result<()> {
+        let Up { listen, db } = self;
+        anyhow::ensure!(
+            !is_listening(&listen),
+            "something already listens on {listen}: are the services up already?"
+        );
+        let mut services = Services::spawn(Some(listen.clone()), &db, false).await?;
+        let bus = Bus::open(
+            &BusConfig {
+                connect: vec![listen.clone()],
+                ..Default::default()
+            },
+            "up",
+        )
+        .await?;
+        services
+            .wait_ready(&bus.session, std::time::Duration::from_secs(30))
+            .await?;
+        eprintln!(
+            "tutelage: the four services are up; the hub is {listen}, the database {}",
+            db.display()
+        );
+        eprintln!("tutelage: run an experiment with `tutelage experiment FILE`; stop with Ctrl-C");
+        tokio::select! {
+            _ = shutdown_signal() => {}
+            name = services.any_exit() => eprintln!("tutelage: the {name} exited; stopping the others"),
+        }
+        drop(bus);
+        services.stop().await;
+        Ok(())
+    }
+}
