@@ -1,15 +1,16 @@
 //! From an experiment to its runs, with every plugin checked before anything runs.
 //!
-//! Each plugin validates its own parameters (the registries in the service crates are the
-//! one place for that); this module only builds the run specs and turns a plugin's refusal
-//! into an error that names the line of the experiment file it came from.
+//! Each plugin validates its own parameters, and each plugin kind's registry in its crate
+//! knows its names (environments, learners and their strategies, teacher models, credit
+//! rules); this module only builds the run specs and turns a plugin's refusal into an error
+//! that names the line of the experiment file it came from.
 
 use tutelage_environment::EnvironmentCore;
 use tutelage_schemas::experiment::{Experiment, ExperimentError};
 use tutelage_schemas::spec::HUMAN;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::RunSpec;
-use tutelage_teacher::{Population, TeacherCore};
+use tutelage_teacher::TeacherCore;
 
 /// The default experiment: the paper's design, as `deploy/experiments/table1.toml` holds it.
 pub const TABLE1: &str = include_str!("../../../deploy/experiments/table1.toml");
@@ -28,35 +29,18 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             reason: "a human teacher needs real-time pacing: set [session] wait_ms".into(),
         });
     }
-    if e.teacher_model != "oracle" && e.teacher_model != HUMAN && e.teacher_model != "workspace" {
-        return Err(ExperimentError {
-            line: e.lines.teacher,
-            reason: format!(
-                "unknown teacher model {:?} (known: {}, {})",
-                e.teacher_model,
-                tutelage_teacher::TEACHERS.join(", "),
-                HUMAN
-            ),
-        });
-    }
-    let mut population = Population::default();
-    for (name, (lo, hi)) in &e.population {
-        population
-            .set(name, *lo, *hi)
-            .map_err(at(e.lines.teacher))?;
-    }
-    let teachers = if e.teacher_model == HUMAN || e.teacher_model == "workspace" {
-        // Leo's workspace teacher: the population's ranges give its parameters (their low ends).
-        let mut t = PluginSpec::named(&e.teacher_model);
-        if e.teacher_model == "workspace" {
-            for (k, (lo, _)) in &e.population {
-                t = t.with(k, *lo);
-            }
+    let teachers = if e.teacher_model == HUMAN {
+        if let Some(name) = e.population.keys().next() {
+            return Err(ExperimentError {
+                line: e.lines.teacher,
+                reason: format!(
+                    "a person teaches this experiment: the population parameter {name:?} means nothing here"
+                ),
+            });
         }
-        vec![t; e.teachers as usize]
+        vec![PluginSpec::named(HUMAN); e.teachers as usize]
     } else {
-        population
-            .draw(e.teachers, e.seed)
+        tutelage_teacher::population(&e.teacher_model, &e.population, e.teachers, e.seed)
             .map_err(at(e.lines.teacher))?
     };
     let mut runs = Vec::new();

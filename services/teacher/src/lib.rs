@@ -4,14 +4,18 @@
 //! disaster, computed once per world by breadth-first search). [`model`] is the oracle teacher
 //! with the human-like distortions the study observed (silence, errors, a positive bias,
 //! strong negatives, guidance about objects). [`population`] draws many such teachers under a
-//! seed. [`TeacherCore`] speaks the bus messages.
+//! seed. [`workspace`] is the teacher of Leo's workspace. [`registry`] maps names to models
+//! (the [`registry::TeacherModel`] trait) and draws an experiment's population of a model;
+//! [`TeacherCore`] speaks the bus messages.
 
 pub mod core;
 pub mod model;
 pub mod oracle;
 pub mod population;
+pub mod registry;
 pub mod workspace;
 
 pub use crate::core::{Answer, TeacherCore};
-pub use model::{OracleTeacher, TeacherParams, TEACHERS};
+pub use model::{Oracle, OracleTeacher, TeacherParams};
 pub use population::Population;
+pub use registry::{make_teacher, population, Reply, TeacherModel, TEACHERS};

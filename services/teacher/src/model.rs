@@ -14,9 +14,6 @@ use tutelage_environment::graph::UNREACHABLE;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::{ObjectId, Observation, Outcome, Transition};
 
-/// The teacher models the registry knows.
-pub const TEACHERS: &[&str] = &["oracle"];
-
 /// The oracle teacher's parameters; all are plugin parameters of the same name.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TeacherParams {
@@ -69,13 +66,6 @@ impl Default for TeacherParams {
 
 impl TeacherParams {
     pub fn from_spec(spec: &PluginSpec) -> Result<Self, ParamError> {
-        if spec.name != "oracle" {
-            return Err(ParamError::UnknownPlugin {
-                kind: "teacher",
-                name: spec.name.clone(),
-                known: TEACHERS.join(", "),
-            });
-        }
         let d = TeacherParams::default();
         let mut r = spec.params.reader("oracle");
         let p = TeacherParams {
@@ -107,7 +97,7 @@ impl TeacherParams {
     }
 
     pub fn to_spec(&self) -> PluginSpec {
-        PluginSpec::named("oracle")
+        PluginSpec::named(Oracle::NAME)
             .with("feedback_probability", self.feedback_probability)
             .with("error_rate", self.error_rate)
             .with("positive_bias", self.positive_bias)
@@ -256,6 +246,58 @@ impl OracleTeacher {
         let (u1, u2): (f64, f64) = (rng.gen_range(f64::EPSILON..1.0), rng.gen());
         let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
         std::time::Duration::from_secs_f64((p.delay_mean_s + p.delay_sd_s * z).max(0.05))
+    }
+}
+
+/// The oracle teacher as a teacher model (`oracle`): one run's oracle, its random stream and
+/// the goals it has seen; it ends training after `goals_to_finish` goals.
+pub struct Oracle {
+    teacher: OracleTeacher,
+    rng: rand_chacha::ChaCha8Rng,
+    goals: u32,
+}
+
+impl Oracle {
+    pub const NAME: &'static str = "oracle";
+
+    pub fn new(spec: &tutelage_schemas::RunSpec) -> Result<Self, ParamError> {
+        use rand::SeedableRng;
+        let params = TeacherParams::from_spec(&spec.teacher)?;
+        let knowledge = Knowledge::of(&spec.environment)?;
+        Ok(Oracle {
+            teacher: OracleTeacher::new(params, knowledge),
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(tutelage_schemas::seed::derive(
+                spec.seed, "teacher",
+            )),
+            goals: 0,
+        })
+    }
+}
+
+impl crate::registry::TeacherModel for Oracle {
+    fn answer(&mut self, obs: &Observation) -> crate::registry::Reply {
+        let reward = obs
+            .transition
+            .filter(|t| t.phase == tutelage_schemas::Phase::Training)
+            .and_then(|t| {
+                if t.outcome == Outcome::Goal {
+                    self.goals += 1;
+                }
+                self.teacher.reward(&t, &mut self.rng)
+            });
+        let end_training = self.goals >= self.teacher.params.goals_to_finish;
+        let guidance = if end_training {
+            None
+        } else {
+            self.teacher.guidance(obs, &mut self.rng)
+        };
+        let delay = self.teacher.delay(&mut self.rng);
+        crate::registry::Reply {
+            reward,
+            guidance,
+            end_training,
+            delay,
+        }
     }
 }
 

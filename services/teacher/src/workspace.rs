@@ -1,33 +1,17 @@
-//! A simulated teacher for Leonardo's workspace: it knows the true goal, picks the situations
-//! it teaches in, asks for the steps of a demonstration, answers the robot's attempts, and
-//! leads the rest of the way after a negative answer.
+//! A simulated teacher for Leonardo's workspace (`workspace`): it knows the true goal, shows
+//! the steps of a demonstration, answers the robot's attempts, and leads the rest of the way
+//! after a negative answer. The environment picks the situations.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use tutelage_environment::workspace::{meets, on, Goal, BUTTONS};
+use tutelage_environment::workspace::{on, Goal, BUTTONS};
 use tutelage_schemas::{ActionId, StateIndex};
 
 pub struct WorkspaceTeacher {
     pub goal: Goal,
-    rng: ChaCha8Rng,
 }
 
 impl WorkspaceTeacher {
-    pub fn new(goal: Goal, seed: u64) -> Self {
-        WorkspaceTeacher {
-            goal,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-        }
-    }
-
-    /// A starting arrangement of the buttons in which the task is not yet done.
-    pub fn situation(&mut self) -> StateIndex {
-        loop {
-            let s = StateIndex(self.rng.gen_range(0..1 << BUTTONS));
-            if !meets(s, &self.goal) {
-                return s;
-            }
-        }
+    pub fn new(goal: Goal) -> Self {
+        WorkspaceTeacher { goal }
     }
 
     /// The steps the teacher asks for to do the task from `s`: press every button the goal
@@ -38,11 +22,6 @@ impl WorkspaceTeacher {
             .map(|b| ActionId(b as u16))
             .collect()
     }
-
-    /// The answer to an attempt that ended in `s`: is the task done?
-    pub fn judge(&self, s: StateIndex) -> bool {
-        meets(s, &self.goal)
-    }
 }
 
 /// The workspace teacher in the dialog of the bus (see `tutelage_learner::goal`): it shows the
@@ -52,6 +31,8 @@ impl WorkspaceTeacher {
 pub struct Dialog {
     teacher: WorkspaceTeacher,
     goals_to_finish: u32,
+    /// Real-time pacing only: how long after an observation the answer arrives.
+    delay: std::time::Duration,
     demonstrated: bool,
     leading: bool,
     led_this_episode: bool,
@@ -65,13 +46,12 @@ impl Dialog {
         let w = tutelage_environment::workspace::Workspace::from_params(&spec.environment.params)?;
         let mut r = spec.teacher.params.reader("workspace");
         let goals_to_finish = r.take_u32("goals_to_finish", 3, 1, 1000)?;
+        let delay_s = r.take("delay_s", 0.3, 0.0, 60.0)?;
         r.finish()?;
         Ok(Dialog {
-            teacher: WorkspaceTeacher::new(
-                *w.goal(),
-                tutelage_schemas::seed::derive(spec.seed, "workspace-teacher"),
-            ),
+            teacher: WorkspaceTeacher::new(*w.goal()),
             goals_to_finish,
+            delay: std::time::Duration::from_secs_f64(delay_s),
             demonstrated: false,
             leading: false,
             led_this_episode: false,
@@ -79,17 +59,16 @@ impl Dialog {
         })
     }
 
-    /// (reward, guidance, end of training) for a training observation.
-    pub fn answer(
-        &mut self,
-        obs: &tutelage_schemas::Observation,
-    ) -> (Option<f64>, Option<tutelage_schemas::ObjectId>, bool) {
+    pub const NAME: &'static str = "workspace";
+}
+
+impl crate::registry::TeacherModel for Dialog {
+    fn answer(&mut self, obs: &tutelage_schemas::Observation) -> crate::registry::Reply {
         let mut reward = None;
-        if let Some(t) = obs
+        if obs
             .transition
-            .filter(|t| t.outcome == tutelage_schemas::Outcome::Goal)
+            .is_some_and(|t| t.outcome == tutelage_schemas::Outcome::Goal)
         {
-            let _ = t;
             reward = Some(1.0);
             self.unaided = if self.led_this_episode {
                 0
@@ -115,6 +94,11 @@ impl Dialog {
         } else {
             None
         };
-        (reward, guidance, self.unaided >= self.goals_to_finish)
+        crate::registry::Reply {
+            reward,
+            guidance,
+            end_training: self.unaided >= self.goals_to_finish,
+            delay: self.delay,
+        }
     }
 }

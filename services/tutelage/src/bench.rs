@@ -24,7 +24,7 @@ use tokio::process::Command;
 use tokio::sync::Notify;
 use tutelage_bus::{free_loopback_endpoint, Bus, BusConfig};
 use tutelage_schemas::keys::{self, Topic};
-use tutelage_schemas::{Assignment, Control, ControlMsg, RunSpec, RunState, RunStatus, Service};
+use tutelage_schemas::{RunSpec, RunState, RunStatus, Service};
 use tutelage_sim::plan;
 use tutelage_sim::runner::run_session;
 
@@ -695,20 +695,11 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     let (_s, mut statuses) = bus.subscribe(&keys::all_runs(Topic::Status)).await?;
     let (_r, mut ready) = bus.subscribe(&keys::all_runs(Topic::Ready)).await?;
     for spec in &runs {
-        let assignment = Assignment {
-            environment: "none".into(),
-            learner: "none".into(),
-            teacher: "none".into(),
-            recorder: recorder.clone(),
-        };
-        let msg = ControlMsg {
-            run: spec.run.clone(),
-            seq: 1,
-            control: Control::Start {
-                spec: spec.clone(),
-                assignment,
-            },
-        };
+        // Only the recorder plays these runs: the benchmark sends it the others' logs.
+        let msg = crate::submit::start(spec, 1, |s| match s {
+            Service::Recorder => recorder.clone(),
+            _ => "none".into(),
+        });
         bus.put(&keys::run(&spec.run, Topic::Control), &msg)?;
     }
     for _ in 0..runs.len() {

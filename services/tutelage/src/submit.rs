@@ -35,6 +35,29 @@ pub async fn instances(bus: &Bus) -> Result<HashMap<Service, Vec<String>>, Submi
     Ok(found)
 }
 
+/// The control message that starts `spec` on the instances `instance_of` names (a person's
+/// run is given to no simulated teacher). Every way of starting a run builds it here.
+pub fn start(spec: &RunSpec, seq: u64, instance_of: impl Fn(Service) -> String) -> ControlMsg {
+    let assignment = Assignment {
+        environment: instance_of(Service::Environment),
+        learner: instance_of(Service::Learner),
+        teacher: if spec.taught_by_a_person() {
+            crate::HUMAN.to_owned()
+        } else {
+            instance_of(Service::Teacher)
+        },
+        recorder: instance_of(Service::Recorder),
+    };
+    ControlMsg {
+        run: spec.run.clone(),
+        seq,
+        control: Control::Start {
+            spec: spec.clone(),
+            assignment,
+        },
+    }
+}
+
 /// Waits up to `limit` until every service has a live instance on the bus (a fresh session
 /// hears the liveliness tokens after a moment).
 pub async fn wait_for_instances(bus: &Bus, limit: Duration) -> Result<(), SubmitError> {
@@ -72,25 +95,7 @@ pub async fn run_all(
     while done < runs.len() {
         while next < runs.len() && pending.len() < window.max(1) {
             let spec = &runs[next];
-            let assignment = Assignment {
-                environment: pick(Service::Environment, next),
-                learner: pick(Service::Learner, next),
-                // A person teaches a human run: no simulated teacher takes it.
-                teacher: if spec.teacher.name == crate::HUMAN {
-                    crate::HUMAN.to_owned()
-                } else {
-                    pick(Service::Teacher, next)
-                },
-                recorder: pick(Service::Recorder, next),
-            };
-            let msg = ControlMsg {
-                run: spec.run.clone(),
-                seq: next as u64 + 1,
-                control: Control::Start {
-                    spec: spec.clone(),
-                    assignment,
-                },
-            };
+            let msg = start(spec, next as u64 + 1, |s| pick(s, next));
             bus.put(&keys::run(&spec.run, Topic::Control), &msg)?;
             pending.insert(spec.run.clone(), next);
             next += 1;

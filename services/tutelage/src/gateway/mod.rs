@@ -24,10 +24,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use tutelage_bus::{Bus, BusError};
 use tutelage_schemas::keys::{self, Topic};
-use tutelage_schemas::{
-    Assignment, Control, ControlMsg, Feedback, FeedbackSource, ObjectId, Observation, RunId,
-    RunSpec, Service,
-};
+use tutelage_schemas::{Feedback, FeedbackSource, ObjectId, Observation, RunId, RunSpec, Service};
 use view::RunView;
 
 const TEACH_PAGE: &str = include_str!("teach.html");
@@ -163,23 +160,16 @@ impl Gateway {
                 .and_then(|v| v.first().cloned())
                 .ok_or(format!("no {} is running", s.as_str()))
         };
-        let assignment = Assignment {
-            environment: pick(Service::Environment)?,
-            learner: pick(Service::Learner)?,
-            teacher: crate::HUMAN.into(),
-            recorder: pick(Service::Recorder)?,
-        };
+        let instances: HashMap<Service, String> =
+            [Service::Environment, Service::Learner, Service::Recorder]
+                .into_iter()
+                .map(|s| pick(s).map(|i| (s, i)))
+                .collect::<Result<_, _>>()?;
         let t = self
             .serve_run(spec.run.clone(), &spec.environment)
             .map_err(|e| e.to_string())?;
-        let msg = ControlMsg {
-            run: spec.run.clone(),
-            seq: 1,
-            control: Control::Start {
-                spec: spec.clone(),
-                assignment,
-            },
-        };
+        let msg =
+            crate::submit::start(&spec, 1, |s| instances.get(&s).cloned().unwrap_or_default());
         self.bus
             .put(&keys::run(&spec.run, Topic::Control), &msg)
             .map_err(|e| e.to_string())?;

@@ -271,14 +271,18 @@ impl Recorder {
                         Ok(started) => {
                             rows.extend(started);
                             bus.follow(&spec.run, &[Topic::Log])?;
-                            let mut logs = vec![Service::Environment, Service::Learner];
-                            if spec.teacher.name == crate::HUMAN {
+                            // A person's feedback comes straight from the page, not in a log.
+                            if spec.taught_by_a_person() {
                                 let key = keys::run(&spec.run, Topic::Feedback);
                                 let sub = bus.subscribe_into(&key, self.inbound.clone()).await?;
                                 self.people.insert(spec.run.clone(), sub);
-                            } else {
-                                logs.push(Service::Teacher);
                             }
+                            let logs: Vec<Service> = spec
+                                .participants()
+                                .iter()
+                                .copied()
+                                .filter(|s| *s != Service::Recorder)
+                                .collect();
                             self.core.expect_logs(&spec.run, &logs);
                             let ready = Ready {
                                 run: spec.run.clone(),
