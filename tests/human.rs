@@ -49,11 +49,8 @@ async fn wait_complete(db: &Path, limit: Duration) -> Vec<(String, String)> {
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    let endpoint = tutelage_bus::free_loopback_endpoint().unwrap();
+    endpoint.rsplit(':').next().unwrap().parse().unwrap()
 }
 
 /// A person's session through the page: consent, a positive and a negative reward dragged on

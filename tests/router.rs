@@ -24,15 +24,18 @@ fn deploy(name: &str) -> String {
     .unwrap()
 }
 
-async fn client(dir: &Path, config: Option<&str>, router: &str) -> zenoh::Result<zenoh::Session> {
-    let mut c = match config {
-        Some(f) => zenoh::Config::from_file(dir.join(f))?,
-        None => zenoh::Config::default(),
-    };
-    c.insert_json5("mode", "\"client\"")?;
-    c.insert_json5("scouting/multicast/enabled", "false")?;
-    c.insert_json5("connect/endpoints", &format!("[\"{router}\"]"))?;
-    zenoh::open(c).await
+async fn client(
+    dir: &Path,
+    config: Option<&str>,
+    router: &str,
+) -> Result<zenoh::Session, tutelage_bus::BusError> {
+    tutelage_bus::open_session(&tutelage_bus::BusConfig {
+        connect: vec![router.to_owned()],
+        client: true,
+        zenoh_config: config.map(|f| dir.join(f)),
+        ..Default::default()
+    })
+    .await
 }
 
 #[tokio::test(flavor = "multi_thread")]

@@ -73,14 +73,12 @@ async fn bad_messages_are_counted_and_change_nothing() {
     up.wait_for("the four services are up", 1, Duration::from_secs(60));
 
     let (_, runs) = plan::load(&text).unwrap();
-    let mut config = zenoh::Config::default();
-    config
-        .insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    config
-        .insert_json5("connect/endpoints", &format!("[\"{hub}\"]"))
-        .unwrap();
-    let session = zenoh::open(config).await.unwrap();
+    let session = tutelage_bus::open_session(&tutelage_bus::BusConfig {
+        connect: vec![hub.clone()],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
 
     let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
     let bad = |run: &RunId, reward: f64| Feedback {

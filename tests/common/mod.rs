@@ -17,16 +17,12 @@ pub fn bin() -> &'static str {
 
 /// A fresh directory for one test.
 pub fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tutelage-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    tutelage::process::scratch_dir(&format!("test-{name}")).unwrap()
 }
 
 /// A loopback endpoint on a port the OS chose (nothing listens on it yet).
 pub fn free_endpoint() -> String {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    format!("tcp/127.0.0.1:{}", l.local_addr().unwrap().port())
+    tutelage_bus::free_loopback_endpoint().unwrap()
 }
 
 /// A child process whose standard error is collected.
@@ -94,9 +90,7 @@ impl Proc {
 
     /// SIGTERM, then waits.
     pub fn terminate(&mut self) -> std::process::ExitStatus {
-        unsafe {
-            libc::kill(self.child.id() as i32, libc::SIGTERM);
-        }
+        tutelage::process::terminate(self.child.id());
         self.wait(Duration::from_secs(30))
     }
 
@@ -118,9 +112,7 @@ impl Drop for Proc {
     /// SIGTERM first, so that a process can stop its own children; SIGKILL if it lingers.
     fn drop(&mut self) {
         if self.is_running() {
-            unsafe {
-                libc::kill(self.child.id() as i32, libc::SIGTERM);
-            }
+            tutelage::process::terminate(self.child.id());
             let t0 = Instant::now();
             while self.is_running() && t0.elapsed() < Duration::from_secs(10) {
                 std::thread::sleep(Duration::from_millis(50));

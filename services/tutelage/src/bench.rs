@@ -13,7 +13,8 @@
 //!
 //! Nothing here asserts: the machines are noisy, so the figures are printed for a person.
 
-use crate::up::{exe, Services};
+use crate::process::exe;
+use crate::up::Services;
 use anyhow::{Context, Result};
 use std::collections::HashMap;
 use std::path::Path;
@@ -319,7 +320,7 @@ impl Relay {
                 cmd.args(["--connect", e]);
             }
             children.push(cmd.kill_on_drop(true).spawn()?);
-            crate::up::wait_listening(&listen, Duration::from_secs(20)).await;
+            crate::process::wait_listening(&listen, Duration::from_secs(20)).await;
             earlier.push(listen);
         }
         wait_tokens(&bus, &format!("{RELAY}/ready/*"), 3).await?;
@@ -484,7 +485,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// are noisy; interleaving lets all three see the same noise, and the medians are what is
 /// compared.
 pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
-    let dir = std::env::temp_dir().join(format!("tutelage-bench-{}", std::process::id()));
+    let dir = crate::process::scratch_dir("bench")?;
     std::fs::create_dir_all(&dir)?;
     let ping = PingPong::start().await?;
     let relay = Relay::start().await?;
@@ -659,7 +660,7 @@ async fn plain_insert(path: &Path, n: usize) -> Result<f64> {
 }
 
 pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
-    let dir = std::env::temp_dir().join(format!("tutelage-bench-rec-{}", std::process::id()));
+    let dir = crate::process::scratch_dir("bench-rec")?;
     std::fs::create_dir_all(&dir)?;
     let db = dir.join("bench-recorder.db");
     let (_, runs) = plan::load(&bench_experiment("benchrec", runs_n, actions))?;
@@ -676,7 +677,7 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
         .env("RUST_LOG", "warn")
         .kill_on_drop(true)
         .spawn()?;
-    crate::up::wait_listening(&hub, Duration::from_secs(20)).await;
+    crate::process::wait_listening(&hub, Duration::from_secs(20)).await;
     let bus = Bus::open(
         &BusConfig {
             connect: vec![hub],
@@ -747,8 +748,8 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
         }
     }
     let all_secs = t0.elapsed().as_secs_f64();
-    unsafe {
-        libc::kill(child.id().unwrap_or(0) as i32, libc::SIGTERM);
+    if let Some(pid) = child.id() {
+        crate::process::terminate(pid);
     }
     let _ = child.wait().await;
     let mut conn = tutelage_store::open_read_only(&db).await?;
@@ -789,7 +790,7 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
 
 /// `tutelage compare` on a database of `sessions` sessions: the time of the comparison alone.
 pub async fn compare(sessions: u32) -> Result<()> {
-    let dir = std::env::temp_dir().join(format!("tutelage-bench-cmp-{}", std::process::id()));
+    let dir = crate::process::scratch_dir("bench-cmp")?;
     std::fs::create_dir_all(&dir)?;
     let db = dir.join("compare.db");
     let text = bench_experiment("benchcmp", sessions / 2, 200).replace(

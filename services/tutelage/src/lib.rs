@@ -5,6 +5,7 @@
 pub mod bench;
 pub mod cli;
 pub mod gateway;
+pub mod process;
 pub mod record;
 pub mod serve;
 pub mod submit;

@@ -5,6 +5,7 @@
 //! directly (Zenoh's gossip adds whoever joins later, such as `tutelage experiment`). Each
 //! child's log lines are printed with its name in front.
 
+use crate::process::{exe, wait_listening};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::{Duration, Instant};
@@ -29,11 +30,6 @@ pub struct Services {
     /// The endpoint the recorder listens on; everyone else connects to it.
     pub hub: String,
     pub db: PathBuf,
-}
-
-/// Where the `tutelage` binary is, for starting children.
-pub fn exe() -> PathBuf {
-    std::env::current_exe().unwrap_or_else(|_| PathBuf::from("tutelage"))
 }
 
 impl Services {
@@ -145,10 +141,7 @@ impl Services {
     pub async fn stop(mut self) {
         for (_, child) in &self.children {
             if let Some(pid) = child.id() {
-                // SAFETY: kill(2) on a child process id we own; no memory is touched.
-                unsafe {
-                    libc::kill(pid as i32, libc::SIGTERM);
-                }
+                crate::process::terminate(pid);
             }
         }
         for (name, child) in &mut self.children {
@@ -175,23 +168,5 @@ impl Services {
             }
             tokio::time::sleep(Duration::from_millis(200)).await;
         }
-    }
-}
-
-/// Whether something accepts TCP connections at a `tcp/host:port` endpoint.
-pub fn is_listening(endpoint: &str) -> bool {
-    let Some(addr) = endpoint
-        .strip_prefix("tcp/")
-        .and_then(|a| a.parse::<std::net::SocketAddr>().ok())
-    else {
-        return false;
-    };
-    std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(300)).is_ok()
-}
-
-pub async fn wait_listening(endpoint: &str, limit: Duration) {
-    let t0 = Instant::now();
-    while !is_listening(endpoint) && t0.elapsed() < limit {
-        tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }

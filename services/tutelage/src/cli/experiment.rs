@@ -4,8 +4,9 @@
 use super::analysis::open_existing;
 use super::bus_args::HubArgs;
 use super::{close, load_experiment, runtime, Execute};
+use crate::process::is_listening;
 use crate::submit;
-use crate::up::{is_listening, Services};
+use crate::up::Services;
 use anyhow::Result;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};

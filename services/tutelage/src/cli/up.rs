@@ -1,7 +1,8 @@
 //! `tutelage up`: the four services as child processes on loopback, until SIGINT or SIGTERM.
 
 use super::{runtime, Execute};
-use crate::up::{is_listening, Services};
+use crate::process::is_listening;
+use crate::up::Services;
 use anyhow::Result;
 use std::path::PathBuf;
 use tutelage_bus::{shutdown_signal, Bus, BusConfig, DEFAULT_HUB};
