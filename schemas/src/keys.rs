@@ -114,6 +114,12 @@ pub fn all_status_queries() -> String {
     format!("{ROOT}/recorder/status/*")
 }
 
+/// A benchmark's key, `tutelage/bench/{name}` (the ping-pong and the bare relay of `tutelage
+/// bench bus`): outside every run's keys, so no service ever sees it.
+pub fn bench(name: &str) -> String {
+    format!("{ROOT}/bench/{name}")
+}
+
 /// The parts of a per-run key, or `None` for a key that is not one.
 pub fn parse_run_key(key: &str) -> Option<(&str, Topic)> {
     let rest = key.strip_prefix(ROOT)?.strip_prefix("/run/")?;

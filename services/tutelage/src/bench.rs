@@ -29,9 +29,6 @@ use tutelage_schemas::{RunSpec, RunState, RunStatus, Service};
 use tutelage_sim::plan;
 use tutelage_sim::runner::run_session;
 
-const PING: &str = "tutelage/bench/ping";
-const PONG: &str = "tutelage/bench/pong";
-
 fn bench_experiment(name: &str, teachers: u32, actions: u32) -> String {
     format!(
         "name = \"{name}\"\nseed = 3\nteachers = {teachers}\n[environment]\nname = \"kitchen\"\n[teacher]\nmodel = \"oracle\"\n\
@@ -52,20 +49,18 @@ pub async fn pong(connect: String) -> Result<()> {
         "pong",
     )
     .await?;
-    let b = bus.clone();
+    let (b, pong) = (bus.clone(), keys::bench("pong"));
     let _s = bus
-        .subscribe_with(PING, move |raw| {
-            if let Err(e) = b.put_raw(PONG, raw.payload) {
+        .subscribe_with(&keys::bench("ping"), move |raw| {
+            if let Err(e) = b.put_raw(&pong, raw.payload) {
                 tracing::error!(error = %e, "pong");
             }
         })
         .await?;
-    let _token = token(&bus, "tutelage/bench/pong-ready".into()).await?;
+    let _token = token(&bus, keys::bench("pong-ready")).await?;
     std::future::pending::<()>().await;
     Ok(())
 }
-
-const RELAY: &str = "tutelage/bench/relay";
 
 /// A role of the bare relay: a step's message pattern without the services' work.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -121,7 +116,7 @@ fn relay_put(bus: &Bus, log: &RelayLog, topic: &str, seq: u64) {
 }
 
 fn relay_key(topic: &str) -> String {
-    format!("{RELAY}/{topic}")
+    keys::bench(&format!("relay/{topic}"))
 }
 
 fn seq_of(raw: &tutelage_bus::Raw) -> u64 {
@@ -156,7 +151,7 @@ pub async fn relay(role: RelayRole, connect: Vec<String>, listen: String) -> Res
         "relay",
     )
     .await?;
-    let ready = format!("{RELAY}/ready/{role:?}");
+    let ready = relay_key(&format!("ready/{role:?}"));
     let log = relay_log(&bus);
     let mut subs = Vec::new();
     match role {
@@ -323,7 +318,7 @@ impl Relay {
             crate::process::wait_listening(&listen, Duration::from_secs(20)).await;
             earlier.push(listen);
         }
-        wait_tokens(&bus, &format!("{RELAY}/ready/*"), 3).await?;
+        wait_tokens(&bus, &relay_key("ready/*"), 3).await?;
         let (b, log) = (bus.clone(), relay_log(&bus));
         let send = Arc::new(move |k| relay_put(&b, &log, "obs", k));
         let relay = Relay {
@@ -353,15 +348,15 @@ impl PingPong {
             .args(["bench", "pong", "--connect", &hub])
             .kill_on_drop(true)
             .spawn()?;
-        wait_tokens(&bus, "tutelage/bench/pong-ready", 1).await?;
-        let b = bus.clone();
+        wait_tokens(&bus, &keys::bench("pong-ready"), 1).await?;
+        let (b, ping) = (bus.clone(), keys::bench("ping"));
         let send = Arc::new(move |_| {
-            if let Err(e) = b.put_raw(PING, vec![7u8; 64]) {
+            if let Err(e) = b.put_raw(&ping, vec![7u8; 64]) {
                 tracing::error!(error = %e, "ping");
             }
         });
         let p = PingPong {
-            volley: Volley::new(&bus, PONG, send).await?,
+            volley: Volley::new(&bus, &keys::bench("pong"), send).await?,
             _child: child,
         };
         p.mean_rtt(200).await?;

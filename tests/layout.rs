@@ -1,0 +1,143 @@
+//! The architecture's invariants that can be checked by reading the tree (ARCHITECTURE.md,
+//! "Invariants"): which crate may depend on what, where clap lives, that no core reads a clock,
+//! and that key expressions are only built in `schemas::keys`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Each workspace crate's directory and the names in its `[dependencies]` table (not its
+/// dev-dependencies: a test may use what the crate may not).
+fn crates() -> BTreeMap<String, (PathBuf, Vec<String>)> {
+    let mut out = BTreeMap::new();
+    let mut dirs = vec![root().join("schemas")];
+    for e in std::fs::read_dir(root().join("services")).unwrap() {
+        dirs.push(e.unwrap().path());
+    }
+    for dir in dirs {
+        let Ok(text) = std::fs::read_to_string(dir.join("Cargo.toml")) else {
+            continue;
+        };
+        let name = text
+            .lines()
+            .find_map(|l| l.strip_prefix("name = \""))
+            .and_then(|l| l.strip_suffix('"'))
+            .unwrap()
+            .to_owned();
+        let mut deps = Vec::new();
+        let mut inside = false;
+        for line in text.lines() {
+            let line = line.trim();
+            if line.starts_with('[') {
+                inside = line == "[dependencies]";
+            } else if inside && !line.is_empty() && !line.starts_with('#') {
+                let dep = line.split(['.', '=', ' ']).next().unwrap();
+                deps.push(dep.to_owned());
+            }
+        }
+        out.insert(name, (dir, deps));
+    }
+    out
+}
+
+/// Every `.rs` file below `dir`.
+fn sources(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_owned()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "rs") {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
+fn who_depends_on(dep: &str) -> Vec<String> {
+    crates()
+        .into_iter()
+        .filter(|(_, (_, deps))| deps.iter().any(|d| d == dep))
+        .map(|(name, _)| name)
+        .collect()
+}
+
+#[test]
+fn only_the_bus_and_the_binary_know_zenoh() {
+    assert_eq!(who_depends_on("zenoh"), ["tutelage", "tutelage-bus"]);
+}
+
+#[test]
+fn only_the_store_the_analysis_and_the_binary_know_sqlite() {
+    assert_eq!(
+        who_depends_on("sqlx"),
+        ["tutelage", "tutelage-analysis", "tutelage-store"]
+    );
+}
+
+#[test]
+fn the_command_line_web_and_system_calls_are_the_binarys_alone() {
+    for dep in ["clap", "axum", "libc", "anyhow"] {
+        assert_eq!(who_depends_on(dep), ["tutelage"], "{dep}");
+    }
+    // And inside the binary, clap is the command line's.
+    let cli = root().join("services/tutelage/src/cli");
+    for f in sources(&root().join("services/tutelage/src")) {
+        if !f.starts_with(&cli) {
+            let text = std::fs::read_to_string(&f).unwrap();
+            assert!(!text.contains("clap::"), "{} uses clap", f.display());
+        }
+    }
+}
+
+#[test]
+fn the_cores_and_the_simulation_hold_no_runtime_and_read_no_clock() {
+    let cores = [
+        "tutelage-schemas",
+        "tutelage-environment",
+        "tutelage-learner",
+        "tutelage-teacher",
+        "tutelage-recorder",
+        "tutelage-sim",
+    ];
+    let all = crates();
+    for name in cores {
+        let (dir, deps) = &all[name];
+        for dep in ["tokio", "zenoh", "sqlx", "axum"] {
+            assert!(!deps.iter().any(|d| d == dep), "{name} depends on {dep}");
+        }
+        for f in sources(&dir.join("src")) {
+            let text = std::fs::read_to_string(&f).unwrap();
+            for clock in ["SystemTime::now", "Instant::now", "std::fs::", "std::net::"] {
+                // Tests may read files (the experiment files they check).
+                let code = text.split("#[cfg(test)]").next().unwrap();
+                assert!(!code.contains(clock), "{} uses {clock}", f.display());
+            }
+        }
+    }
+}
+
+#[test]
+fn key_expressions_are_built_only_in_schemas_keys() {
+    let keys = root().join("schemas/src/keys.rs");
+    let mut files = sources(&root().join("services"));
+    files.extend(sources(&root().join("schemas/src")));
+    files.extend(sources(&root().join("tests")));
+    for f in files {
+        if f == keys || f.ends_with("tests/layout.rs") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&f).unwrap();
+        assert!(
+            !text.contains("\"tutelage/"),
+            "{} spells a key expression",
+            f.display()
+        );
+    }
+}
