@@ -22,9 +22,10 @@ pub struct ObjectId(pub u8);
 /// A run's identifier. It is a segment of key expressions, so it is restricted to
 /// `[A-Za-z0-9_.-]`, 1 to 64 characters; [`RunId::new`] is the only way to make one.
 /// Serialised as its string (written by hand: serde's `into` would clone it for every message).
+/// Shared, not copied: every message of a run carries it, and a clone is a reference count.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Deserialize)]
 #[serde(try_from = "String")]
-pub struct RunId(String);
+pub struct RunId(std::sync::Arc<str>);
 
 impl Serialize for RunId {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
@@ -47,7 +48,7 @@ impl RunId {
             && s.bytes()
                 .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'.' | b'-'));
         if ok {
-            Ok(RunId(s))
+            Ok(RunId(s.into()))
         } else {
             Err(BadRunId(s))
         }
@@ -67,7 +68,7 @@ impl TryFrom<String> for RunId {
 
 impl From<RunId> for String {
     fn from(r: RunId) -> String {
-        r.0
+        r.0.to_string()
     }
 }
 

@@ -186,7 +186,7 @@ pub struct Decision {
     pub step: u64,
     pub command: Command,
     /// The feedback strategy active when the decision was taken.
-    pub strategy: String,
+    pub strategy: std::borrow::Cow<'static, str>,
     /// The total reward the learner credited to decision `step - 1` (environment reward plus
     /// teacher reward, clamped to [-1, 1]), or `None` when it learned nothing from it.
     pub credited: Option<f64>,

@@ -180,7 +180,7 @@ pub fn memory_steps(record: &tutelage_recorder::RunRecord) -> Vec<StepTuple> {
                 s.chosen_by
                     .map(|c| c.as_str().to_owned())
                     .or(s.request.map(str::to_owned)),
-                s.strategy.clone(),
+                s.strategy.to_string(),
                 s.next_state.map(|n| i64::from(n.0)),
                 s.outcome.map(|o| outcome(o).to_owned()),
                 s.env_reward,

@@ -221,10 +221,12 @@ impl KitchenState {
     }
 
     pub fn actions(&self) -> Vec<KitchenAction> {
-        let mut v = vec![
+        // At most seven: two moves, then five pick-ups or a put-down and four uses.
+        let mut v = Vec::with_capacity(7);
+        v.extend([
             KitchenAction::Go { right: false },
             KitchenAction::Go { right: true },
-        ];
+        ]);
         match self.held() {
             None => v.extend((0..5).filter(|&o| self.here(o)).map(KitchenAction::PickUp)),
             Some(h) => {
@@ -346,11 +348,9 @@ impl Model for Kitchen {
         Kitchen::initial().encode()
     }
     fn available(&self, s: StateIndex) -> Vec<ActionId> {
-        let mut v: Vec<ActionId> = KitchenState::decode(s)
-            .actions()
-            .into_iter()
-            .map(KitchenAction::id)
-            .collect();
+        let actions = KitchenState::decode(s).actions();
+        let mut v = Vec::with_capacity(actions.len());
+        v.extend(actions.into_iter().map(KitchenAction::id));
         v.sort();
         v
     }

@@ -171,7 +171,7 @@ impl<A: Agent + ?Sized> Learner<A> {
             seq: self.seq,
             step: obs.step,
             command,
-            strategy: self.agent.strategy_name().to_owned(),
+            strategy: self.agent.strategy_name().into(),
             credited: learned.credited,
             credits: learned.credits,
             decided_us: now_us,

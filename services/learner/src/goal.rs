@@ -327,7 +327,7 @@ mod tests {
             asking: false,
         };
         let (d0, c0) = leo.decide(&obs(0), &[], 0).unwrap();
-        assert_eq!((d0.unwrap().strategy.as_str(), c0), ("refine", None));
+        assert_eq!((d0.unwrap().strategy.as_ref(), c0), ("refine", None));
         // The Q-learner's strategies are not this learner's: refused at once.
         assert!(leo.set_strategy(&PluginSpec::named("undo")).is_err());
         leo.set_strategy(&PluginSpec::named("mark-wrong")).unwrap();

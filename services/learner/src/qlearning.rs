@@ -38,6 +38,8 @@ pub struct QLearner {
     recent: VecDeque<(u64, u64)>,
     /// Transitions of recent training actions, for rewards credited late.
     transitions: VecDeque<(u64, Update)>,
+    /// The actions on offer, or those guidance points at (kept to reuse the allocation).
+    ids: Vec<ActionId>,
 }
 
 impl QLearner {
@@ -54,6 +56,7 @@ impl QLearner {
             cycle: (None, None),
             recent: VecDeque::new(),
             transitions: VecDeque::new(),
+            ids: Vec::new(),
         })
     }
 
@@ -137,43 +140,40 @@ impl Agent for QLearner {
         guidance: Option<ObjectId>,
         now_us: u64,
     ) -> Result<Command, LearnerError> {
-        let ids: Vec<ActionId> = obs.actions.iter().map(|a| a.id).collect();
-        if ids.is_empty() {
+        if obs.actions.is_empty() {
             return Err(LearnerError::NoAction(obs.step));
         }
+        let ids = &mut self.ids;
+        ids.clear();
         let choice = if obs.phase == Phase::Test {
+            ids.extend(obs.actions.iter().map(|a| a.id));
             Choice::Act(
-                self.q.greedy(obs.state, &ids, &mut self.rng),
+                self.q.greedy(obs.state, ids, &mut self.rng),
                 ChosenBy::Greedy,
             )
         } else {
             self.q.ensure(obs.state, &obs.actions);
-            let guided: Vec<ActionId> = guidance
-                .map(|o| {
-                    obs.actions
-                        .iter()
-                        .filter(|a| a.involves(o))
-                        .map(|a| a.id)
-                        .collect()
-                })
-                .unwrap_or_default();
+            if let Some(o) = guidance {
+                ids.extend(obs.actions.iter().filter(|a| a.involves(o)).map(|a| a.id));
+            }
             let (last_reward, last_action) = self.cycle;
             let cycle = Cycle {
                 obs,
                 last_reward,
                 last_action,
             };
-            if !guided.is_empty() {
+            if !ids.is_empty() {
                 let a = self
                     .q
-                    .softmax(obs.state, &guided, self.params.temperature, &mut self.rng);
+                    .softmax(obs.state, ids, self.params.temperature, &mut self.rng);
                 Choice::Act(a, ChosenBy::Guidance)
             } else if let Some(choice) = self.strategy.choose(&cycle) {
                 choice
             } else {
+                ids.extend(obs.actions.iter().map(|a| a.id));
                 let a = self
                     .q
-                    .softmax(obs.state, &ids, self.params.temperature, &mut self.rng);
+                    .softmax(obs.state, ids, self.params.temperature, &mut self.rng);
                 Choice::Act(a, ChosenBy::Policy)
             }
         };

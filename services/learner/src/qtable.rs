@@ -123,11 +123,24 @@ impl QTable {
         rng: &mut impl Rng,
     ) -> ActionId {
         debug_assert!(!among.is_empty());
-        let qs: Vec<f64> = among.iter().map(|a| self.get(s, *a)).collect();
-        let m = qs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        let w: Vec<f64> = qs.iter().map(|q| ((q - m) / tau).exp()).collect();
+        // The weights on the stack for the usual handful of actions, on the heap beyond.
+        let mut stack = [0.0f64; 16];
+        let mut heap = Vec::new();
+        let w: &mut [f64] = if among.len() <= stack.len() {
+            &mut stack[..among.len()]
+        } else {
+            heap.resize(among.len(), 0.0);
+            &mut heap
+        };
+        for (wi, a) in w.iter_mut().zip(among) {
+            *wi = self.get(s, *a);
+        }
+        let m = w.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        for wi in w.iter_mut() {
+            *wi = ((*wi - m) / tau).exp();
+        }
         let mut u = rng.gen::<f64>() * w.iter().sum::<f64>();
-        for (a, wi) in among.iter().zip(&w) {
+        for (a, wi) in among.iter().zip(w.iter()) {
             if u < *wi {
                 return *a;
             }

@@ -24,7 +24,7 @@ pub struct StepRow {
     /// What a decision without an action asked for: `end_training` or `ask_guidance`.
     pub request: Option<&'static str>,
     pub chosen_by: Option<ChosenBy>,
-    pub strategy: String,
+    pub strategy: std::borrow::Cow<'static, str>,
     pub next_state: Option<StateIndex>,
     pub outcome: Option<Outcome>,
     pub env_reward: Option<f64>,
@@ -58,7 +58,7 @@ struct Partial {
     episode: u32,
     state: Option<StateIndex>,
     command: Option<Command>,
-    strategy: String,
+    strategy: std::borrow::Cow<'static, str>,
     next_state: Option<StateIndex>,
     outcome: Option<Outcome>,
     env_reward: Option<f64>,
@@ -68,33 +68,104 @@ struct Partial {
     belief: Option<(String, f64)>,
 }
 
-/// Sequence numbers seen from one publisher, to prove a run gap-free.
+/// A run's rows under construction, by step: dense from step 0 (steps arrive nearly in order),
+/// with a sparse map for a step far beyond the dense ones, so that a corrupt or forged step
+/// number costs one entry and not memory up to it.
+#[derive(Debug, Default)]
+struct Rows {
+    dense: Vec<Partial>,
+    /// Steps at least `dense.len()`: their keys are always beyond the dense rows.
+    sparse: BTreeMap<u64, Partial>,
+}
+
+/// How far beyond the dense rows a step may be and still extend them.
+const REACH: u64 = 4096;
+
+impl Rows {
+    fn entry(&mut self, k: u64) -> &mut Partial {
+        let n = self.dense.len() as u64;
+        if k >= n && k < n + REACH {
+            self.dense.resize_with(k as usize + 1, Partial::default);
+            // Sparse rows the dense ones now cover move in (their slots are fresh).
+            while let Some(e) = self.sparse.first_entry() {
+                if *e.key() > k {
+                    break;
+                }
+                let (key, row) = e.remove_entry();
+                self.dense[key as usize] = row;
+            }
+        }
+        if k < self.dense.len() as u64 {
+            &mut self.dense[k as usize]
+        } else {
+            self.sparse.entry(k).or_default()
+        }
+    }
+
+    fn get(&self, k: u64) -> Option<&Partial> {
+        if k < self.dense.len() as u64 {
+            self.dense.get(k as usize)
+        } else {
+            self.sparse.get(&k)
+        }
+    }
+
+    /// The rows of steps `from..to`, in order.
+    fn range(&self, from: u64, to: u64) -> impl Iterator<Item = (u64, &Partial)> {
+        let n = self.dense.len() as u64;
+        let dense = (from.min(n)..to.min(n)).map(|k| (k, &self.dense[k as usize]));
+        dense.chain(
+            self.sparse
+                .range(from.max(n)..to.max(from.max(n)))
+                .map(|(k, r)| (*k, r)),
+        )
+    }
+}
+
+/// Sequence numbers seen from one publisher, to prove a run gap-free. They start at 1 and
+/// nearly always arrive in order, so what is kept is the prefix seen without a gap and the
+/// few seen beyond it.
 #[derive(Debug, Default, Clone)]
 pub struct SeqTracker {
-    seen: Vec<u64>,
+    /// Every number in `1..next` has been seen.
+    next: u64,
+    /// Numbers seen beyond `next`.
+    beyond: std::collections::BTreeSet<u64>,
+    seen: usize,
 }
 
 impl SeqTracker {
     pub fn see(&mut self, seq: u64) {
-        self.seen.push(seq);
+        self.seen += 1;
+        let next = self.next.max(1);
+        if seq == next {
+            self.next = next + 1;
+            while self.beyond.remove(&self.next) {
+                self.next += 1;
+            }
+        } else if seq > next {
+            self.beyond.insert(seq);
+        }
     }
     /// The sequence numbers missing below the highest one seen (they start at 1).
     pub fn gaps(&self) -> Vec<u64> {
-        let mut s = self.seen.clone();
-        s.sort_unstable();
-        s.dedup();
-        let max = s.last().copied().unwrap_or(0);
-        (1..=max).filter(|n| s.binary_search(n).is_err()).collect()
+        let Some(&max) = self.beyond.last() else {
+            return Vec::new();
+        };
+        (self.next.max(1)..max)
+            .filter(|n| !self.beyond.contains(n))
+            .collect()
     }
+    /// How many messages were seen, duplicates included.
     pub fn count(&self) -> usize {
-        self.seen.len()
+        self.seen
     }
 }
 
 /// The record of one run under construction.
 #[derive(Debug, Default)]
 pub struct RunRecord {
-    rows: BTreeMap<u64, Partial>,
+    rows: Rows,
     pub feedback: Vec<FeedbackRow>,
     pub strategy_changes: Vec<StrategyChanged>,
     /// Which step each feedback message's reward was credited to, from the learner's decisions.
@@ -108,6 +179,15 @@ pub struct RunRecord {
 }
 
 impl RunRecord {
+    /// An empty record with room for `steps` decisions, so that a session's growth does not
+    /// copy its rows again and again.
+    pub fn with_capacity(steps: usize) -> Self {
+        let mut r = RunRecord::default();
+        r.rows.dense.reserve(steps);
+        r.feedback.reserve(steps);
+        r
+    }
+
     /// Folds in any of a run's messages.
     pub fn logged(&mut self, m: &tutelage_schemas::Logged) {
         use tutelage_schemas::Logged;
@@ -121,12 +201,12 @@ impl RunRecord {
 
     pub fn observation(&mut self, o: &Observation) {
         self.environment_seq.see(o.seq);
-        let row = self.rows.entry(o.step).or_default();
+        let row = self.rows.entry(o.step);
         row.phase = Some(o.phase);
         row.episode = o.episode;
         row.state = Some(o.state);
         if let Some(t) = o.transition {
-            let prev = self.rows.entry(o.step.wrapping_sub(1)).or_default();
+            let prev = self.rows.entry(o.step.wrapping_sub(1));
             prev.next_state = Some(t.to);
             prev.outcome = Some(t.outcome);
             prev.env_reward = Some(t.env_reward);
@@ -143,18 +223,18 @@ impl RunRecord {
 
     pub fn decision(&mut self, d: &Decision) {
         self.learner_seq.see(d.seq);
-        let row = self.rows.entry(d.step).or_default();
+        let row = self.rows.entry(d.step);
         row.command = Some(d.command);
         row.strategy = d.strategy.clone();
         row.decided_us = d.decided_us;
         row.belief = d.belief.clone();
         if d.step > 0 {
             if let Some(c) = d.credited {
-                self.rows.entry(d.step - 1).or_default().credited = Some(c);
+                self.rows.entry(d.step - 1).credited = Some(c);
             }
         }
         for c in &d.credits {
-            let row = self.rows.entry(c.step).or_default();
+            let row = self.rows.entry(c.step);
             row.teacher_reward = Some(row.teacher_reward.unwrap_or(0.0) + c.reward);
             self.credits.insert((c.source, c.feedback_seq), c.step);
         }
@@ -196,7 +276,7 @@ impl RunRecord {
             && self.teacher_seq.gaps().is_empty()
             && (0..last).all(|k| {
                 self.rows
-                    .get(&k)
+                    .get(k)
                     .is_some_and(|r| r.command.is_some() && r.state.is_some())
             })
     }
@@ -210,9 +290,9 @@ impl RunRecord {
         loop {
             let here = self
                 .rows
-                .get(&k)
+                .get(k)
                 .is_some_and(|r| r.command.is_some() && r.state.is_some());
-            let next = self.rows.get(&(k + 1)).is_some_and(|r| {
+            let next = self.rows.get(k + 1).is_some_and(|r| {
                 r.state.is_some() && (r.command.is_some() || self.final_step == Some(k + 1))
             });
             if !(here && next) {
@@ -245,7 +325,7 @@ impl RunRecord {
                 .filter(|k| {
                     !self
                         .rows
-                        .get(k)
+                        .get(*k)
                         .is_some_and(|r| r.command.is_some() && r.state.is_some())
                 })
                 .collect();
@@ -263,11 +343,21 @@ impl RunRecord {
         self.steps_in(0, u64::MAX)
     }
 
+    /// The number of decisions with all their parts (what [`Self::steps`] would hold).
+    pub fn step_count(&self) -> usize {
+        self.step_rows(0, u64::MAX).count()
+    }
+
     /// The decisions `from..to` that have all their parts.
     pub fn steps_in(&self, from: u64, to: u64) -> Vec<StepRow> {
+        self.step_rows(from, to).collect()
+    }
+
+    /// The decisions `from..to` that have all their parts, one at a time.
+    pub fn step_rows(&self, from: u64, to: u64) -> impl Iterator<Item = StepRow> + '_ {
         self.rows
-            .range(from..to)
-            .filter(|(k, _)| self.final_step.map_or(true, |f| **k < f))
+            .range(from, to)
+            .filter(|(k, _)| self.final_step.map_or(true, |f| *k < f))
             .filter_map(|(k, r)| {
                 let (action, chosen_by, request) = match r.command? {
                     Command::Act { action, chosen_by } => (Some(action), Some(chosen_by), None),
@@ -275,7 +365,7 @@ impl RunRecord {
                     Command::AskGuidance => (None, None, Some("ask_guidance")),
                 };
                 Some(StepRow {
-                    step: *k,
+                    step: k,
                     phase: r.phase?,
                     episode: r.episode,
                     state: r.state?,
@@ -292,6 +382,53 @@ impl RunRecord {
                     belief: r.belief.clone(),
                 })
             })
-            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sequence_gaps_are_found_whatever_the_order() {
+        let mut t = SeqTracker::default();
+        assert!(t.gaps().is_empty());
+        for q in [1, 2, 5, 3, 3, 8] {
+            t.see(q);
+        }
+        assert_eq!(t.gaps(), vec![4, 6, 7]);
+        for q in [7, 4, 6] {
+            t.see(q);
+        }
+        assert!(t.gaps().is_empty());
+        assert_eq!(t.count(), 9);
+        let mut late = SeqTracker::default();
+        late.see(2);
+        assert_eq!(late.gaps(), vec![1], "the first is missing");
+    }
+
+    #[test]
+    fn rows_are_dense_near_the_front_and_a_far_step_costs_one_entry() {
+        let mut rows = Rows::default();
+        rows.entry(2).episode = 2;
+        rows.entry(u64::MAX).episode = 9;
+        rows.entry(5000).episode = 5;
+        assert_eq!(
+            rows.dense.len(),
+            3,
+            "a far step does not grow the dense rows"
+        );
+        assert_eq!(rows.sparse.len(), 2);
+        // The dense rows reach the sparse one: it moves in, whatever it held.
+        for k in 3..=5000 {
+            rows.entry(k);
+        }
+        assert_eq!(rows.sparse.len(), 1);
+        assert_eq!(rows.get(5000).unwrap().episode, 5);
+        assert_eq!(rows.get(u64::MAX).unwrap().episode, 9);
+        let in_order: Vec<u64> = rows.range(0, u64::MAX).map(|(k, _)| k).collect();
+        assert_eq!(in_order.len(), 5001);
+        assert!(in_order.windows(2).all(|w| w[0] < w[1]));
+        assert_eq!(rows.range(4999, 5001).count(), 2);
     }
 }

@@ -7,46 +7,53 @@ use crate::assemble::RunRecord;
 use std::collections::HashSet;
 use tutelage_schemas::{Measures, Outcome, Phase};
 
-/// The measures of a finished session.
+/// The measures of a finished session, in one pass over its training actions.
 pub fn measures(record: &RunRecord) -> Option<Measures> {
     let (test_success, test_actions) = record.finished?;
-    let steps = record.steps();
-    let training: Vec<_> = steps
-        .iter()
+    let mut states = HashSet::new();
+    let (mut actions, mut failures, mut failures_before_goal, mut goals) = (0u32, 0, 0, 0);
+    let mut actions_to_goal = None;
+    for s in record
+        .step_rows(0, u64::MAX)
         .filter(|s| s.phase == Phase::Training && s.action.is_some())
-        .collect();
-    let states: HashSet<_> = training.iter().map(|s| s.state).collect();
-    let first_goal = training
-        .iter()
-        .position(|s| s.outcome == Some(Outcome::Goal));
-    let disaster = |s: &&&crate::StepRow| s.outcome == Some(Outcome::Disaster);
-    let quarter = (training.len() as u64).div_ceil(4);
-    let rewards: Vec<f64> = record
-        .feedback
-        .iter()
-        .filter(|f| {
-            record
-                .credited_step(f.source, f.seq)
-                .is_some_and(|k| k < quarter)
-        })
-        .filter_map(|f| f.reward)
-        .collect();
+    {
+        actions += 1;
+        states.insert(s.state);
+        match s.outcome {
+            Some(Outcome::Disaster) => {
+                failures += 1;
+                if actions_to_goal.is_none() {
+                    failures_before_goal += 1;
+                }
+            }
+            Some(Outcome::Goal) => {
+                goals += 1;
+                actions_to_goal.get_or_insert(actions);
+            }
+            _ => {}
+        }
+    }
+    let quarter = u64::from(actions).div_ceil(4);
+    let (mut rewards, mut positive) = (0usize, 0usize);
+    for f in &record.feedback {
+        let Some(r) = f.reward else { continue };
+        if record
+            .credited_step(f.source, f.seq)
+            .is_some_and(|k| k < quarter)
+        {
+            rewards += 1;
+            positive += usize::from(r > 0.0);
+        }
+    }
     Some(Measures {
         unique_states: states.len() as u32,
-        failures: training.iter().filter(disaster).count() as u32,
-        failures_before_goal: training[..first_goal.unwrap_or(training.len())]
-            .iter()
-            .filter(disaster)
-            .count() as u32,
-        actions_to_goal: first_goal.map(|i| i as u32 + 1),
-        actions: training.len() as u32,
-        goals: training
-            .iter()
-            .filter(|s| s.outcome == Some(Outcome::Goal))
-            .count() as u32,
+        failures,
+        failures_before_goal,
+        actions_to_goal,
+        actions,
+        goals,
         test_success,
         test_actions,
-        first_quarter_positive: (!rewards.is_empty())
-            .then(|| rewards.iter().filter(|r| **r > 0.0).count() as f64 / rewards.len() as f64),
+        first_quarter_positive: (rewards > 0).then(|| positive as f64 / rewards as f64),
     })
 }

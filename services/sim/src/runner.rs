@@ -78,7 +78,9 @@ pub fn play(spec: &RunSpec, hooks: Hooks<'_>) -> Result<RunResult, RunError> {
             reason: e.to_string(),
         })?,
         lockstep: spec.protocol.pacing == Pacing::Lockstep,
-        record: RunRecord::default(),
+        record: RunRecord::with_capacity(
+            (spec.protocol.max_training_actions + spec.protocol.max_test_actions) as usize + 2,
+        ),
         now: 0,
         due: VecDeque::new(),
         later: BTreeMap::new(),

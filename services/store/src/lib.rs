@@ -253,7 +253,7 @@ impl Store for SqliteStore {
                         .push_bind(s.action.map(|a| i64::from(a.0)))
                         .push_bind(action_name.clone())
                         .push_bind(s.chosen_by.map(|c| c.as_str()))
-                        .push_bind(s.strategy.clone())
+                        .push_bind(s.strategy.to_string())
                         .push_bind(s.next_state.map(|n| i64::from(n.0)))
                         .push_bind(s.outcome.map(outcome))
                         .push_bind(s.env_reward)

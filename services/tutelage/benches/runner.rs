@@ -22,7 +22,7 @@ fn main() {
         let t0 = Instant::now();
         let results = runner::run_all(&runs, 1, false).expect("runs");
         let secs = t0.elapsed().as_secs_f64();
-        let steps: usize = results.iter().map(|r| r.record.steps().len()).sum();
+        let steps: usize = results.iter().map(|r| r.record.step_count()).sum();
         let rate = steps as f64 / secs;
         best = best.max(rate);
         println!("runner/in-memory rep {rep}: {} sessions, {steps} steps in {secs:.3} s = {rate:.0} steps/s (1 thread)", runs.len());

@@ -61,7 +61,7 @@ impl Execute for Simulate {
         );
         let t0 = Instant::now();
         let results = runner::run_all(&runs, self.threads, true)?;
-        let steps: usize = results.iter().map(|r| r.record.steps().len()).sum();
+        let steps: usize = results.iter().map(|r| r.record.step_count()).sum();
         let secs = t0.elapsed().as_secs_f64();
         eprintln!(
             "  {steps} steps in {secs:.2} s ({:.0} steps/s)",
