@@ -20,6 +20,16 @@ pub enum Phase {
     Test,
 }
 
+impl Phase {
+    /// Its name in the database and on the teaching page.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::Training => "training",
+            Phase::Test => "test",
+        }
+    }
+}
+
 /// How an action ended, from the environment's point of view.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Outcome {

@@ -166,14 +166,14 @@ pub async fn steps(db: &mut SqliteConnection, run: &str) -> Vec<StepTuple> {
 
 /// The in-memory runner's step rows in the same shape.
 pub fn memory_steps(record: &tutelage_recorder::RunRecord) -> Vec<StepTuple> {
-    use tutelage_store::{outcome, phase};
+    use tutelage_store::outcome;
     record
         .steps()
         .into_iter()
         .map(|s| {
             (
                 s.step as i64,
-                phase(s.phase).to_owned(),
+                s.phase.as_str().to_owned(),
                 i64::from(s.episode),
                 i64::from(s.state.0),
                 s.action.map(|a| i64::from(a.0)),

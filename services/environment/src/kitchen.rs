@@ -48,7 +48,12 @@ pub const SPOON: usize = 3;
 pub const TRAY: usize = 4;
 pub const OBJECTS: [&str; 5] = ["flour", "eggs", "bowl", "spoon", "tray"];
 const LOCS: [Loc; 3] = [Loc::Shelf, Loc::Table, Loc::Oven];
-const LOC_NAMES: [&str; 3] = ["shelf", "table", "oven"];
+/// The locations' names, by index (`Loc as usize`).
+pub const LOC_NAMES: [&str; 3] = ["shelf", "table", "oven"];
+/// What the bowl holds, by its state.
+pub const BOWL_CONTENTS: [&str; 5] = ["empty", "flour", "eggs", "flour and eggs", "batter"];
+/// What the tray holds, by its state.
+pub const TRAY_CONTENTS: [&str; 3] = ["empty", "batter", "a baked cake"];
 
 /// The kitchen's state variables.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -328,8 +333,8 @@ impl KitchenState {
                 }
             );
         }
-        let bowl = ["empty", "flour", "eggs", "flour and eggs", "batter"][self.bowl as usize];
-        let tray = ["empty", "batter", "a baked cake"][self.tray as usize];
+        let bowl = BOWL_CONTENTS[self.bowl as usize];
+        let tray = TRAY_CONTENTS[self.tray as usize];
         out + &format!(" bowl: {bowl}; tray: {tray}.")
     }
 }

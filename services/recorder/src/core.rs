@@ -90,6 +90,9 @@ struct Live {
 pub struct RecorderCore {
     live: HashMap<RunId, Live>,
     done: HashMap<RunId, RunStatus>,
+    /// Runs finished here whose rows the store has not yet confirmed committed: still
+    /// `running` to whoever asks (so "complete" always means "in the database").
+    uncommitted: HashSet<RunId>,
     experiments: HashSet<String>,
 }
 
@@ -104,6 +107,7 @@ impl RecorderCore {
         RecorderCore {
             live: HashMap::new(),
             done: HashMap::new(),
+            uncommitted: HashSet::new(),
             experiments: HashSet::new(),
         }
     }
@@ -314,12 +318,27 @@ impl RecorderCore {
         }
         for s in &statuses {
             self.done.insert(s.run.clone(), s.clone());
+            self.uncommitted.insert(s.run.clone());
         }
         (rows, statuses)
     }
 
+    /// The store has committed everything up to and including `run`'s final status.
+    pub fn committed(&mut self, run: &RunId) {
+        self.uncommitted.remove(run);
+    }
+
+    /// What this recorder knows of `run`: a finished run is `running` until its rows are
+    /// committed ([`Self::committed`]).
     pub fn status(&self, run: &RunId) -> RunStatus {
         if let Some(s) = self.done.get(run) {
+            if self.uncommitted.contains(run) {
+                return RunStatus {
+                    run: run.clone(),
+                    state: RunState::Running,
+                    steps: s.steps,
+                };
+            }
             return s.clone();
         }
         match self.live.get(run) {
@@ -481,6 +500,9 @@ mod tests {
                 ..
             }
         )));
+        // Told as it is only once its rows are in the database.
+        assert_eq!(core.status(&spec.run).state, RunState::Running);
+        core.committed(&spec.run);
         assert!(matches!(core.status(&spec.run).state, RunState::Gap { .. }));
     }
 

@@ -10,7 +10,7 @@ use sqlx::{ConnectOptions, Connection, QueryBuilder, Sqlite, SqliteConnection};
 use std::future::Future;
 use std::path::Path;
 use tutelage_recorder::Row;
-use tutelage_schemas::{FeedbackSource, Outcome, Pacing, Phase, RunState};
+use tutelage_schemas::{FeedbackSource, Outcome, Pacing, RunState};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -112,13 +112,6 @@ fn shaped<T>(mut rows: &[T]) -> impl Iterator<Item = &[T]> {
 
 pub struct SqliteStore {
     conn: SqliteConnection,
-}
-
-pub fn phase(p: Phase) -> &'static str {
-    match p {
-        Phase::Training => "training",
-        Phase::Test => "test",
-    }
 }
 
 pub fn outcome(o: Outcome) -> &'static str {
@@ -247,7 +240,7 @@ impl Store for SqliteStore {
                     let Row::Step { run, step: s, action_name } = r else { unreachable!() };
                     b.push_bind(run.to_string())
                         .push_bind(s.step as i64)
-                        .push_bind(phase(s.phase))
+                        .push_bind(s.phase.as_str())
                         .push_bind(i64::from(s.episode))
                         .push_bind(i64::from(s.state.0))
                         .push_bind(s.action.map(|a| i64::from(a.0)))
@@ -275,7 +268,7 @@ impl Store for SqliteStore {
                     };
                     b.push_bind(run.to_string())
                         .push_bind(i64::from(*episode))
-                        .push_bind(phase(*p))
+                        .push_bind(p.as_str())
                         .push_bind(o.clone())
                         .push_bind(*first_step as i64)
                         .push_bind(*last_step as i64)

@@ -211,7 +211,7 @@ impl Gateway {
         self.bus
             .put(&keys::run(&f.run, Topic::Feedback), &f)
             .map_err(|e| (StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
-        view.lock().unwrap().sent(&f);
+        view.lock().unwrap().count_sent();
         Ok(())
     }
 

@@ -3,10 +3,12 @@
 
 use serde_json::{json, Value};
 use std::sync::Arc;
-use tutelage_environment::kitchen::{KitchenState, Place, OBJECTS};
+use tutelage_environment::kitchen::{
+    KitchenState, Place, BOWL_CONTENTS, LOC_NAMES, OBJECTS, TRAY_CONTENTS,
+};
 use tutelage_environment::{make_model, Model};
 use tutelage_schemas::spec::{ParamError, PluginSpec};
-use tutelage_schemas::{Feedback, Observation, Outcome, Phase, RunId, SessionStatus};
+use tutelage_schemas::{Observation, Outcome, RunId, SessionStatus};
 
 pub struct RunView {
     pub run: RunId,
@@ -19,8 +21,6 @@ pub struct RunView {
     sent: u64,
     updated_us: u64,
 }
-
-const STATIONS: [&str; 3] = ["shelf", "table", "oven"];
 
 impl RunView {
     pub fn new(run: RunId, environment: &PluginSpec) -> Result<Self, ParamError> {
@@ -65,7 +65,8 @@ impl RunView {
         self.updated_us = tutelage_bus::now_us();
     }
 
-    pub fn sent(&mut self, _f: &Feedback) {
+    /// Counts a feedback message this gateway sent for the run.
+    pub fn count_sent(&mut self) {
         self.sent += 1;
     }
 
@@ -75,7 +76,7 @@ impl RunView {
         };
         let k = KitchenState::decode(o.state);
         let place = |p: Place| match p {
-            Place::At(l) => STATIONS[l as usize],
+            Place::At(l) => LOC_NAMES[l as usize],
             Place::Held => "held",
         };
         let objects: serde_json::Map<String, Value> = OBJECTS
@@ -93,15 +94,15 @@ impl RunView {
             ),
             SessionStatus::Running => (false, Value::Null),
         };
-        let bowl = ["empty", "flour", "eggs", "flour and eggs", "batter"][k.bowl as usize];
-        let tray = ["empty", "batter", "a baked cake"][k.tray as usize];
+        let bowl = BOWL_CONTENTS[k.bowl as usize];
+        let tray = TRAY_CONTENTS[k.tray as usize];
         json!({
             "run": self.run.as_str(),
             "started": true,
             "step": o.step,
-            "phase": if o.phase == Phase::Training { "training" } else { "test" },
+            "phase": o.phase.as_str(),
             "episode": o.episode,
-            "agent": STATIONS[k.agent as usize],
+            "agent": LOC_NAMES[k.agent as usize],
             "held": k.held().map(|h| OBJECTS[h]),
             "objects": objects,
             "object_names": OBJECTS,

@@ -159,8 +159,6 @@ pub async fn run(
         let (rows_tx, rows_rx) = mpsc::unbounded_channel::<ToWrite>();
         let (committed_tx, mut committed) = mpsc::unbounded_channel();
         let writer = tokio::spawn(writer(store, rows_rx, bus.clone(), committed_tx));
-        // Runs the core has finished whose rows are not yet all committed: "running" to a query.
-        let mut finishing: HashMap<RunId, u64> = HashMap::new();
         let (tx, mut inbound) = mpsc::unbounded_channel();
         let _control = bus.subscribe_into(&keys::all_runs(Topic::Control), tx.clone()).await?;
         let _logs = bus.subscribe_into(&keys::all_runs(Topic::Log), tx.clone()).await?;
@@ -195,23 +193,19 @@ pub async fn run(
                     for s in &statuses {
                         r.runs.finish(&s.run);
                         r.people.remove(&s.run);
-                        finishing.insert(s.run.clone(), s.steps);
                     }
                     if !rows.is_empty() || !statuses.is_empty() {
                         let _ = rows_tx.send(ToWrite { rows, statuses });
                     }
                 }
                 Some(run) = committed.recv() => {
-                    finishing.remove(&run);
+                    r.core.committed(&run);
                     // Its status is out: the run's publishers and followed keys go.
                     bus.end_run(&run)?;
                 }
                 Some(q) = queries.recv() => {
                     let key = q.key_expr().as_str().to_owned();
-                    let status = keys::parse_status_query(&key).and_then(|run| RunId::new(run).ok()).map(|run| match finishing.get(&run) {
-                        Some(&steps) => RunStatus { run, state: RunState::Running, steps },
-                        None => r.core.status(&run),
-                    });
+                    let status = keys::parse_status_query(&key).and_then(|run| RunId::new(run).ok()).map(|run| r.core.status(&run));
                     if let Some(s) = status {
                         let _ = q.reply(key, codec::encode(&s)).await;
                     }
