@@ -15,7 +15,7 @@ use tutelage_bus::{Bus, BusError, Raw};
 use tutelage_environment::EnvironmentCore;
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Control, ControlMsg, Decision, Ready, RunId, Service, SessionStatus};
+use tutelage_schemas::{Decision, Ready, RunId, Service, SessionStatus};
 
 /// What the callback and the task share.
 #[derive(Default)]
@@ -53,10 +53,9 @@ pub async fn run(
             tokio::select! {
                 _ = &mut stop => break,
                 Some(raw) = control.recv() => {
-                    let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
-                    let Control::Start { spec, assignment } = msg.control else { continue };
                     let mut st = state.lock().unwrap();
-                    if !st.runs.start(&spec.run, &assignment, Service::Environment, &bus.instance) {
+                    let Some((spec, mine)) = st.runs.take_start(&bus, &raw, Service::Environment) else { continue };
+                    if !mine {
                         st.early.remove(&spec.run);
                         continue;
                     }
@@ -93,11 +92,8 @@ pub async fn run(
         // Nothing is published after the last log: the callbacks stop, and the one under way
         // finishes before the lock is taken.
         drop(_d);
-        let st = state.lock().unwrap();
-        info!(live = st.live.len(), "stopping");
-        bus.flush_logs()?;
-        bus.report();
-        Ok(())
+        let live = state.lock().unwrap().live.len();
+        super::stop(&bus, live)
     }
     .instrument(span)
     .await

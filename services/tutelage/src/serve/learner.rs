@@ -17,7 +17,7 @@ use tutelage_bus::{now_us, Bus, BusError, Raw};
 use tutelage_learner::{LearnerSession, Output};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Control, ControlMsg, Observation, Ready, RunId, Service};
+use tutelage_schemas::{Control, ControlMsg, Observation, RunId, Service};
 
 struct Live {
     session: LearnerSession,
@@ -91,8 +91,7 @@ pub async fn run(
                                             experiment: spec.experiment.clone(),
                                             condition: spec.condition.clone(),
                                         });
-                                        let ready = Ready { run: spec.run.clone(), service: Service::Learner, instance: bus.instance.clone() };
-                                        bus.put(&keys::run(&spec.run, Topic::Ready), &ready)?;
+                                        super::say_ready(&bus, &spec.run, Service::Learner)?;
                                     }
                                     Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                                 }
@@ -140,11 +139,8 @@ pub async fn run(
         // Nothing is published after the last log: the callbacks stop, and the one under way
         // finishes before the lock is taken.
         drop(steps);
-        let st = state.lock().unwrap();
-        info!(live = st.live.len(), "stopping");
-        bus.flush_logs()?;
-        bus.report();
-        Ok(())
+        let live = state.lock().unwrap().live.len();
+        super::stop(&bus, live)
     }
     .instrument(span)
     .await

@@ -18,8 +18,11 @@ pub mod recorder;
 pub mod teacher;
 
 use std::collections::{HashMap, HashSet};
+use tracing::info;
+use tutelage_bus::{Bus, BusError, Raw};
+use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Assignment, RunId, Service};
+use tutelage_schemas::{Assignment, Control, ControlMsg, Ready, RunId, RunSpec, Service};
 
 /// The runs an instance has heard of: its own, and those assigned to other instances.
 #[derive(Default)]
@@ -72,13 +75,7 @@ impl Runs {
 
     /// Whether a message about `run` is for this instance (it is among `live`, the runs it
     /// plays); a message for a run nobody started is rejected (counted and logged) on the way.
-    pub fn admit<V>(
-        &self,
-        bus: &tutelage_bus::Bus,
-        key: &str,
-        run: &RunId,
-        live: &HashMap<RunId, V>,
-    ) -> bool {
+    pub fn admit<V>(&self, bus: &Bus, key: &str, run: &RunId, live: &HashMap<RunId, V>) -> bool {
         match self.whose(run, live.contains_key(run)) {
             Whose::Mine => true,
             Whose::NotMine => false,
@@ -97,6 +94,43 @@ impl Runs {
         } else {
             Whose::Unknown
         }
+    }
+}
+
+/// Tells the run's environment that this instance has subscribed to the run's keys.
+pub fn say_ready(bus: &Bus, run: &RunId, service: Service) -> Result<(), BusError> {
+    let ready = Ready {
+        run: run.clone(),
+        service,
+        instance: bus.instance.clone(),
+    };
+    bus.put(&keys::run(run, Topic::Ready), &ready)
+}
+
+/// The end of a service's life, once its step callbacks are gone: its last log batches go
+/// to the recorder and its count of refused messages to its log.
+pub fn stop(bus: &Bus, live: usize) -> Result<(), BusError> {
+    info!(live, "stopping");
+    bus.flush_logs()?;
+    bus.report();
+    Ok(())
+}
+
+impl Runs {
+    /// A control message that starts a run: its spec, and whether this instance plays it
+    /// (recorded either way). `None` for anything else (a refused message is counted).
+    pub fn take_start(
+        &mut self,
+        bus: &Bus,
+        raw: &Raw,
+        service: Service,
+    ) -> Option<(RunSpec, bool)> {
+        let msg = bus.decode::<ControlMsg>(raw)?;
+        let Control::Start { spec, assignment } = msg.control else {
+            return None;
+        };
+        let mine = self.start(&spec.run, &assignment, service, &bus.instance);
+        Some((spec, mine))
     }
 }
 

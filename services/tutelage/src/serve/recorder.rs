@@ -24,9 +24,7 @@ use tutelage_bus::{now_us, Bus, BusError, Raw};
 use tutelage_recorder::{RecorderCore, Row};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{
-    codec, Control, ControlMsg, LogBatch, Ready, RunId, RunState, RunStatus, Service,
-};
+use tutelage_schemas::{codec, Control, ControlMsg, LogBatch, RunId, RunState, RunStatus, Service};
 use tutelage_store::{SqliteStore, Store, StoreError};
 
 #[derive(Debug, thiserror::Error)]
@@ -278,12 +276,7 @@ impl Recorder {
                                 .filter(|s| *s != Service::Recorder)
                                 .collect();
                             self.core.expect_logs(&spec.run, &logs);
-                            let ready = Ready {
-                                run: spec.run.clone(),
-                                service: Service::Recorder,
-                                instance: bus.instance.clone(),
-                            };
-                            bus.put(&keys::run(&spec.run, Topic::Ready), &ready)?;
+                            super::say_ready(bus, &spec.run, Service::Recorder)?;
                         }
                         Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                     }

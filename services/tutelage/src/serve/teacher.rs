@@ -11,9 +11,7 @@ use tracing::{error, info, info_span, Instrument};
 use tutelage_bus::{Bus, BusError, Raw};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{
-    Control, ControlMsg, Observation, Pacing, Ready, RunId, Service, SessionStatus,
-};
+use tutelage_schemas::{Observation, Pacing, RunId, Service, SessionStatus};
 use tutelage_teacher::TeacherCore;
 
 /// What the callback and the task share.
@@ -49,18 +47,13 @@ pub async fn run(
             tokio::select! {
                 _ = &mut stop => break,
                 Some(raw) = control.recv() => {
-                    let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
-                    let Control::Start { spec, assignment } = msg.control else { continue };
                     let mut st = state.lock().unwrap();
-                    if !st.runs.start(&spec.run, &assignment, Service::Teacher, &bus.instance) {
-                        continue;
-                    }
+                    let Some((spec, true)) = st.runs.take_start(&bus, &raw, Service::Teacher) else { continue };
                     match TeacherCore::new(&spec) {
                         Ok(core) => {
                             bus.follow(&spec.run, &[Topic::Obs])?;
                             st.live.insert(spec.run.clone(), (core, spec.protocol.pacing));
-                            let ready = Ready { run: spec.run.clone(), service: Service::Teacher, instance: bus.instance.clone() };
-                            bus.put(&keys::run(&spec.run, Topic::Ready), &ready)?;
+                            super::say_ready(&bus, &spec.run, Service::Teacher)?;
                         }
                         Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                     }
@@ -70,11 +63,8 @@ pub async fn run(
         // Nothing is published after the last log: the callbacks stop, and the one under way
         // finishes before the lock is taken.
         drop(_o);
-        let st = state.lock().unwrap();
-        info!(live = st.live.len(), "stopping");
-        bus.flush_logs()?;
-        bus.report();
-        Ok(())
+        let live = state.lock().unwrap().live.len();
+        super::stop(&bus, live)
     }
     .instrument(span)
     .await
