@@ -86,7 +86,7 @@ impl Agent for QLearner {
         let training = obs.transition.filter(|t| t.phase == Phase::Training);
         let latest = training.map(|_| obs.step - 1);
         let mut credits = Vec::new();
-        let mut teacher = 0.0;
+        let mut teacher: Option<f64> = None;
         for f in feedback {
             let Some(r) = f.feedback.reward else { continue };
             if self.recent.is_empty() {
@@ -96,9 +96,13 @@ impl Agent for QLearner {
                 .credit
                 .assign(f.received_us, self.recent.make_contiguous());
             if Some(step) == latest {
-                teacher += r;
+                teacher = Some(teacher.unwrap_or(0.0) + r);
             } else if let Some((_, u)) = self.transitions.iter().find(|(k, _)| *k == step) {
-                let u = Update { reward: r, ..*u };
+                let u = Update {
+                    reward: r,
+                    teacher_reward: Some(r),
+                    ..*u
+                };
                 self.strategy.update(&mut self.q, &u, &self.params);
             } else {
                 continue;
@@ -112,7 +116,7 @@ impl Agent for QLearner {
         }
         let mut credited = None;
         if let (Some(t), Some(k)) = (training, latest) {
-            let reward = (t.env_reward + teacher).clamp(-1.0, 1.0);
+            let reward = (t.env_reward + teacher.unwrap_or(0.0)).clamp(-1.0, 1.0);
             if !t.outcome.ends_episode() {
                 self.q.ensure(obs.state, &obs.actions);
             }
@@ -120,11 +124,17 @@ impl Agent for QLearner {
                 from: t.from,
                 action: t.action,
                 reward,
+                teacher_reward: teacher,
                 to: t.to,
                 terminal: t.outcome.terminated(),
             };
             self.strategy.update(&mut self.q, &u, &self.params);
-            self.transitions.push_back((k, Update { reward: 0.0, ..u }));
+            let stored = Update {
+                reward: 0.0,
+                teacher_reward: None,
+                ..u
+            };
+            self.transitions.push_back((k, stored));
             if self.transitions.len() > HISTORY {
                 self.transitions.pop_front();
             }

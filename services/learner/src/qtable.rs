@@ -45,8 +45,11 @@ impl QParams {
 pub struct Update {
     pub from: StateIndex,
     pub action: ActionId,
-    /// The total reward credited to the action.
+    /// The total reward credited to the action (environment and teacher, clamped to [−1, 1]).
     pub reward: f64,
+    /// The teacher's part of it, before clamping (`None`: the teacher gave no reward for this
+    /// action), for strategies that learn from the teacher apart from the environment.
+    pub teacher_reward: Option<f64>,
     pub to: StateIndex,
     /// The action ended in a terminal state: nothing to bootstrap from.
     pub terminal: bool,
@@ -188,6 +191,7 @@ mod tests {
                 from: S,
                 action: A,
                 reward: 0.5,
+                teacher_reward: Some(0.5),
                 to: T,
                 terminal: false,
             },
@@ -200,6 +204,7 @@ mod tests {
                 from: S,
                 action: A,
                 reward: -1.0,
+                teacher_reward: None,
                 to: T,
                 terminal: true,
             },
