@@ -3,7 +3,8 @@
 //! A mistaken file is refused before anything runs, with the line and the reason: syntax and
 //! shape errors come from the TOML parser with its position; semantic errors (an empty range,
 //! a duplicate condition, a plugin that refuses its parameters) carry the line of the table
-//! or key they are about. `docs/experiments.md` describes the format.
+//! or key they are about. The README's "Experiment files" describes the format, and
+//! `deploy/experiments/table1.toml` is the reference.
 
 use crate::spec::{Pacing, Params, PluginSpec, SessionProtocol};
 use serde::Deserialize;

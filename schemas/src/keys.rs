@@ -14,13 +14,15 @@ pub const ROOT: &str = "tutelage";
 pub enum Topic {
     /// Environment → everyone: [`crate::Observation`].
     Obs,
-    /// Teacher (simulated or human) → learner, recorder: [`crate::Feedback`].
+    /// Teacher (simulated or human) → learner: [`crate::Feedback`]. The recorder subscribes
+    /// to it only for a person's run; a simulated teacher's feedback reaches it in the log.
     Feedback,
-    /// Learner → environment, recorder: [`crate::Decision`].
+    /// Learner → environment: [`crate::Decision`] (the recorder has it from the log).
     Decision,
     /// Submitter → services: [`crate::ControlMsg`].
     Control,
-    /// Learner → recorder: [`crate::StrategyChanged`].
+    /// Learner → anyone watching a run: [`crate::StrategyChanged`] (the recorder has it from
+    /// the log).
     Event,
     /// Services → environment: [`crate::Ready`].
     Ready,

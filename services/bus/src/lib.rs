@@ -141,8 +141,9 @@ pub const LOG_PERIOD: Duration = Duration::from_millis(5);
 const LOG_CHUNK: usize = 256;
 
 impl Bus {
-    /// Opens a session named `service`. The four services (named as [`Service::as_str`])
-    /// also keep a log of what they publish and send it to the recorder every [`LOG_PERIOD`].
+    /// Opens a session named `service`. The environment, the learner and the teacher (named
+    /// as [`Service::as_str`]) also keep a log of what they publish and send it to the
+    /// recorder every [`LOG_PERIOD`]; the recorder keeps none.
     pub async fn open(opts: &BusConfig, service: &'static str) -> Result<Bus, BusError> {
         let session = open_session(opts).await?;
         let instance = format!("{service}-{}", session.zid());

@@ -1,6 +1,9 @@
-//! The `tutelage` binary's library: the command line, experiment planning, the in-memory
-//! runner and the reports. The service cores live in their own crates; this crate wires
-//! them together.
+//! The `tutelage` binary's library: what joins the crates to the world. The command line
+//! (`cli/`), the four services' adapters over the bus (`serve/`), the web gateway for people
+//! (`gateway/`), starting services and submitting experiments (`up`, `submit`, `process`),
+//! in-memory runs written to SQLite (`record`) and the benchmarks that start processes
+//! (`bench`). The cores, the simulation, the store, the analysis and the bus are crates of
+//! their own (ARCHITECTURE.md).
 
 pub mod bench;
 pub mod cli;
