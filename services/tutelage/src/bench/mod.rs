@@ -1,0 +1,136 @@
+//! `tutelage bench …`: benchmarks that start real processes and print their figures.
+//!
+//! - `bench bus`: rounds of a bare Zenoh ping-pong between two processes (the transport's
+//!   limit), a bare relay of a step's message pattern across four processes (no work), and one
+//!   lockstep run across the four service processes; then the same run in memory. The
+//!   ping-pong and the relay answer in Zenoh's callbacks, as the services answer a step's
+//!   messages, so that the baseline is the transport's tightest. Beside each
+//!   time it prints the CPU the `tutelage` processes used per step: on two cores a thread
+//!   woken for a message waits for a core, so CPU saved is latency saved, and CPU is far less
+//!   disturbed than wall time by what else the machine runs.
+//! - `bench recorder`: the recorder fed the log batches of 64 concurrent sessions as fast as the
+//!   bus takes them, against a plain multi-row `INSERT` into SQLite measured in the same run.
+//!
+//! Nothing here asserts: the machines are noisy, so the figures are printed for a person.
+//!
+//! One file a benchmark: `transport.rs` (the ping-pong and the bare relay), `bus.rs`
+//! (`bench bus`), `recorder.rs` (`bench recorder`), `compare.rs` (`bench compare`); what they
+//! share is here.
+
+mod bus;
+mod compare;
+mod recorder;
+mod transport;
+
+pub use bus::bus;
+pub use compare::compare;
+pub use recorder::recorder;
+pub use transport::{pong, relay, RelayRole};
+
+use crate::process::exe;
+use crate::up::Services;
+use anyhow::{Context, Result};
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::process::Command;
+use tokio::sync::Notify;
+use tutelage_bus::{free_loopback_endpoint, Bus, BusConfig};
+use tutelage_schemas::keys::{self, Topic};
+use tutelage_schemas::{RunSpec, RunState, RunStatus, Service};
+use tutelage_sim::plan;
+use tutelage_sim::runner::run_session;
+
+fn bench_experiment(name: &str, teachers: u32, actions: u32) -> String {
+    format!(
+        "name = \"{name}\"\nseed = 3\nteachers = {teachers}\n[environment]\nname = \"kitchen\"\n[teacher]\nmodel = \"oracle\"\n\
+         population = {{ goals_to_finish = [1000000, 1000000] }}\n[session]\nmax_training_actions = {actions}\nmax_test_actions = 20\n\
+         [[condition]]\nname = \"undo\"\nstrategy = \"undo\"\n"
+    )
+}
+async fn token(bus: &Bus, key: String) -> Result<zenoh::liveliness::LivelinessToken> {
+    bus.session
+        .liveliness()
+        .declare_token(key)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+/// A bus that listens on a free loopback port (returned too), for the children to connect to.
+async fn hub_bus(name: &'static str) -> Result<(Bus, String)> {
+    let hub = free_loopback_endpoint()?;
+    let bus = Bus::open(
+        &BusConfig {
+            listen: vec![hub.clone()],
+            ..Default::default()
+        },
+        name,
+    )
+    .await?;
+    Ok((bus, hub))
+}
+
+/// Waits until `n` liveliness tokens match `key`: the children are up.
+async fn wait_tokens(bus: &Bus, key: &str, n: usize) -> Result<()> {
+    let t0 = Instant::now();
+    loop {
+        let r = bus
+            .session
+            .liveliness()
+            .get(key)
+            .timeout(Duration::from_millis(300))
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let mut seen = 0;
+        while r.recv_async().await.is_ok() {
+            seen += 1;
+        }
+        if seen >= n {
+            return Ok(());
+        }
+        anyhow::ensure!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the benchmark's processes did not come up ({key})"
+        );
+    }
+}
+/// CPU time (ns) used so far by every thread of every `tutelage` process, from the
+/// scheduler's own accounting (`/proc/PID/task/TID/schedstat`); 0 where there is no `/proc`.
+fn cpu_ns() -> u64 {
+    let Ok(procs) = std::fs::read_dir("/proc") else {
+        return 0;
+    };
+    let mut total = 0;
+    for p in procs.flatten() {
+        let comm = std::fs::read_to_string(p.path().join("comm")).unwrap_or_default();
+        if comm.trim() != "tutelage" {
+            continue;
+        }
+        let Ok(tasks) = std::fs::read_dir(p.path().join("task")) else {
+            continue;
+        };
+        for t in tasks.flatten() {
+            let stat = std::fs::read_to_string(t.path().join("schedstat")).unwrap_or_default();
+            total += stat
+                .split_whitespace()
+                .next()
+                .and_then(|ns| ns.parse::<u64>().ok())
+                .unwrap_or(0);
+        }
+    }
+    total
+}
+
+/// Runs `f` and returns its result with the CPU (µs) all `tutelage` processes used meanwhile.
+async fn with_cpu<T>(f: impl std::future::Future<Output = Result<T>>) -> Result<(T, f64)> {
+    let before = cpu_ns();
+    let out = f.await?;
+    Ok((out, cpu_ns().saturating_sub(before) as f64 / 1e3))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
