@@ -419,3 +419,76 @@ async fn a_real_time_run_across_processes_equals_the_same_run_on_the_virtual_clo
         "no reward was credited to an older action"
     );
 }
+
+/// The four adapters need no process of their own: started as tasks of one process on four
+/// Zenoh sessions, each with a stop signal of its own, they play an experiment into a real
+/// SQLite file that equals the in-memory record, and each returns cleanly when told to stop.
+#[tokio::test(flavor = "multi_thread")]
+async fn the_four_adapters_in_one_process_record_the_runs_and_stop_when_told() {
+    use tutelage::serve;
+    use tutelage_bus::{Bus, BusConfig};
+    let dir = scratch("in-process");
+    let db = dir.join("one.db");
+    let text = small_experiment("one", 2, "");
+    let (_, runs) = plan::load(&text).unwrap();
+    // Each listens on a port of its own and connects to every one before it, as `up` does.
+    let mut earlier: Vec<String> = Vec::new();
+    let mut open = |name: &'static str| {
+        let listen = free_endpoint();
+        let config = BusConfig {
+            listen: vec![listen.clone()],
+            connect: earlier.clone(),
+            ..Default::default()
+        };
+        earlier.push(listen);
+        async move { Bus::open(&config, name).await.unwrap() }
+    };
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let signal = || {
+        let mut rx = stopped.clone();
+        async move {
+            let _ = rx.wait_for(|s| *s).await;
+        }
+    };
+    // The recorder's future is not `Send` (it holds its store across awaits): it gets a thread
+    // of its own, on the same runtime.
+    let (bus, rt, stop_recorder) = (
+        open("recorder").await,
+        tokio::runtime::Handle::current(),
+        signal(),
+    );
+    let db_path = db.clone();
+    let recorder = tokio::task::spawn_blocking(move || {
+        rt.block_on(serve::recorder::run(bus, db_path, stop_recorder))
+    });
+    let environment = tokio::spawn(serve::environment::run(open("environment").await, signal()));
+    let teacher = tokio::spawn(serve::teacher::run(open("teacher").await, signal()));
+    let learner = tokio::spawn(serve::learner::run(open("learner").await, signal()));
+    let submitter = open("experiment").await;
+    tutelage::submit::wait_for_instances(&submitter, Duration::from_secs(20))
+        .await
+        .unwrap();
+    let results = tutelage::submit::run_all(&submitter, &runs, 4, false, Duration::from_secs(60))
+        .await
+        .unwrap();
+    assert_eq!(results.len(), runs.len());
+    let mut conn = open_db(&db).await;
+    for spec in &runs {
+        assert_recorded_as_in_memory(&mut conn, spec).await;
+    }
+    stop.send(true).unwrap();
+    for (name, task) in [
+        ("environment", environment),
+        ("teacher", teacher),
+        ("learner", learner),
+    ] {
+        let done = tokio::time::timeout(Duration::from_secs(20), task)
+            .await
+            .unwrap_or_else(|_| panic!("the {name} did not stop"));
+        assert!(done.unwrap().is_ok(), "the {name} failed");
+    }
+    let done = tokio::time::timeout(Duration::from_secs(20), recorder)
+        .await
+        .expect("the recorder did not stop");
+    assert!(done.unwrap().is_ok(), "the recorder failed");
+}
