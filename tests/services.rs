@@ -232,9 +232,22 @@ strategy = "symmetric"
     assert!(set.wait(Duration::from_secs(30)).success(), "{}", set.log());
     let ok = exp.wait(Duration::from_secs(180)).success();
     assert!(ok, "{}\n{}", exp.log(), up.log());
+    // A change for a run that is over, or that nobody started, is refused: nothing is sent.
+    let (_, runs) = plan::load(text).unwrap();
+    for (run, why) in [
+        (runs[0].run.as_str(), "it is over and recorded"),
+        ("swap.undo.t999.r0", "no recorder on the bus knows it"),
+    ] {
+        let mut late = Proc::start(&["strategy", "set", "--run", run, "undo", "--connect", &hub]);
+        assert!(
+            !late.wait(Duration::from_secs(30)).success(),
+            "{}",
+            late.log()
+        );
+        assert!(late.log().contains(why), "{}", late.log());
+    }
     up.terminate();
 
-    let (_, runs) = plan::load(text).unwrap();
     let mut conn = open_db(&db).await;
     let changes: Vec<(String, i64, String, String)> = sqlx::query_as(
         "SELECT run_id, step, from_strategy, to_strategy FROM strategy_changes ORDER BY run_id",

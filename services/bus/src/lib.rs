@@ -447,6 +447,28 @@ pub async fn discover(
     Ok(found)
 }
 
+/// What the recorders on the bus say of `run` (their status queryable): the most telling of
+/// their answers (`Unknown` when none knows it, or none answers within `wait`).
+pub async fn run_status(
+    session: &Session,
+    run: &RunId,
+    wait: Duration,
+) -> Result<tutelage_schemas::RunState, BusError> {
+    use tutelage_schemas::{RunState, RunStatus};
+    let replies = session.get(keys::status_query(run)).timeout(wait).await?;
+    let mut best = RunState::Unknown;
+    while let Ok(reply) = replies.recv_async().await {
+        let Ok(sample) = reply.result() else { continue };
+        let Ok(status) = codec::decode::<RunStatus>(&sample.payload().to_bytes()) else {
+            continue;
+        };
+        if status.run == *run && status.state != RunState::Unknown {
+            best = status.state;
+        }
+    }
+    Ok(best)
+}
+
 /// Microseconds since the Unix epoch.
 pub fn now_us() -> u64 {
     std::time::SystemTime::now()

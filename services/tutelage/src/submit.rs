@@ -22,6 +22,10 @@ pub enum SubmitError {
     Stalled { secs: u64, runs: String },
     #[error("{0} runs finished with sequence gaps (see the recorder's log): {1}")]
     Gaps(usize, String),
+    #[error("run {run} is not playing ({why}); nothing was sent")]
+    NotPlaying { run: RunId, why: String },
+    #[error("{0:?} is not a valid experiment or condition name")]
+    BadName(String),
 }
 
 /// The live instances of each service, from their liveliness tokens.
@@ -157,17 +161,30 @@ pub async fn set_strategy(
     strategy: tutelage_schemas::PluginSpec,
 ) -> Result<(), SubmitError> {
     let (key, run) = match &target {
-        StrategyTarget::Run(r) => (keys::run(r, Topic::Control), r.clone()),
+        StrategyTarget::Run(r) => {
+            // A change for a run that is not playing would be heard by nobody.
+            let why =
+                match tutelage_bus::run_status(&bus.session, r, Duration::from_secs(2)).await? {
+                    RunState::Running => None,
+                    RunState::Unknown => Some("no recorder on the bus knows it".to_owned()),
+                    RunState::Complete { .. } => Some("it is over and recorded".to_owned()),
+                    RunState::Gap { missing } => Some(format!("it is over, with a gap: {missing}")),
+                };
+            if let Some(why) = why {
+                return Err(SubmitError::NotPlaying {
+                    run: r.clone(),
+                    why,
+                });
+            }
+            (keys::run(r, Topic::Control), r.clone())
+        }
         StrategyTarget::Condition {
             experiment,
             condition,
         } => (
             keys::condition_control(experiment, condition),
-            RunId::new(format!("{experiment}.{condition}")).map_err(|e| BusError::Config {
-                key: "run".into(),
-                value: e.0,
-                error: "not a valid name".into(),
-            })?,
+            RunId::new(format!("{experiment}.{condition}"))
+                .map_err(|e| SubmitError::BadName(e.0))?,
         ),
     };
     let msg = ControlMsg {
