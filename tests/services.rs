@@ -505,3 +505,85 @@ async fn the_four_adapters_in_one_process_record_the_runs_and_stop_when_told() {
         .expect("the recorder did not stop");
     assert!(done.unwrap().is_ok(), "the recorder failed");
 }
+
+/// `tutelage up` supervises its children: the learner and then the recorder killed with
+/// SIGKILL are started again on their endpoints (the exit logged), the others keep running,
+/// and an experiment submitted afterwards is played and recorded as in memory.
+#[tokio::test(flavor = "multi_thread")]
+async fn up_starts_a_killed_service_again_and_the_next_experiment_is_recorded() {
+    use tutelage_schemas::Service;
+    let dir = scratch("supervise");
+    let db = dir.join("sup.db");
+    let hub = free_endpoint();
+    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
+    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let log = up.log.clone();
+    let pid = move |name: &str| -> i32 {
+        let log = log.lock().unwrap().clone();
+        let line = log.lines().find(|l| l.contains("process ids:")).unwrap();
+        let at = line.find(&format!("{name} ")).unwrap() + name.len() + 1;
+        line[at..]
+            .split(|c: char| !c.is_ascii_digit())
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let watcher = tutelage_bus::open_session(&tutelage_bus::BusConfig {
+        connect: vec![hub.clone()],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    // Waits until exactly one instance of `service` is on the bus, and not `old`.
+    let one_new = |service: Service, old: Option<String>| {
+        let watcher = &watcher;
+        async move {
+            for _ in 0..300 {
+                let found = tutelage_bus::discover(watcher, Duration::from_millis(200))
+                    .await
+                    .unwrap();
+                if let Some([only]) = found.get(&service).map(Vec::as_slice) {
+                    if Some(only) != old.as_ref() {
+                        return only.clone();
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            panic!("no single new {service:?} on the bus")
+        }
+    };
+    for (n, (service, name)) in [
+        (Service::Learner, "learner"),
+        (Service::Recorder, "recorder"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let before = one_new(service, None).await;
+        // SAFETY: kill(2) on a process id read from `up`'s log, a child of ours.
+        unsafe {
+            libc::kill(pid(name), libc::SIGKILL);
+        }
+        up.wait_for(&format!("the {name} exited"), 1, Duration::from_secs(20));
+        up.wait_for("is running again", n + 1, Duration::from_secs(30));
+        let after = one_new(service, Some(before)).await;
+        assert!(after.starts_with(name), "{after}");
+        assert!(up.is_running(), "up stopped: {}", up.log());
+    }
+    let text = small_experiment("sup", 2, "");
+    let file = write(&dir, "sup.toml", &text);
+    let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
+    assert!(
+        exp.wait(Duration::from_secs(120)).success(),
+        "{}\n{}",
+        exp.log(),
+        up.log()
+    );
+    let (_, runs) = plan::load(&text).unwrap();
+    let mut conn = open_db(&db).await;
+    for spec in &runs {
+        assert_recorded_as_in_memory(&mut conn, spec).await;
+    }
+    assert!(up.terminate().success(), "{}", up.log());
+}

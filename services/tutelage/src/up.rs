@@ -3,7 +3,8 @@
 //! The recorder listens on the hub endpoint; the others listen on a loopback port of their own
 //! and connect to every service started before them, so every peer reaches every other
 //! directly (Zenoh's gossip adds whoever joins later, such as `tutelage experiment`). Each
-//! child's log lines are printed with its name in front.
+//! child's log lines are printed with its name in front. `Services::supervise` starts a
+//! service that exits again, on the same endpoint.
 
 use crate::process::{exe, wait_listening};
 use std::path::{Path, PathBuf};
@@ -24,13 +25,30 @@ pub enum UpError {
     NotReady(Duration, String),
 }
 
+/// One service process and how to start it again.
+struct Supervised {
+    service: Service,
+    /// The endpoint it listens on (the recorder's is the hub).
+    listen: String,
+    child: Child,
+    started: Instant,
+    /// The wait before the next restart, doubled by each quick death.
+    backoff: Duration,
+}
+
 /// The four service processes.
 pub struct Services {
-    children: Vec<(&'static str, Child)>,
+    children: Vec<Supervised>,
     /// The endpoint the recorder listens on; everyone else connects to it.
     pub hub: String,
     pub db: PathBuf,
+    quiet: bool,
 }
+
+/// The first wait before a service that died is started again, and the longest.
+const BACKOFF: (Duration, Duration) = (Duration::from_millis(250), Duration::from_secs(8));
+/// A service that ran this long before it died is restarted after the first wait again.
+const STABLE: Duration = Duration::from_secs(30);
 
 impl Services {
     /// Starts the four services. `hub`: the endpoint for the recorder to listen on (a free
@@ -41,78 +59,155 @@ impl Services {
             Some(h) => h,
             None => free_loopback_endpoint()?,
         };
-        let mut children = Vec::new();
+        let mut services = Services {
+            children: Vec::new(),
+            hub: hub.clone(),
+            db: db.to_owned(),
+            quiet,
+        };
         // Each connects to every one started before it: the mesh is complete from the start,
         // and no message waits for gossip or takes a detour through a third peer.
         // The teacher starts before the learner: Zenoh sends a sample to its subscribers in the
         // order they connected, and of the environment's observation the teacher's copy is on a
         // lockstep step's path (its answer is what the learner waits for), the learner's is not
         // (the README's performance section: 75 µs to the teacher before, 48 µs after).
-        let mut earlier: Vec<String> = Vec::new();
         for service in [
             Service::Recorder,
             Service::Environment,
             Service::Teacher,
             Service::Learner,
         ] {
-            let name = service.as_str();
-            let mut cmd = Command::new(exe());
-            cmd.arg(name);
             let listen = if service == Service::Recorder {
                 hub.clone()
             } else {
                 free_loopback_endpoint()?
             };
-            cmd.args(["--listen", &listen]);
-            for e in &earlier {
-                cmd.args(["--connect", e]);
-            }
-            if service == Service::Recorder {
-                cmd.arg("--db").arg(db);
-            }
-            if quiet && std::env::var_os("RUST_LOG").is_none() {
-                cmd.env("RUST_LOG", "warn,zenoh=error");
-            }
-            cmd.stdin(Stdio::null())
-                .stdout(Stdio::piped())
-                .stderr(Stdio::piped())
-                .kill_on_drop(true);
-            // SAFETY: prctl(2) in the child between fork and exec, touching no memory: the child
-            // is sent SIGTERM when this process dies, however it dies, so no service outlives it.
-            unsafe {
-                cmd.pre_exec(|| {
-                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                    Ok(())
-                });
-            }
-            let mut child = cmd.spawn().map_err(|e| UpError::Spawn(name, e))?;
-            for stream in [
-                child
-                    .stdout
-                    .take()
-                    .map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>),
-                child.stderr.take().map(|s| Box::new(s) as _),
-            ]
-            .into_iter()
-            .flatten()
-            {
-                tokio::spawn(async move {
-                    let mut lines = BufReader::new(stream).lines();
-                    while let Ok(Some(line)) = lines.next_line().await {
-                        eprintln!("[{name:<11}] {line}");
-                    }
-                });
-            }
-            children.push((name, child));
-            // Each must be listening before the next tries to connect to it.
-            wait_listening(&listen, Duration::from_secs(20)).await;
-            earlier.push(listen);
+            let earlier: Vec<String> = services.children.iter().map(|c| c.listen.clone()).collect();
+            let child = services.start(service, &listen, &earlier).await?;
+            services.children.push(Supervised {
+                service,
+                listen,
+                child,
+                started: Instant::now(),
+                backoff: BACKOFF.0,
+            });
         }
-        Ok(Services {
-            children,
-            hub,
-            db: db.to_owned(),
-        })
+        Ok(services)
+    }
+
+    /// Starts one service process listening on `listen` and connected to `connect`, its log
+    /// lines printed with its name in front; returns once it listens.
+    async fn start(
+        &self,
+        service: Service,
+        listen: &str,
+        connect: &[String],
+    ) -> Result<Child, UpError> {
+        let name = service.as_str();
+        let mut cmd = Command::new(exe());
+        cmd.arg(name);
+        cmd.args(["--listen", listen]);
+        for e in connect {
+            cmd.args(["--connect", e]);
+        }
+        if service == Service::Recorder {
+            cmd.arg("--db").arg(&self.db);
+        }
+        if self.quiet && std::env::var_os("RUST_LOG").is_none() {
+            cmd.env("RUST_LOG", "warn,zenoh=error");
+        }
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .kill_on_drop(true);
+        // SAFETY: prctl(2) in the child between fork and exec, touching no memory: the child
+        // is sent SIGTERM when this process dies, however it dies, so no service outlives it.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let mut child = cmd.spawn().map_err(|e| UpError::Spawn(name, e))?;
+        for stream in [
+            child
+                .stdout
+                .take()
+                .map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>),
+            child.stderr.take().map(|s| Box::new(s) as _),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            tokio::spawn(async move {
+                let mut lines = BufReader::new(stream).lines();
+                while let Ok(Some(line)) = lines.next_line().await {
+                    eprintln!("[{name:<11}] {line}");
+                }
+            });
+        }
+        // It must be listening before anyone tries to connect to it.
+        wait_listening(listen, Duration::from_secs(20)).await;
+        Ok(child)
+    }
+
+    /// Supervises the services until `stop` completes: a service that exits (killed, crashed,
+    /// or stopped by hand) is started again on the same endpoint and connected to the others,
+    /// after a wait that doubles while it keeps dying quickly (logged with its exit status).
+    /// The others keep running throughout.
+    pub async fn supervise(&mut self, stop: impl std::future::Future<Output = ()>) {
+        tokio::pin!(stop);
+        loop {
+            tokio::select! {
+                _ = &mut stop => return,
+                _ = tokio::time::sleep(Duration::from_millis(100)) => {}
+            }
+            for i in 0..self.children.len() {
+                let Ok(Some(status)) = self.children[i].child.try_wait() else {
+                    continue;
+                };
+                let c = &mut self.children[i];
+                if c.started.elapsed() > STABLE {
+                    c.backoff = BACKOFF.0;
+                }
+                let (name, wait) = (c.service.as_str(), c.backoff);
+                c.backoff = (c.backoff * 2).min(BACKOFF.1);
+                eprintln!("tutelage: the {name} exited ({status}); starting it again in {wait:?}");
+                tracing::warn!(service = name, %status, ?wait, "service exited; restarting");
+                tokio::select! {
+                    _ = &mut stop => return,
+                    _ = tokio::time::sleep(wait) => {}
+                }
+                let others: Vec<String> = self
+                    .children
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, c)| c.listen.clone())
+                    .collect();
+                let (service, listen) = (self.children[i].service, self.children[i].listen.clone());
+                match self.start(service, &listen, &others).await {
+                    Ok(child) => {
+                        let c = &mut self.children[i];
+                        c.child = child;
+                        c.started = Instant::now();
+                        eprintln!(
+                            "tutelage: the {name} is running again (pid {})",
+                            c.child.id().unwrap_or(0)
+                        );
+                    }
+                    Err(e) => eprintln!("tutelage: starting the {name} again failed: {e}"),
+                }
+            }
+        }
+    }
+
+    /// The process ids of the services, by name (for a person who wants to stop one).
+    pub fn pids(&self) -> Vec<(&'static str, u32)> {
+        self.children
+            .iter()
+            .filter_map(|c| c.child.id().map(|p| (c.service.as_str(), p)))
+            .collect()
     }
 
     /// Waits until each of the four has announced itself on the bus.
@@ -139,12 +234,13 @@ impl Services {
 
     /// Asks every child to stop (SIGTERM: the recorder writes what it has) and waits for them.
     pub async fn stop(mut self) {
-        for (_, child) in &self.children {
-            if let Some(pid) = child.id() {
+        for c in &self.children {
+            if let Some(pid) = c.child.id() {
                 crate::process::terminate(pid);
             }
         }
-        for (name, child) in &mut self.children {
+        for c in &mut self.children {
+            let (name, child) = (c.service.as_str(), &mut c.child);
             match tokio::time::timeout(Duration::from_secs(20), child.wait()).await {
                 Ok(Ok(status)) if !status.success() => {
                     eprintln!("[{name:<11}] exited with {status}")
@@ -155,18 +251,6 @@ impl Services {
                     let _ = child.kill().await;
                 }
             }
-        }
-    }
-
-    /// Waits until any child exits, returning its name.
-    pub async fn any_exit(&mut self) -> &'static str {
-        loop {
-            for (name, child) in &mut self.children {
-                if let Ok(Some(_)) = child.try_wait() {
-                    return name;
-                }
-            }
-            tokio::time::sleep(Duration::from_millis(200)).await;
         }
     }
 }

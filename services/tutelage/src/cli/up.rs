@@ -7,7 +7,8 @@ use anyhow::Result;
 use std::path::PathBuf;
 use tutelage_bus::{shutdown_signal, Bus, BusConfig, DEFAULT_HUB};
 
-/// Start the four services as separate processes on loopback, until SIGINT or SIGTERM.
+/// Start the four services as separate processes on loopback, until SIGINT or SIGTERM; a
+/// service that dies is started again (with a growing wait while it keeps dying).
 #[derive(clap::Args)]
 pub struct Up {
     /// Where the recorder listens and the others (and `tutelage experiment`) connect.
@@ -46,11 +47,15 @@ impl Up {
             "tutelage: the four services are up; the hub is {listen}, the database {}",
             db.display()
         );
+        let pids: Vec<String> = services
+            .pids()
+            .iter()
+            .map(|(name, pid)| format!("{name} {pid}"))
+            .collect();
+        eprintln!("tutelage: process ids: {}", pids.join(", "));
         eprintln!("tutelage: run an experiment with `tutelage experiment FILE`; stop with Ctrl-C");
-        tokio::select! {
-            _ = shutdown_signal() => {}
-            name = services.any_exit() => eprintln!("tutelage: the {name} exited; stopping the others"),
-        }
+        // A service that dies is started again; the others keep running.
+        services.supervise(shutdown_signal()).await;
         drop(bus);
         services.stop().await;
         Ok(())
