@@ -587,3 +587,62 @@ async fn up_starts_a_killed_service_again_and_the_next_experiment_is_recorded() 
     }
     assert!(up.terminate().success(), "{}", up.log());
 }
+
+/// An experiment in a database is bound to its plan: the same file again adds to it, a
+/// changed file under the same name is refused with the name and what to do, and the database
+/// is left as it was.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() {
+    let dir = scratch("identity");
+    let text = small_experiment("same", 1, "");
+    let (mut first, db) = experiment_alone(&dir, "same", &text);
+    assert!(
+        first.wait(Duration::from_secs(120)).success(),
+        "{}",
+        first.log()
+    );
+    let snapshot = |db: std::path::PathBuf| async move {
+        let mut conn = open_db(&db).await;
+        let mut all = Vec::new();
+        for t in [
+            "experiments",
+            "runs",
+            "steps",
+            "feedback",
+            "credits",
+            "episodes",
+        ] {
+            let n: i64 = sqlx::query_scalar(&format!("SELECT COUNT(*) FROM {t}"))
+                .fetch_one(&mut conn)
+                .await
+                .unwrap();
+            all.push((t, n));
+        }
+        let plans: Vec<(String, String)> = sqlx::query_as("SELECT name, plan FROM experiments")
+            .fetch_all(&mut conn)
+            .await
+            .unwrap();
+        (all, plans)
+    };
+    let before = snapshot(db.clone()).await;
+    assert_eq!(before.1.len(), 1);
+    assert_eq!(
+        before.1[0].1.len(),
+        16,
+        "the plan's fingerprint is recorded"
+    );
+    // The same name, another seed: refused.
+    let changed = text.replace("seed = 11", "seed = 12");
+    let (mut second, _) = experiment_alone(&dir, "same", &changed);
+    assert!(
+        !second.wait(Duration::from_secs(120)).success(),
+        "{}",
+        second.log()
+    );
+    let log = second.log();
+    assert!(
+        log.contains("\"same\"") && log.contains("another plan") && log.contains("name"),
+        "{log}"
+    );
+    assert_eq!(snapshot(db.clone()).await, before, "the database changed");
+}

@@ -331,7 +331,37 @@ impl Experiment {
             strategy: condition.strategy.clone(),
             teacher,
             protocol: self.protocol.clone(),
+            plan: self.plan_hash(),
         }
+    }
+
+    /// A fingerprint of what the experiment plays: its name, seed, sizes, plugins and their
+    /// parameters, population, protocol and conditions (not the file's comments or layout).
+    /// 64-bit FNV-1a of their canonical encoding, in hex: it tells plans apart; it is no
+    /// protection against someone forging one.
+    pub fn plan_hash(&self) -> String {
+        let conditions: Vec<(&str, &PluginSpec)> = self
+            .conditions
+            .iter()
+            .map(|c| (c.name.as_str(), &c.strategy))
+            .collect();
+        let canonical = crate::codec::encode(&(
+            &self.name,
+            self.seed,
+            self.teachers,
+            self.replicates,
+            &self.baseline,
+            (&self.environment, &self.learner, &self.teacher_model),
+            &self.population,
+            &self.protocol,
+            &conditions,
+        ));
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in canonical {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        format!("{h:016x}")
     }
 
     /// The seed of one session: the same for every condition, so conditions differ only in
@@ -369,6 +399,20 @@ name = "undo"
 strategy = "undo"
 params = { threshold = -0.25 }
 "#;
+
+    #[test]
+    fn the_plan_hash_follows_what_is_played_not_how_the_file_is_written() {
+        let e = Experiment::parse(GOOD).unwrap();
+        let commented = Experiment::parse(&format!("# a note\n\n{GOOD}")).unwrap();
+        assert_eq!(e.plan_hash(), commented.plan_hash());
+        assert_eq!(e.plan_hash().len(), 16);
+        let mut other = e.clone();
+        other.seed += 1;
+        assert_ne!(e.plan_hash(), other.plan_hash());
+        let mut fewer = e.clone();
+        fewer.teachers -= 1;
+        assert_ne!(e.plan_hash(), fewer.plan_hash());
+    }
 
     #[test]
     fn parses_a_good_file() {

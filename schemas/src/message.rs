@@ -404,6 +404,11 @@ pub enum RunState {
     Gap {
         missing: String,
     },
+    /// The recorder refused to record the run (its experiment's name is bound to another
+    /// plan in the database); nothing of it was written.
+    Refused {
+        reason: String,
+    },
 }
 
 /// The paper's per-session measures (Table I) over the training phase, and the test score.

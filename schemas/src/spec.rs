@@ -195,6 +195,11 @@ pub struct RunSpec {
     pub strategy: PluginSpec,
     pub teacher: PluginSpec,
     pub protocol: SessionProtocol,
+    /// The fingerprint of the experiment plan the run belongs to
+    /// ([`crate::experiment::Experiment::plan_hash`]): an experiment in a database is bound
+    /// to one plan, and a run of another plan under the same name is refused. Empty outside
+    /// any experiment.
+    pub plan: String,
 }
 
 /// The teacher model of a run taught by a person (through the gateway or any client): no
@@ -222,6 +227,7 @@ impl RunSpec {
             strategy,
             teacher,
             protocol: SessionProtocol::default(),
+            plan: String::new(),
         }
     }
 

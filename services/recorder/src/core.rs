@@ -25,6 +25,8 @@ pub const GAP_GRACE_US: u64 = 3_000_000;
 pub enum Row {
     Experiment {
         name: String,
+        /// The plan's fingerprint ([`RunSpec::plan`]).
+        plan: String,
         at_us: u64,
     },
     Run {
@@ -93,7 +95,26 @@ pub struct RecorderCore {
     /// Runs finished here whose rows the store has not yet confirmed committed: still
     /// `running` to whoever asks (so "complete" always means "in the database").
     uncommitted: HashSet<RunId>,
-    experiments: HashSet<String>,
+    /// Each experiment's plan, as the database holds it ([`RecorderCore::know_experiment`]) or
+    /// as its first run brought it.
+    experiments: HashMap<String, String>,
+}
+
+/// Why a run is not recorded.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StartError {
+    #[error(transparent)]
+    Param(#[from] ParamError),
+    #[error(
+        "the experiment {name:?} in this database was run from another plan (fingerprint \
+         {recorded}, this run's {offered}): give the changed experiment a name of its own \
+         (`name = ...` in its file), or use another database; nothing was written"
+    )]
+    OtherPlan {
+        name: String,
+        recorded: String,
+        offered: String,
+    },
 }
 
 impl Default for RecorderCore {
@@ -108,7 +129,7 @@ impl RecorderCore {
             live: HashMap::new(),
             done: HashMap::new(),
             uncommitted: HashSet::new(),
-            experiments: HashSet::new(),
+            experiments: HashMap::new(),
         }
     }
 
@@ -125,19 +146,52 @@ impl RecorderCore {
         self.live.len()
     }
 
+    /// An experiment the database already holds, with the plan it was run from (empty for one
+    /// recorded before plans were: any plan is accepted for it).
+    pub fn know_experiment(&mut self, name: &str, plan: &str) {
+        self.experiments.insert(name.to_owned(), plan.to_owned());
+    }
+
+    /// Starts recording a run, or refuses it (nothing is written): its experiment's name is
+    /// bound to another plan.
     pub fn start(
         &mut self,
         spec: &RunSpec,
         assignment: Option<&tutelage_schemas::Assignment>,
         now_us: u64,
-    ) -> Result<Vec<Row>, ParamError> {
+    ) -> Result<Vec<Row>, StartError> {
         let model = make_model(&spec.environment)?;
         let mut rows = Vec::new();
-        if self.experiments.insert(spec.experiment.clone()) {
-            rows.push(Row::Experiment {
-                name: spec.experiment.clone(),
-                at_us: now_us,
-            });
+        match self.experiments.get(&spec.experiment) {
+            Some(plan) if !plan.is_empty() && *plan != spec.plan => {
+                let e = StartError::OtherPlan {
+                    name: spec.experiment.clone(),
+                    recorded: plan.clone(),
+                    offered: spec.plan.clone(),
+                };
+                // Whoever asks about the run hears why it is not recorded.
+                self.done.insert(
+                    spec.run.clone(),
+                    RunStatus {
+                        run: spec.run.clone(),
+                        state: RunState::Refused {
+                            reason: e.to_string(),
+                        },
+                        steps: 0,
+                    },
+                );
+                return Err(e);
+            }
+            Some(_) => {}
+            None => {
+                self.experiments
+                    .insert(spec.experiment.clone(), spec.plan.clone());
+                rows.push(Row::Experiment {
+                    name: spec.experiment.clone(),
+                    plan: spec.plan.clone(),
+                    at_us: now_us,
+                });
+            }
         }
         rows.push(Row::Run {
             spec: spec.clone(),

@@ -10,6 +10,6 @@ pub mod assemble;
 pub mod core;
 pub mod measures;
 
-pub use crate::core::{RecorderCore, Row};
+pub use crate::core::{RecorderCore, Row, StartError};
 pub use assemble::{FeedbackRow, RunRecord, StepRow};
 pub use measures::measures;

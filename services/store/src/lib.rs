@@ -142,6 +142,13 @@ impl SqliteStore {
         Ok(SqliteStore { conn })
     }
 
+    /// The experiments the database holds, with the plan each was run from.
+    pub async fn experiments(&mut self) -> Result<Vec<(String, String)>, StoreError> {
+        Ok(sqlx::query_as("SELECT name, plan FROM experiments")
+            .fetch_all(&mut self.conn)
+            .await?)
+    }
+
     pub fn connection(&mut self) -> &mut SqliteConnection {
         &mut self.conn
     }
@@ -183,10 +190,16 @@ impl Store for SqliteStore {
         sqlx::query("BEGIN IMMEDIATE").execute(&mut *c).await?;
         let result: Result<(), sqlx::Error> = async {
             for chunk in shaped(&experiments) {
-                let mut q = QueryBuilder::<Sqlite>::new("INSERT OR IGNORE INTO experiments (name, created_us) ");
+                let mut q = QueryBuilder::<Sqlite>::new(
+                    "INSERT OR IGNORE INTO experiments (name, plan, created_us) ",
+                );
                 q.push_values(chunk, |mut b, r| {
-                    let Row::Experiment { name, at_us } = r else { unreachable!() };
-                    b.push_bind(name.clone()).push_bind(*at_us as i64);
+                    let Row::Experiment { name, plan, at_us } = r else {
+                        unreachable!()
+                    };
+                    b.push_bind(name.clone())
+                        .push_bind(plan.clone())
+                        .push_bind(*at_us as i64);
                 });
                 q.build().execute(&mut *c).await?;
             }
@@ -334,7 +347,8 @@ impl Store for SqliteStore {
                         ("complete", None, Some(m.test_success), Some(i64::from(m.test_actions)))
                     }
                     RunState::Gap { missing } => ("gap", Some(missing.clone()), None, None),
-                    RunState::Running | RunState::Unknown => continue,
+                    // A refused run has no row to finish.
+                    RunState::Running | RunState::Unknown | RunState::Refused { .. } => continue,
                 };
                 sqlx::query(
                     "UPDATE runs SET status = ?, gap = ?, test_success = ?, test_actions = ?, finished_us = ? WHERE run_id = ?",

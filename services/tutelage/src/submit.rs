@@ -22,6 +22,8 @@ pub enum SubmitError {
     Stalled { secs: u64, runs: String },
     #[error("{0} runs finished with sequence gaps (see the recorder's log): {1}")]
     Gaps(usize, String),
+    #[error("the recorder refused run {run}: {reason}")]
+    Refused { run: RunId, reason: String },
     #[error("run {run} is not playing ({why}); nothing was sent")]
     NotPlaying { run: RunId, why: String },
     #[error("{0:?} is not a valid experiment or condition name")]
@@ -128,6 +130,13 @@ pub async fn run_all(
         match status.state {
             RunState::Complete { measures } => results[i] = Some(measures),
             RunState::Gap { missing } => gaps.push(format!("{} ({missing})", status.run)),
+            // Every run of the plan would be refused alike: stop at the first.
+            RunState::Refused { reason } => {
+                return Err(SubmitError::Refused {
+                    run: status.run,
+                    reason,
+                })
+            }
             RunState::Running | RunState::Unknown => {
                 pending.insert(status.run, i);
                 continue;
@@ -163,13 +172,15 @@ pub async fn set_strategy(
     let (key, run) = match &target {
         StrategyTarget::Run(r) => {
             // A change for a run that is not playing would be heard by nobody.
-            let why =
-                match tutelage_bus::run_status(&bus.session, r, Duration::from_secs(2)).await? {
-                    RunState::Running => None,
-                    RunState::Unknown => Some("no recorder on the bus knows it".to_owned()),
-                    RunState::Complete { .. } => Some("it is over and recorded".to_owned()),
-                    RunState::Gap { missing } => Some(format!("it is over, with a gap: {missing}")),
-                };
+            let why = match tutelage_bus::run_status(&bus.session, r, Duration::from_secs(2))
+                .await?
+            {
+                RunState::Running => None,
+                RunState::Unknown => Some("no recorder on the bus knows it".to_owned()),
+                RunState::Complete { .. } => Some("it is over and recorded".to_owned()),
+                RunState::Gap { missing } => Some(format!("it is over, with a gap: {missing}")),
+                RunState::Refused { reason } => Some(format!("the recorder refused it: {reason}")),
+            };
             if let Some(why) = why {
                 return Err(SubmitError::NotPlaying {
                     run: r.clone(),

@@ -153,7 +153,8 @@ pub async fn run(
 ) -> Result<(), RecorderError> {
     let span = info_span!("recorder", instance = %bus.instance, db = %db.display());
     async move {
-        let store = SqliteStore::open(&db).await?;
+        let mut store = SqliteStore::open(&db).await?;
+        let experiments = store.experiments().await?;
         let (rows_tx, rows_rx) = mpsc::unbounded_channel::<ToWrite>();
         let (committed_tx, mut committed) = mpsc::unbounded_channel();
         let writer = tokio::spawn(writer(store, rows_rx, bus.clone(), committed_tx));
@@ -178,6 +179,10 @@ pub async fn run(
             inbound: tx,
             people: HashMap::new(),
         };
+        // An experiment in the database stays bound to the plan it was run from.
+        for (name, plan) in &experiments {
+            r.core.know_experiment(name, plan);
+        }
         let mut tick = tokio::time::interval(Duration::from_millis(50));
         let mut drain = tokio::time::interval(DRAIN);
         drain.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -278,7 +283,15 @@ impl Recorder {
                             self.core.expect_logs(&spec.run, &logs);
                             super::say_ready(bus, &spec.run, Service::Recorder)?;
                         }
-                        Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
+                        Err(e) => {
+                            bus.reject(&raw.key, &Invalid::Refused(e.to_string()));
+                            // The submitter hears it at once, and nothing is written.
+                            let status = self.core.status(&spec.run);
+                            if matches!(status.state, RunState::Refused { .. }) {
+                                self.runs.finish(&spec.run);
+                                bus.put(&keys::run(&spec.run, Topic::Status), &status)?;
+                            }
+                        }
                     }
                 }
             }
@@ -352,6 +365,7 @@ mod tests {
         tx.send(ToWrite {
             rows: vec![Row::Experiment {
                 name: "w".into(),
+                plan: String::new(),
                 at_us: 1,
             }],
             statuses: vec![RunStatus {
