@@ -439,4 +439,41 @@ mod tests {
         let plain = run_session(&spec).unwrap();
         assert_eq!(plain.record.steps()[..50], steps[..50]);
     }
+
+    #[test]
+    fn a_goal_learners_strategy_change_is_recorded_at_its_step_like_the_q_learners() {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../deploy/experiments/workspace.toml"
+        ))
+        .unwrap();
+        let mut e = Experiment::parse(&text).unwrap();
+        e.teachers = 1;
+        let spec = plan::plan(&e)
+            .unwrap()
+            .into_iter()
+            .find(|r| r.strategy.name == "refine")
+            .unwrap();
+        let r = play(
+            &spec,
+            Hooks {
+                swap: Some(&mut |o| (o.step == 3).then(|| PluginSpec::named("mark-wrong"))),
+                observe: None,
+            },
+        )
+        .unwrap();
+        let changes = &r.record.strategy_changes;
+        assert_eq!(changes.len(), 1);
+        assert_eq!(
+            (
+                changes[0].step,
+                changes[0].from.as_str(),
+                changes[0].to.name.as_str()
+            ),
+            (3, "refine", "mark-wrong")
+        );
+        let steps = r.record.steps();
+        assert!(steps[..3].iter().all(|s| s.strategy == "refine"));
+        assert!(steps[3..].iter().all(|s| s.strategy == "mark-wrong"));
+    }
 }
