@@ -147,19 +147,51 @@ impl SeqTracker {
             self.beyond.insert(seq);
         }
     }
-    /// The sequence numbers missing below the highest one seen (they start at 1).
-    pub fn gaps(&self) -> Vec<u64> {
-        let Some(&max) = self.beyond.last() else {
-            return Vec::new();
-        };
-        (self.next.max(1)..max)
-            .filter(|n| !self.beyond.contains(n))
-            .collect()
+    /// The sequence numbers missing below the highest one seen (they start at 1), as
+    /// inclusive ranges: as many as the numbers seen out of order at most, however large the
+    /// numbers (a forged 2^40 is one range, not a list of a trillion).
+    pub fn gaps(&self) -> Vec<(u64, u64)> {
+        missing_ranges(self.next.max(1), self.beyond.iter().copied())
     }
     /// How many messages were seen, duplicates included.
     pub fn count(&self) -> usize {
         self.seen
     }
+}
+
+/// The ranges (inclusive) of numbers from `from` up to the last of `present` that `present`
+/// (ascending, each at least `from`) leaves out.
+fn missing_ranges(from: u64, present: impl Iterator<Item = u64>) -> Vec<(u64, u64)> {
+    let mut out = Vec::new();
+    let mut cursor = from;
+    for p in present {
+        if p > cursor {
+            out.push((cursor, p - 1));
+        }
+        cursor = cursor.max(p.saturating_add(1));
+    }
+    out
+}
+
+/// Ranges in words, the first few of them: `4, 6–7, 10–899999 (899,994 missing)`.
+fn describe(ranges: &[(u64, u64)]) -> String {
+    const SHOWN: usize = 8;
+    let mut parts: Vec<String> = ranges
+        .iter()
+        .take(SHOWN)
+        .map(|&(a, b)| {
+            if a == b {
+                a.to_string()
+            } else {
+                format!("{a}–{b}")
+            }
+        })
+        .collect();
+    if ranges.len() > SHOWN {
+        parts.push(format!("and {} more ranges", ranges.len() - SHOWN));
+    }
+    let n: u128 = ranges.iter().map(|&(a, b)| u128::from(b - a) + 1).sum();
+    format!("{} ({n} missing)", parts.join(", "))
 }
 
 /// The record of one run under construction.
@@ -317,20 +349,20 @@ impl RunRecord {
         ] {
             let g = t.gaps();
             if !g.is_empty() {
-                parts.push(format!("{name} seq {g:?}"));
+                parts.push(format!("{name} seq {}", describe(&g)));
             }
         }
         if let Some(last) = self.final_step {
-            let absent: Vec<u64> = (0..last)
-                .filter(|k| {
-                    !self
-                        .rows
-                        .get(*k)
-                        .is_some_and(|r| r.command.is_some() && r.state.is_some())
-                })
-                .collect();
+            // The steps before the last that have all their parts; the rest are missing.
+            let whole = self
+                .rows
+                .range(0, last)
+                .filter(|(_, r)| r.command.is_some() && r.state.is_some())
+                .map(|(k, _)| k)
+                .chain(std::iter::once(last));
+            let absent = missing_ranges(0, whole);
             if !absent.is_empty() {
-                parts.push(format!("steps {absent:?}"));
+                parts.push(format!("steps {}", describe(&absent)));
             }
         } else {
             parts.push("the final observation".into());
@@ -396,7 +428,7 @@ mod tests {
         for q in [1, 2, 5, 3, 3, 8] {
             t.see(q);
         }
-        assert_eq!(t.gaps(), vec![4, 6, 7]);
+        assert_eq!(t.gaps(), vec![(4, 4), (6, 7)]);
         for q in [7, 4, 6] {
             t.see(q);
         }
@@ -404,7 +436,16 @@ mod tests {
         assert_eq!(t.count(), 9);
         let mut late = SeqTracker::default();
         late.see(2);
-        assert_eq!(late.gaps(), vec![1], "the first is missing");
+        assert_eq!(late.gaps(), vec![(1, 1)], "the first is missing");
+        // A forged number far ahead is one range, and its description stays short.
+        let mut forged = SeqTracker::default();
+        forged.see(1);
+        forged.see(1 << 40);
+        assert_eq!(forged.gaps(), vec![(2, (1 << 40) - 1)]);
+        let text = describe(&forged.gaps());
+        assert!(text.len() < 60, "{text}");
+        let many: Vec<(u64, u64)> = (0..1000).map(|i| (i * 3, i * 3)).collect();
+        assert!(describe(&many).len() < 120);
     }
 
     #[test]

@@ -544,7 +544,7 @@ mod tests {
             panic!("{:?}", statuses[0])
         };
         assert!(
-            missing.contains("learner seq") && missing.contains("steps [30]"),
+            missing.contains("learner seq") && missing.contains("steps 30 (1 missing)"),
             "{missing}"
         );
         assert!(rows.iter().any(|r| matches!(
