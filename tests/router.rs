@@ -121,10 +121,25 @@ strategy = "undo"
         .declare_subscriber(keys::run(&RunId::new(RUN).unwrap(), Topic::Obs))
         .await
         .unwrap();
-    tokio::time::timeout(Duration::from_secs(30), obs.recv_async())
+    let first = tokio::time::timeout(Duration::from_secs(30), obs.recv_async())
         .await
         .expect("the teacher sees its run's observations")
         .unwrap();
+    // …but may not publish one: a forged "the session is over" must not reach the services.
+    let mut forged: tutelage_schemas::Observation =
+        codec::decode(&first.payload().to_bytes()).unwrap();
+    forged.seq += 1000;
+    forged.step += 1;
+    forged.status = tutelage_schemas::SessionStatus::Finished {
+        test_success: true,
+        test_actions: 1,
+    };
+    let _ = teacher
+        .put(
+            keys::run(&RunId::new(RUN).unwrap(), Topic::Obs),
+            codec::encode(&forged),
+        )
+        .await;
     // …publishes feedback for it…
     let run = RunId::new(RUN).unwrap();
     for seq in 1..=3 {
@@ -137,6 +152,21 @@ strategy = "undo"
             .await
             .unwrap();
         tokio::time::sleep(Duration::from_millis(250)).await;
+    }
+    // …and through a declared publisher, as the teaching page and the Python teacher do (the
+    // router must tell it that the run's feedback has subscribers, or it drops what it sends).
+    let publisher = teacher
+        .declare_publisher(keys::run(&run, Topic::Feedback))
+        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    for seq in 4..=8 {
+        publisher
+            .put(format!(r#"{{"run":"{RUN}","seq":{seq},"reward":0.9}}"#))
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(150)).await;
     }
     // …and tries what it may not: control of its run, feedback for another run.
     let swap = ControlMsg {
@@ -175,9 +205,18 @@ strategy = "undo"
     .unwrap();
     assert_eq!(
         mine,
-        vec![(1, 0.9), (2, 0.9), (3, 0.9)],
-        "the authorized teacher's feedback, and only it"
+        (1..=8).map(|seq| (seq, 0.9)).collect::<Vec<_>>(),
+        "the authorized teacher's feedback, all of it, and only it"
     );
+    let (status, steps): (String, i64) = sqlx::query_as(
+        "SELECT status, (SELECT COUNT(*) FROM steps s WHERE s.run_id = r.run_id) FROM runs r WHERE run_id = ?",
+    )
+    .bind(RUN)
+    .fetch_one(&mut conn)
+    .await
+    .unwrap();
+    assert_eq!(status, "complete", "the forged observation ended the run");
+    assert!(steps > 30, "the run played {steps} steps");
     let other: i64 =
         sqlx::query_scalar("SELECT COUNT(*) FROM feedback WHERE run_id = ? AND source = 'human'")
             .bind(OTHER)
