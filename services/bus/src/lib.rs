@@ -40,7 +40,8 @@ pub enum BusError {
 /// port the OS picks and connects to the endpoints it is given.
 #[derive(Debug, Clone, Default)]
 pub struct BusConfig {
-    /// Endpoints to listen on, e.g. tcp/127.0.0.1:7450.
+    /// Endpoints to listen on, e.g. tcp/127.0.0.1:7450. None: a peer listens nowhere (it
+    /// still connects out), unless the configuration file says otherwise.
     pub listen: Vec<String>,
     /// Endpoints to connect to.
     pub connect: Vec<String>,
@@ -88,7 +89,9 @@ pub async fn open_as(opts: &BusConfig, mode: &str) -> Result<Session, BusError> 
     };
     set(&mut config, "mode", format!("\"{mode}\""))?;
     set(&mut config, "scouting/multicast/enabled", "false".into())?;
-    if !opts.listen.is_empty() {
+    // A peer told nowhere to listen listens nowhere (Zenoh's own default is every interface);
+    // a configuration file, or a router, says for itself.
+    if !opts.listen.is_empty() || (opts.zenoh_config.is_none() && mode == "peer") {
         set(&mut config, "listen/endpoints", list(&opts.listen))?;
     }
     if !opts.connect.is_empty() {
