@@ -194,8 +194,6 @@ async fn a_python_teacher_in_real_time() {
             "3",
             "--delay",
             "0.3",
-            "--count",
-            "5",
         ])
         .stdout(std::process::Stdio::piped())
         .spawn()
@@ -203,7 +201,19 @@ async fn a_python_teacher_in_real_time() {
     tokio::time::sleep(Duration::from_secs(2)).await;
     let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
     assert!(exp.wait(Duration::from_secs(60)).success(), "{}", exp.log());
-    let _ = teacher.kill();
+    // The teacher saw training end and left by itself.
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = teacher.try_wait().unwrap() {
+            break s;
+        }
+        if t0.elapsed() > Duration::from_secs(15) {
+            let _ = teacher.kill();
+            panic!("the Python teacher did not exit when the session's training ended");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert!(status.success(), "the Python teacher exited with {status}");
     up.terminate();
 
     let mut conn = open_db(&db).await;
@@ -217,6 +227,17 @@ async fn a_python_teacher_in_real_time() {
     assert!(
         fb.len() >= 4,
         "the Python teacher's feedback was not recorded: {fb:?}"
+    );
+    // Nothing was sent during the test: every reward is about a training observation.
+    let first_test: i64 =
+        sqlx::query_scalar("SELECT MIN(step) FROM steps WHERE run_id = ? AND phase = 'test'")
+            .bind(run)
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+    assert!(
+        fb.iter().all(|f| f.0 < first_test),
+        "rewards during the test (from step {first_test}): {fb:?}"
     );
     assert!(fb.iter().any(|f| f.1 < 0.0) && fb.iter().any(|f| f.1 > 0.0));
     for (step, _, credited) in &fb {

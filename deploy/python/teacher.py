@@ -6,9 +6,11 @@ describes, and sends JSON feedback about each of Sophie's actions.
     python3 deploy/python/teacher.py --connect tcp/127.0.0.1:7450 --run study.undo.p000.r0
 
 It reads the head of each binary observation (the version byte, then bincode's varint-encoded
-run id, sequence number and step), waits --delay seconds as a person would, and publishes
+run id, sequence number, step and phase), waits --delay seconds as a person would, and publishes
 {"run", "seq", "step", "reward"} with the encoding application/json. The reward follows a
 simple rule you can change: --reward for every action, negated every --every-negative-th one.
+It stops, and exits, when the session's training is over (the first observation of the test
+phase: nothing a teacher sends then is heard), or after --count rewards.
 """
 import argparse
 import json
@@ -27,15 +29,19 @@ def varint(buf, i):
     return int.from_bytes(buf[i + 1:i + 1 + width], "little"), i + 1 + width
 
 
+TRAINING, TEST = 0, 1
+
+
 def observation_head(payload):
-    """(run, seq, step) of a binary Observation."""
+    """(run, seq, step, phase) of a binary Observation (phase: TRAINING or TEST)."""
     if not payload or payload[0] != 1:
         raise ValueError("not wire version 1")
     n, i = varint(payload, 1)
     run = payload[i:i + n].decode()
     seq, i = varint(payload, i + n)
     step, i = varint(payload, i)
-    return run, seq, step
+    phase, i = varint(payload, i)
+    return run, seq, step, phase
 
 
 def main():
@@ -62,13 +68,21 @@ def main():
 
     def on_observation(sample):
         try:
-            run, _, step = observation_head(bytes(sample.payload.to_bytes()))
+            run, _, step, phase = observation_head(bytes(sample.payload.to_bytes()))
         except (ValueError, IndexError, KeyError):
             return
-        if run != args.run or step == 0:
+        if run != args.run or state["done"].is_set():
+            return
+        if phase == TEST:
+            print(json.dumps({"run": args.run, "training_over_at": step}), flush=True)
+            state["done"].set()
+            return
+        if step == 0:
             return
 
         def send():
+            if state["done"].is_set():
+                return
             with lock:
                 state["seq"] += 1
                 seq = state["seq"]
