@@ -403,16 +403,14 @@ mod tests {
         assert!(converged.iter().filter(|c| **c).count() > 25);
     }
 
-    #[test]
-    fn a_strategy_swapped_in_mid_run_takes_over_and_keeps_learning() {
-        let spec = table1(1, 3)
-            .into_iter()
-            .find(|r| r.condition == "baseline")
-            .unwrap();
+    /// Plays `spec` with `to` swapped in at step `at`; asserts that exactly that change from
+    /// `from` was recorded there and that every step before it ran under `from`, every step
+    /// after under `to`. Returns the steps.
+    fn swapped(spec: &RunSpec, at: u64, from: &str, to: &str) -> Vec<tutelage_recorder::StepRow> {
         let r = play(
-            &spec,
+            spec,
             Hooks {
-                swap: Some(&mut |o| (o.step == 50).then(|| PluginSpec::named("undo"))),
+                swap: Some(&mut |o| (o.step == at).then(|| PluginSpec::named(to))),
                 observe: None,
             },
         )
@@ -425,13 +423,25 @@ mod tests {
                 changes[0].from.as_str(),
                 changes[0].to.name.as_str()
             ),
-            (50, "symmetric", "undo")
+            (at, from, to)
         );
         let steps = r.record.steps();
+        let at = at as usize;
+        assert!(steps[..at].iter().all(|s| s.strategy == from));
+        assert!(steps[at..].iter().all(|s| s.strategy == to));
+        steps
+    }
+
+    #[test]
+    fn a_strategy_swapped_in_mid_run_takes_over_and_keeps_learning() {
+        let spec = table1(1, 3)
+            .into_iter()
+            .find(|r| r.condition == "baseline")
+            .unwrap();
+        let steps = swapped(&spec, 50, "symmetric", "undo");
         assert!(steps[..50]
             .iter()
-            .all(|s| s.strategy == "symmetric" && s.chosen_by != Some(ChosenBy::Undo)));
-        assert!(steps[50..].iter().all(|s| s.strategy == "undo"));
+            .all(|s| s.chosen_by != Some(ChosenBy::Undo)));
         assert!(steps[50..]
             .iter()
             .any(|s| s.chosen_by == Some(ChosenBy::Undo)));
@@ -454,26 +464,6 @@ mod tests {
             .into_iter()
             .find(|r| r.strategy.name == "refine")
             .unwrap();
-        let r = play(
-            &spec,
-            Hooks {
-                swap: Some(&mut |o| (o.step == 3).then(|| PluginSpec::named("mark-wrong"))),
-                observe: None,
-            },
-        )
-        .unwrap();
-        let changes = &r.record.strategy_changes;
-        assert_eq!(changes.len(), 1);
-        assert_eq!(
-            (
-                changes[0].step,
-                changes[0].from.as_str(),
-                changes[0].to.name.as_str()
-            ),
-            (3, "refine", "mark-wrong")
-        );
-        let steps = r.record.steps();
-        assert!(steps[..3].iter().all(|s| s.strategy == "refine"));
-        assert!(steps[3..].iter().all(|s| s.strategy == "mark-wrong"));
+        swapped(&spec, 3, "refine", "mark-wrong");
     }
 }
