@@ -34,6 +34,8 @@ pub enum BusError {
     },
     #[error("could not find a free loopback port: {0}")]
     Port(std::io::Error),
+    #[error("the services did not all announce themselves within {0:?} (seen: {1})")]
+    NotAllUp(Duration, String),
 }
 
 /// How a process joins the bus. The embedded default is a peer on loopback that listens on a
@@ -373,6 +375,39 @@ impl Bus {
         self.check(raw, result)
     }
 
+    /// What the recorders on the bus say of `run` (their status queryable): the most telling of
+    /// their answers (`Unknown` when none knows it, or none answers within `wait`). Replies are
+    /// decoded like any other message (a refused one is counted and logged).
+    pub async fn run_status(
+        &self,
+        run: &RunId,
+        wait: Duration,
+    ) -> Result<tutelage_schemas::RunState, BusError> {
+        use tutelage_schemas::{RunState, RunStatus};
+        let replies = self
+            .session
+            .get(keys::status_query(run))
+            .timeout(wait)
+            .await?;
+        let mut best = RunState::Unknown;
+        while let Ok(reply) = replies.recv_async().await {
+            let Ok(sample) = reply.result() else { continue };
+            let raw = Raw {
+                key: sample.key_expr().as_str().to_owned(),
+                payload: sample.payload().to_bytes().into_owned(),
+                format: Format::Bincode,
+                received_us: now_us(),
+            };
+            let Some(status) = self.decode::<RunStatus>(&raw) else {
+                continue;
+            };
+            if status.run == *run && status.state != RunState::Unknown {
+                best = status.state;
+            }
+        }
+        Ok(best)
+    }
+
     /// Like [`Bus::decode`] for feedback, which may also be JSON.
     pub fn decode_feedback(&self, raw: &Raw) -> Option<tutelage_schemas::Feedback> {
         self.check(raw, codec::decode_feedback(&raw.payload, raw.format))
@@ -450,26 +485,26 @@ pub async fn discover(
     Ok(found)
 }
 
-/// What the recorders on the bus say of `run` (their status queryable): the most telling of
-/// their answers (`Unknown` when none knows it, or none answers within `wait`).
-pub async fn run_status(
+/// Waits up to `limit` until every service has a live instance on the bus (a fresh session
+/// hears the liveliness tokens after a moment); the instances seen.
+pub async fn wait_for_services(
     session: &Session,
-    run: &RunId,
-    wait: Duration,
-) -> Result<tutelage_schemas::RunState, BusError> {
-    use tutelage_schemas::{RunState, RunStatus};
-    let replies = session.get(keys::status_query(run)).timeout(wait).await?;
-    let mut best = RunState::Unknown;
-    while let Ok(reply) = replies.recv_async().await {
-        let Ok(sample) = reply.result() else { continue };
-        let Ok(status) = codec::decode::<RunStatus>(&sample.payload().to_bytes()) else {
-            continue;
-        };
-        if status.run == *run && status.state != RunState::Unknown {
-            best = status.state;
+    limit: Duration,
+) -> Result<HashMap<Service, Vec<String>>, BusError> {
+    let t0 = std::time::Instant::now();
+    loop {
+        let found = discover(session, Duration::from_millis(500)).await?;
+        if Service::ALL
+            .iter()
+            .all(|s| found.get(s).is_some_and(|v| !v.is_empty()))
+        {
+            return Ok(found);
         }
+        if t0.elapsed() > limit {
+            return Err(BusError::NotAllUp(limit, format!("{found:?}")));
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    Ok(best)
 }
 
 /// Microseconds since the Unix epoch.

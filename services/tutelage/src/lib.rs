@@ -13,5 +13,3 @@ pub mod record;
 pub mod serve;
 pub mod submit;
 pub mod up;
-
-pub use tutelage_schemas::spec::HUMAN;

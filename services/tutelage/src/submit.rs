@@ -48,7 +48,7 @@ pub fn start(spec: &RunSpec, seq: u64, instance_of: impl Fn(Service) -> String) 
         environment: instance_of(Service::Environment),
         learner: instance_of(Service::Learner),
         teacher: if spec.taught_by_a_person() {
-            crate::HUMAN.to_owned()
+            tutelage_schemas::spec::HUMAN.to_owned()
         } else {
             instance_of(Service::Teacher)
         },
@@ -64,17 +64,10 @@ pub fn start(spec: &RunSpec, seq: u64, instance_of: impl Fn(Service) -> String) 
     }
 }
 
-/// Waits up to `limit` until every service has a live instance on the bus (a fresh session
-/// hears the liveliness tokens after a moment).
+/// Waits up to `limit` until every service has a live instance on the bus.
 pub async fn wait_for_instances(bus: &Bus, limit: Duration) -> Result<(), SubmitError> {
-    let t0 = Instant::now();
-    loop {
-        match instances(bus).await {
-            Ok(_) => return Ok(()),
-            Err(e) if t0.elapsed() > limit => return Err(e),
-            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
-        }
-    }
+    tutelage_bus::wait_for_services(&bus.session, limit).await?;
+    Ok(())
 }
 
 /// Plays every run on the services, `window` at a time; returns each run's measures.
@@ -172,9 +165,7 @@ pub async fn set_strategy(
     let (key, run) = match &target {
         StrategyTarget::Run(r) => {
             // A change for a run that is not playing would be heard by nobody.
-            let why = match tutelage_bus::run_status(&bus.session, r, Duration::from_secs(2))
-                .await?
-            {
+            let why = match bus.run_status(r, Duration::from_secs(2)).await? {
                 RunState::Running => None,
                 RunState::Unknown => Some("no recorder on the bus knows it".to_owned()),
                 RunState::Complete { .. } => Some("it is over and recorded".to_owned()),

@@ -12,7 +12,7 @@ use std::process::Stdio;
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
-use tutelage_bus::{discover, free_loopback_endpoint, BusError};
+use tutelage_bus::{free_loopback_endpoint, BusError};
 use tutelage_schemas::Service;
 
 #[derive(Debug, thiserror::Error)]
@@ -21,8 +21,6 @@ pub enum UpError {
     Spawn(&'static str, std::io::Error),
     #[error(transparent)]
     Bus(#[from] BusError),
-    #[error("the services did not all announce themselves within {0:?} (seen: {1})")]
-    NotReady(Duration, String),
 }
 
 /// One service process and how to start it again.
@@ -216,20 +214,8 @@ impl Services {
         session: &zenoh::Session,
         limit: Duration,
     ) -> Result<(), UpError> {
-        let t0 = Instant::now();
-        loop {
-            let found = discover(session, Duration::from_millis(500)).await?;
-            if Service::ALL
-                .iter()
-                .all(|s| found.get(s).is_some_and(|v| !v.is_empty()))
-            {
-                return Ok(());
-            }
-            if t0.elapsed() > limit {
-                return Err(UpError::NotReady(limit, format!("{found:?}")));
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
+        tutelage_bus::wait_for_services(session, limit).await?;
+        Ok(())
     }
 
     /// Asks every child to stop (SIGTERM: the recorder writes what it has) and waits for them.

@@ -76,7 +76,6 @@ impl Lockstep {
 /// compared.
 pub async fn bus(actions: u32, rounds: u32) -> Result<()> {
     let dir = crate::process::scratch_dir("bench")?;
-    std::fs::create_dir_all(&dir)?;
     let ping = PingPong::start().await?;
     let relay = Relay::start().await?;
     let mut lockstep = Lockstep::start(actions, &dir).await?;

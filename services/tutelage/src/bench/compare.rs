@@ -5,7 +5,6 @@ use super::*;
 /// `tutelage compare` on a database of `sessions` sessions: the time of the comparison alone.
 pub async fn compare(sessions: u32) -> Result<()> {
     let dir = crate::process::scratch_dir("bench-cmp")?;
-    std::fs::create_dir_all(&dir)?;
     let db = dir.join("compare.db");
     let text = bench_experiment("benchcmp", sessions / 2, 200).replace(
         "[[condition]]",

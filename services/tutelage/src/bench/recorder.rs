@@ -90,7 +90,6 @@ async fn plain_insert(path: &Path, n: usize) -> Result<f64> {
 
 pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     let dir = crate::process::scratch_dir("bench-rec")?;
-    std::fs::create_dir_all(&dir)?;
     let db = dir.join("bench-recorder.db");
     let (_, runs) = plan::load(&bench_experiment("benchrec", runs_n, actions))?;
     let per_run: Vec<Vec<(String, Vec<u8>, usize)>> =

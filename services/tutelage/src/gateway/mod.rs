@@ -148,7 +148,7 @@ impl Gateway {
                 c,
                 n,
                 0,
-                tutelage_schemas::PluginSpec::named(crate::HUMAN),
+                tutelage_schemas::PluginSpec::named(tutelage_schemas::spec::HUMAN),
             )
         };
         let found = tutelage_bus::discover(&self.bus.session, std::time::Duration::from_secs(1))
