@@ -160,16 +160,14 @@ impl Gateway {
                 .and_then(|v| v.first().cloned())
                 .ok_or(format!("no {} is running", s.as_str()))
         };
-        let instances: HashMap<Service, String> =
-            [Service::Environment, Service::Learner, Service::Recorder]
-                .into_iter()
-                .map(|s| pick(s).map(|i| (s, i)))
-                .collect::<Result<_, _>>()?;
+        // Every service that plays a person's run must be up (the teacher is the person).
+        for &s in spec.participants() {
+            pick(s)?;
+        }
         let t = self
             .serve_run(spec.run.clone(), &spec.environment)
             .map_err(|e| e.to_string())?;
-        let msg =
-            crate::submit::start(&spec, 1, |s| instances.get(&s).cloned().unwrap_or_default());
+        let msg = crate::submit::start(&spec, 1, |s| pick(s).unwrap_or_default());
         self.bus
             .put(&keys::run(&spec.run, Topic::Control), &msg)
             .map_err(|e| e.to_string())?;
