@@ -123,7 +123,14 @@ strategy = "undo"
         .unwrap();
     let first = tokio::time::timeout(Duration::from_secs(30), obs.recv_async())
         .await
-        .expect("the teacher sees its run's observations")
+        .unwrap_or_else(|_| {
+            let logs: Vec<String> = procs.iter().map(|p| p.log()).collect();
+            panic!(
+                "the teacher sees no observation of its run\n{}\n{}",
+                exp.log(),
+                logs.join("\n")
+            )
+        })
         .unwrap();
     // …but may not publish one: a forged "the session is over" must not reach the services.
     let mut forged: tutelage_schemas::Observation =

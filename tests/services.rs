@@ -22,7 +22,7 @@ async fn four_processes_record_exactly_what_the_in_memory_runner_plays() {
     );
     let (mut p, db) = experiment_alone(&dir, "det", &text);
     assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
-    assert!(p.log().contains("9/9 sessions recorded"), "{}", p.log());
+    assert!(p.log().contains("9/9 sessions ended"), "{}", p.log());
     let (_, runs) = plan::load(&text).unwrap();
     assert!(runs.iter().any(|r| r.strategy.name == "refine"));
 
@@ -484,7 +484,8 @@ async fn the_four_adapters_in_one_process_record_the_runs_and_stop_when_told() {
     let results = tutelage::submit::run_all(&submitter, &runs, 4, false, Duration::from_secs(60))
         .await
         .unwrap();
-    assert_eq!(results.len(), runs.len());
+    assert_eq!(results.runs.len(), runs.len());
+    assert!(results.all_complete(), "{:?}", results.problems());
     let mut conn = open_db(&db).await;
     for spec in &runs {
         assert_recorded_as_in_memory(&mut conn, spec).await;
@@ -517,18 +518,6 @@ async fn up_starts_a_killed_service_again_and_the_next_experiment_is_recorded() 
     let hub = free_endpoint();
     let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
     up.wait_for("the four services are up", 1, Duration::from_secs(60));
-    let log = up.log.clone();
-    let pid = move |name: &str| -> i32 {
-        let log = log.lock().unwrap().clone();
-        let line = log.lines().find(|l| l.contains("process ids:")).unwrap();
-        let at = line.find(&format!("{name} ")).unwrap() + name.len() + 1;
-        line[at..]
-            .split(|c: char| !c.is_ascii_digit())
-            .next()
-            .unwrap()
-            .parse()
-            .unwrap()
-    };
     let watcher = tutelage_bus::open_session(&tutelage_bus::BusConfig {
         connect: vec![hub.clone()],
         ..Default::default()
@@ -563,7 +552,7 @@ async fn up_starts_a_killed_service_again_and_the_next_experiment_is_recorded() 
         let before = one_new(service, None).await;
         // SAFETY: kill(2) on a process id read from `up`'s log, a child of ours.
         unsafe {
-            libc::kill(pid(name), libc::SIGKILL);
+            libc::kill(pid_of(&up.log(), name), libc::SIGKILL);
         }
         up.wait_for(&format!("the {name} exited"), 1, Duration::from_secs(20));
         up.wait_for("is running again", n + 1, Duration::from_secs(30));

@@ -218,6 +218,7 @@ mod tests {
         // A claimed count of elements is refused the same way (a log batch's entries).
         let batch = crate::message::LogBatch {
             run: RunId::new("r1").unwrap(),
+            attempt: 1,
             service: crate::message::Service::Teacher,
             instance: "i".into(),
             entries: Vec::new(),

@@ -302,13 +302,20 @@ impl Experiment {
         .expect("names are checked at parse time")
     }
 
-    /// The run id of a participant's session in a study: `{experiment}.{condition}.p{n}.r0`.
-    pub fn participant_run_id(&self, condition: &str, participant: u32) -> crate::ids::RunId {
+    /// The run id of a participant's session in a study:
+    /// `{experiment}.{condition}.p{n}.s{opened}`, with `opened` the time the study was opened
+    /// (seconds since 1970): participants are numbered from 0 in each opening, and a study
+    /// restarted on the same database never reuses an earlier participant's id.
+    pub fn participant_run_id(
+        &self,
+        condition: &str,
+        participant: u32,
+        opened: u64,
+    ) -> Result<crate::ids::RunId, crate::ids::BadRunId> {
         crate::ids::RunId::new(format!(
-            "{}.{}.p{:03}.r0",
+            "{}.{}.p{:03}.s{opened}",
             self.name, condition, participant
         ))
-        .expect("names are checked at parse time")
     }
 
     /// The spec of one session of `condition` (which must be one of this experiment's).

@@ -232,9 +232,14 @@ pub enum Command {
     AskGuidance,
 }
 
-/// Which instance of each service plays a run: the instance ids of their liveliness tokens.
+/// Which instance of each service plays an attempt at a run: the instance ids of their
+/// liveliness tokens.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Assignment {
+    /// The attempt, from 1. A run whose player died is played again from its seed as the next
+    /// attempt; a `Start` with the same attempt and another recorder hands the recording of a
+    /// run in flight to that recorder (`docs/protocol.md`, Attempts).
+    pub attempt: u32,
     pub environment: String,
     pub learner: String,
     pub teacher: String,
@@ -251,6 +256,14 @@ pub enum Control {
     },
     /// Replace the run's feedback strategy at the next step boundary, keeping the value function.
     SetStrategy { strategy: PluginSpec },
+    /// End an attempt: its players drop it, and the recorder ends it as `aborted` (or, for a
+    /// person who left, `abandoned`) with the reason. Only the attempt named is ended.
+    Abort {
+        attempt: u32,
+        reason: String,
+        /// The person teaching it left (no heartbeat from the page): `abandoned`, not `aborted`.
+        abandoned: bool,
+    },
 }
 
 /// A control message, addressed.
@@ -332,6 +345,8 @@ impl Logged {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LogBatch {
     pub run: RunId,
+    /// The attempt the messages belong to ([`Assignment::attempt`]).
+    pub attempt: u32,
     pub service: Service,
     pub instance: String,
     /// (µs since the epoch when it was published, the message).
@@ -378,6 +393,8 @@ impl Service {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Ready {
     pub run: RunId,
+    /// The attempt the service has taken its part of.
+    pub attempt: u32,
     pub service: Service,
     pub instance: String,
 }
@@ -386,6 +403,8 @@ pub struct Ready {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunStatus {
     pub run: RunId,
+    /// The attempt the state is about (0 when the recorder does not know the run).
+    pub attempt: u32,
     pub state: RunState,
     /// Steps written so far.
     pub steps: u64,
@@ -409,6 +428,35 @@ pub enum RunState {
     Refused {
         reason: String,
     },
+    /// The attempt was ended before its session finished (a player disappeared, it stalled):
+    /// its rows are not part of any comparison. A simulated run is then played again.
+    Aborted {
+        reason: String,
+    },
+    /// The person teaching it left: the page sent no heartbeat for the study's limit.
+    Abandoned {
+        reason: String,
+    },
+}
+
+impl RunState {
+    /// Whether nothing more will happen to the run (its record is what it is).
+    pub fn is_final(&self) -> bool {
+        !matches!(self, RunState::Unknown | RunState::Running)
+    }
+
+    /// Its name in the database's `runs.status` and in reports.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            RunState::Unknown => "unknown",
+            RunState::Running => "running",
+            RunState::Complete { .. } => "complete",
+            RunState::Gap { .. } => "gap",
+            RunState::Refused { .. } => "refused",
+            RunState::Aborted { .. } => "aborted",
+            RunState::Abandoned { .. } => "abandoned",
+        }
+    }
 }
 
 /// The paper's per-session measures (Table I) over the training phase, and the test score.

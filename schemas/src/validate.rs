@@ -175,9 +175,23 @@ impl Validate for ControlMsg {
                 ] {
                     name("instance id", i)?;
                 }
+                attempt(assignment.attempt)?;
                 run_spec(s)
             }
             Control::SetStrategy { strategy } => spec(strategy),
+            Control::Abort {
+                attempt: a, reason, ..
+            } => {
+                attempt(*a)?;
+                if reason.len() > MAX_REASON {
+                    return Err(Invalid::TooLarge {
+                        what: "reason",
+                        len: reason.len(),
+                        max: MAX_REASON,
+                    });
+                }
+                Ok(())
+            }
         }
     }
 }
@@ -192,12 +206,28 @@ impl Validate for StrategyChanged {
     }
 }
 
+/// The longest reason an `Abort` may give.
+pub const MAX_REASON: usize = 1024;
+/// The most attempts at one run a message may name (a submitter gives up long before).
+pub const MAX_ATTEMPT: u32 = 100;
+
+fn attempt(a: u32) -> Result<(), Invalid> {
+    if (1..=MAX_ATTEMPT).contains(&a) {
+        Ok(())
+    } else {
+        Err(Invalid::Refused(format!(
+            "attempt {a} is outside 1..={MAX_ATTEMPT}"
+        )))
+    }
+}
+
 impl Validate for LogBatch {
     fn run(&self) -> &crate::RunId {
         &self.run
     }
     fn validate(&self) -> Result<(), Invalid> {
         name("instance id", &self.instance)?;
+        attempt(self.attempt)?;
         if self.entries.len() > MAX_LOG_ENTRIES {
             return Err(Invalid::TooLarge {
                 what: "log entries",

@@ -15,6 +15,24 @@ pub fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_tutelage")
 }
 
+/// The process id `up` gave `service` most recently (its first line of ids, or its last
+/// "running again").
+pub fn pid_of(log: &str, service: &str) -> i32 {
+    let again = format!("the {service} is running again (pid ");
+    if let Some(line) = log.lines().rev().find(|l| l.contains(&again)) {
+        let at = line.find(&again).unwrap() + again.len();
+        return line[at..].trim_end_matches(')').parse().unwrap();
+    }
+    let line = log.lines().find(|l| l.contains("process ids:")).unwrap();
+    let at = line.find(&format!("{service} ")).unwrap() + service.len() + 1;
+    line[at..]
+        .split(|c: char| !c.is_ascii_digit())
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
 /// A fresh directory for one test.
 pub fn scratch(name: &str) -> PathBuf {
     tutelage::process::scratch_dir(&format!("test-{name}")).unwrap()

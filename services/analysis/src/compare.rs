@@ -59,6 +59,9 @@ pub struct Comparison {
     pub experiment: String,
     pub baseline: String,
     pub lines: Vec<Line>,
+    /// The experiment's runs that are not compared, by state (`aborted`, `abandoned`, `gap`,
+    /// `running`): only complete sessions are.
+    pub left_out: Vec<(String, i64)>,
 }
 
 /// Reads the sessions of `experiment` (the only one in the database when `None`) and compares
@@ -150,10 +153,17 @@ pub async fn compare(
             });
         }
     }
+    let left_out: Vec<(String, i64)> = sqlx::query_as(
+        "SELECT status, COUNT(*) FROM runs WHERE experiment = ? AND status != 'complete' GROUP BY status ORDER BY status",
+    )
+    .bind(&experiment)
+    .fetch_all(&mut *db)
+    .await?;
     Ok(Comparison {
         experiment,
         baseline,
         lines,
+        left_out,
     })
 }
 
@@ -266,6 +276,15 @@ pub fn render(c: &Comparison, format: Format) -> String {
                         p(l.mann_whitney_p)
                     );
                 }
+            }
+            if !c.left_out.is_empty() {
+                let what: Vec<String> =
+                    c.left_out.iter().map(|(k, n)| format!("{n} {k}")).collect();
+                let _ = writeln!(
+                    out,
+                    "\nLeft out (only complete sessions are compared): {}.",
+                    what.join(", ")
+                );
             }
             if !md {
                 out += "\nchg: the condition's mean against the baseline's; t: Welch's t of condition minus baseline; p: one-tailed;\nd: Cohen's d (pooled sd); MWU p: one-tailed Mann-Whitney U (normal approximation). # actions to G counts only\nthe sessions that reached the goal.\n";

@@ -131,10 +131,25 @@ pub struct Bus {
     following: Arc<std::sync::Mutex<HashMap<String, zenoh::key_expr::KeyExpr<'static>>>>,
     /// The service whose log this instance keeps, if it is one of the services.
     logs_as: Option<Service>,
-    /// What was published per run since the last batch to the recorder.
-    outbox: Arc<std::sync::Mutex<HashMap<RunId, LogEntries>>>,
+    /// Each run's log: what was published since the last batch, and what was sent, kept until
+    /// the recorder says the run's rows are committed (its final status).
+    logs: Arc<std::sync::Mutex<HashMap<RunId, RunLog>>>,
     /// Held while a batch is sent, so that batches of a run go out in order.
     sending: Arc<std::sync::Mutex<()>>,
+    /// The status subscription and the log queryable of a service that keeps logs.
+    _keeping: Option<Arc<(zenoh::pubsub::Subscriber<()>, zenoh::query::Queryable<()>)>>,
+}
+
+/// One attempt's log of a run, as a service keeps it.
+#[derive(Default)]
+struct RunLog {
+    attempt: u32,
+    /// Published since the last batch.
+    unsent: LogEntries,
+    /// Sent in batches, kept for a recorder that has to recover the run.
+    sent: LogEntries,
+    /// The service is done with the run: its last batch went out.
+    ended: bool,
 }
 
 /// A run's messages not yet sent to the recorder: (µs when published, the message).
@@ -161,10 +176,13 @@ impl Bus {
             publishers: Arc::default(),
             following: Arc::default(),
             logs_as: Service::parse(service).filter(|s| *s != Service::Recorder),
-            outbox: Arc::default(),
+            logs: Arc::default(),
             sending: Arc::default(),
+            _keeping: None,
         };
+        let mut bus = bus;
         if bus.logs_as.is_some() {
+            bus._keeping = Some(Arc::new(bus.keep_logs().await?));
             let b = bus.clone();
             tokio::spawn(async move {
                 let mut tick = tokio::time::interval(LOG_PERIOD);
@@ -204,35 +222,83 @@ impl Bus {
         self.publisher(&key)?.put(bytes).wait()?;
         if self.logs_as.is_some() {
             let entry = (now_us(), logged);
-            let mut outbox = self.outbox.lock().unwrap();
-            match outbox.get_mut(entry.1.run()) {
-                Some(entries) => entries.push(entry),
+            let mut logs = self.logs.lock().unwrap();
+            match logs.get_mut(entry.1.run()) {
+                Some(log) => log.unsent.push(entry),
                 None => {
-                    outbox.insert(entry.1.run().clone(), vec![entry]);
+                    let log = RunLog {
+                        attempt: 1,
+                        unsent: vec![entry.clone()],
+                        ..Default::default()
+                    };
+                    logs.insert(entry.1.run().clone(), log);
                 }
             }
         }
         Ok(())
     }
 
+    /// This instance starts playing `attempt` of `run`: its log starts empty (a log of an earlier
+    /// attempt is dropped: the recorder removes that attempt's rows).
+    pub fn begin_run(&self, run: &RunId, attempt: u32) {
+        let log = RunLog {
+            attempt,
+            ..Default::default()
+        };
+        self.logs.lock().unwrap().insert(run.clone(), log);
+    }
+
     /// Sends the recorder every run's messages since the last batch.
     pub fn flush_logs(&self) -> Result<(), BusError> {
         let _sending = self.sending.lock().unwrap();
-        let all = std::mem::take(&mut *self.outbox.lock().unwrap());
-        for (run, entries) in all {
-            self.send_log(&run, entries, false)?;
+        let pending: Vec<(RunId, u32, LogEntries)> = self
+            .logs
+            .lock()
+            .unwrap()
+            .iter_mut()
+            .filter(|(_, l)| !l.unsent.is_empty())
+            .map(|(r, l)| (r.clone(), l.attempt, std::mem::take(&mut l.unsent)))
+            .collect();
+        for (run, attempt, entries) in pending {
+            let sent = self.send_log(&run, attempt, entries, false)?;
+            self.keep_sent(&run, attempt, sent, false);
         }
         Ok(())
     }
 
     /// This service is done with `run`: sends the rest of its log, marked last, and drops the
-    /// run's publishers and the keys it followed.
+    /// run's publishers and the keys it followed. The log itself is kept until the recorder
+    /// has committed the run (its final status), for a recorder that has to recover it.
     pub fn end_run(&self, run: &RunId) -> Result<(), BusError> {
         if self.logs_as.is_some() {
             let _sending = self.sending.lock().unwrap();
-            let entries = self.outbox.lock().unwrap().remove(run).unwrap_or_default();
-            self.send_log(run, entries, true)?;
+            let (attempt, entries) = match self.logs.lock().unwrap().get_mut(run) {
+                Some(l) => (l.attempt, std::mem::take(&mut l.unsent)),
+                None => (1, Vec::new()),
+            };
+            let sent = self.send_log(run, attempt, entries, true)?;
+            self.keep_sent(run, attempt, sent, true);
         }
+        self.drop_routes(run);
+        Ok(())
+    }
+
+    /// Attempt `attempt` of `run` was aborted: its log and routes go, nothing more is sent.
+    pub fn abort_run(&self, run: &RunId, attempt: u32) {
+        let mut logs = self.logs.lock().unwrap();
+        if logs.get(run).is_some_and(|l| l.attempt == attempt) {
+            logs.remove(run);
+        }
+        drop(logs);
+        self.drop_routes(run);
+    }
+
+    /// The runs whose logs this instance still keeps for the recorder.
+    pub fn kept_logs(&self) -> usize {
+        self.logs.lock().unwrap().len()
+    }
+
+    fn drop_routes(&self, run: &RunId) {
         let prefix = keys::run_prefix(run);
         self.publishers
             .lock()
@@ -242,30 +308,118 @@ impl Bus {
             .lock()
             .unwrap()
             .retain(|k, _| !k.starts_with(&prefix));
-        Ok(())
     }
 
-    fn send_log(&self, run: &RunId, mut entries: LogEntries, last: bool) -> Result<(), BusError> {
+    fn keep_sent(&self, run: &RunId, attempt: u32, sent: LogEntries, last: bool) {
+        if let Some(l) = self.logs.lock().unwrap().get_mut(run) {
+            if l.attempt == attempt {
+                l.sent.extend(sent);
+                l.ended |= last;
+            }
+        }
+    }
+
+    /// Sends `entries` as batches; gives them back, to be kept.
+    fn send_log(
+        &self,
+        run: &RunId,
+        attempt: u32,
+        entries: LogEntries,
+        last: bool,
+    ) -> Result<LogEntries, BusError> {
         let Some(service) = self.logs_as else {
-            return Ok(());
+            return Ok(entries);
         };
         let key = keys::run(run, Topic::Log);
+        let mut sent = Vec::with_capacity(entries.len());
+        let mut entries = entries;
         loop {
             let rest = entries.split_off(entries.len().min(LOG_CHUNK));
             let done = rest.is_empty();
             let batch = LogBatch {
                 run: run.clone(),
+                attempt,
                 service,
                 instance: self.instance.clone(),
                 entries,
                 last: last && done,
             };
             self.put(&key, &batch)?;
+            sent.extend(batch.entries);
             if done {
-                return Ok(());
+                return Ok(sent);
             }
             entries = rest;
         }
+    }
+
+    /// What a service that keeps logs declares: a subscription to the runs' statuses (a final
+    /// status means the recorder has committed the run: its log can go), and a queryable on
+    /// the runs' log keys that answers a recorder recovering a run with the whole log kept.
+    async fn keep_logs(
+        &self,
+    ) -> Result<(zenoh::pubsub::Subscriber<()>, zenoh::query::Queryable<()>), BusError> {
+        let (logs, bus) = (self.logs.clone(), self.clone());
+        let statuses = self
+            .subscribe_with(&keys::all_runs(Topic::Status), move |raw| {
+                let Some(s) = bus.decode::<tutelage_schemas::RunStatus>(&raw) else {
+                    return;
+                };
+                let mut logs = logs.lock().unwrap();
+                if s.state.is_final() && logs.get(&s.run).is_some_and(|l| l.attempt == s.attempt) {
+                    logs.remove(&s.run);
+                }
+            })
+            .await?;
+        let (logs, service, instance) = (self.logs.clone(), self.logs_as, self.instance.clone());
+        let queryable = self
+            .session
+            .declare_queryable(keys::all_runs(Topic::Log))
+            .callback(move |q| {
+                let key = q.key_expr().as_str().to_owned();
+                let Some(run) = keys::parse_run_key(&key).and_then(|(r, _)| RunId::new(r).ok())
+                else {
+                    return;
+                };
+                let Some(service) = service else { return };
+                let batches: Vec<LogBatch> = {
+                    let logs = logs.lock().unwrap();
+                    let Some(l) = logs.get(&run) else { return };
+                    let all: Vec<&(u64, Logged)> = l.sent.iter().chain(&l.unsent).collect();
+                    let n = all.chunks(LOG_CHUNK).count().max(1);
+                    let mut out: Vec<LogBatch> = all
+                        .chunks(LOG_CHUNK)
+                        .map(|c| LogBatch {
+                            run: run.clone(),
+                            attempt: l.attempt,
+                            service,
+                            instance: instance.clone(),
+                            entries: c.iter().map(|e| (*e).clone()).collect(),
+                            last: false,
+                        })
+                        .collect();
+                    if out.is_empty() {
+                        out.push(LogBatch {
+                            run: run.clone(),
+                            attempt: l.attempt,
+                            service,
+                            instance: instance.clone(),
+                            entries: Vec::new(),
+                            last: false,
+                        });
+                    }
+                    // Only what was sent counts as the end: unsent entries are in these batches.
+                    out[n - 1].last = l.ended && l.unsent.is_empty();
+                    out
+                };
+                for b in &batches {
+                    if let Err(e) = q.reply(key.clone(), codec::encode(b)).wait() {
+                        tracing::warn!(error = %e, run = %run, "answering a recorder's log query");
+                    }
+                }
+            })
+            .await?;
+        Ok((statuses, queryable))
     }
 
     /// Publishes a message in the binary wire format. `Block`: a full queue waits, never drops.
@@ -383,13 +537,29 @@ impl Bus {
         run: &RunId,
         wait: Duration,
     ) -> Result<tutelage_schemas::RunState, BusError> {
+        Ok(self
+            .status_of(run, wait)
+            .await?
+            .map_or(tutelage_schemas::RunState::Unknown, |s| s.state))
+    }
+
+    /// How many steps of `run` its recorder has (`None` when no recorder knows it).
+    pub async fn run_steps(&self, run: &RunId, wait: Duration) -> Result<Option<u64>, BusError> {
+        Ok(self.status_of(run, wait).await?.map(|s| s.steps))
+    }
+
+    async fn status_of(
+        &self,
+        run: &RunId,
+        wait: Duration,
+    ) -> Result<Option<tutelage_schemas::RunStatus>, BusError> {
         use tutelage_schemas::{RunState, RunStatus};
         let replies = self
             .session
             .get(keys::status_query(run))
             .timeout(wait)
             .await?;
-        let mut best = RunState::Unknown;
+        let mut best = None;
         while let Ok(reply) = replies.recv_async().await {
             let Ok(sample) = reply.result() else { continue };
             let raw = Raw {
@@ -402,7 +572,7 @@ impl Bus {
                 continue;
             };
             if status.run == *run && status.state != RunState::Unknown {
-                best = status.state;
+                best = Some(status);
             }
         }
         Ok(best)

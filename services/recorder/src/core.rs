@@ -31,6 +31,9 @@ pub enum Row {
     },
     Run {
         spec: RunSpec,
+        /// The attempt this row starts ([`tutelage_schemas::Assignment::attempt`]): a higher
+        /// attempt than the database holds replaces the earlier attempt's rows.
+        attempt: u32,
         /// Which instance of each service plays it (`None` in memory).
         assignment: Option<tutelage_schemas::Assignment>,
         /// The task's goal in words, for worlds whose goal is a parameter.
@@ -68,6 +71,7 @@ pub enum Row {
     },
     Finished {
         run: RunId,
+        attempt: u32,
         state: RunState,
         finished_us: u64,
     },
@@ -79,6 +83,7 @@ pub enum Row {
 }
 
 struct Live {
+    attempt: u32,
     record: RunRecord,
     model: Arc<dyn Model>,
     /// Steps `0..written` are handed to the store.
@@ -161,6 +166,7 @@ impl RecorderCore {
         now_us: u64,
     ) -> Result<Vec<Row>, StartError> {
         let model = make_model(&spec.environment)?;
+        let attempt = assignment.map_or(1, |a| a.attempt);
         let mut rows = Vec::new();
         match self.experiments.get(&spec.experiment) {
             Some(plan) if !plan.is_empty() && *plan != spec.plan => {
@@ -174,6 +180,7 @@ impl RecorderCore {
                     spec.run.clone(),
                     RunStatus {
                         run: spec.run.clone(),
+                        attempt,
                         state: RunState::Refused {
                             reason: e.to_string(),
                         },
@@ -195,6 +202,7 @@ impl RecorderCore {
         }
         rows.push(Row::Run {
             spec: spec.clone(),
+            attempt,
             assignment: assignment.cloned(),
             goal: model.goal_description(),
             started_us: now_us,
@@ -203,6 +211,7 @@ impl RecorderCore {
         self.live.insert(
             spec.run.clone(),
             Live {
+                attempt,
                 record: RunRecord::default(),
                 model,
                 written: 0,
@@ -341,11 +350,13 @@ impl RecorderCore {
                 let state = RunState::Complete { measures: m };
                 rows.push(Row::Finished {
                     run: run.clone(),
+                    attempt: live.attempt,
                     state: state.clone(),
                     finished_us: now_us,
                 });
                 statuses.push(RunStatus {
                     run: run.clone(),
+                    attempt: live.attempt,
                     state,
                     steps: last,
                 });
@@ -357,11 +368,13 @@ impl RecorderCore {
                 };
                 rows.push(Row::Finished {
                     run: run.clone(),
+                    attempt: live.attempt,
                     state: state.clone(),
                     finished_us: now_us,
                 });
                 statuses.push(RunStatus {
                     run: run.clone(),
+                    attempt: live.attempt,
                     state,
                     steps: live.written,
                 });
@@ -377,6 +390,49 @@ impl RecorderCore {
         (rows, statuses)
     }
 
+    /// The attempt of `run` being recorded here, if it is live.
+    pub fn attempt(&self, run: &RunId) -> Option<u32> {
+        self.live.get(run).map(|l| l.attempt)
+    }
+
+    /// Ends attempt `attempt` of a live run before its session finished: the row that says so
+    /// and the status to announce (`None` if that attempt is not being recorded here). The rows
+    /// already written stay; a retry's `Run` row replaces them.
+    pub fn abort(
+        &mut self,
+        run: &RunId,
+        attempt: u32,
+        reason: &str,
+        abandoned: bool,
+        now_us: u64,
+    ) -> Option<(Row, RunStatus)> {
+        if self.live.get(run).is_none_or(|l| l.attempt != attempt) {
+            return None;
+        }
+        let live = self.live.remove(run).expect("just checked");
+        let reason = reason.to_owned();
+        let state = if abandoned {
+            RunState::Abandoned { reason }
+        } else {
+            RunState::Aborted { reason }
+        };
+        let status = RunStatus {
+            run: run.clone(),
+            attempt,
+            state: state.clone(),
+            steps: live.written,
+        };
+        self.done.insert(run.clone(), status.clone());
+        self.uncommitted.insert(run.clone());
+        let row = Row::Finished {
+            run: run.clone(),
+            attempt,
+            state,
+            finished_us: now_us,
+        };
+        Some((row, status))
+    }
+
     /// The store has committed everything up to and including `run`'s final status.
     pub fn committed(&mut self, run: &RunId) {
         self.uncommitted.remove(run);
@@ -389,6 +445,7 @@ impl RecorderCore {
             if self.uncommitted.contains(run) {
                 return RunStatus {
                     run: run.clone(),
+                    attempt: s.attempt,
                     state: RunState::Running,
                     steps: s.steps,
                 };
@@ -398,11 +455,13 @@ impl RecorderCore {
         match self.live.get(run) {
             Some(l) => RunStatus {
                 run: run.clone(),
+                attempt: l.attempt,
                 state: RunState::Running,
                 steps: l.written,
             },
             None => RunStatus {
                 run: run.clone(),
+                attempt: 0,
                 state: RunState::Unknown,
                 steps: 0,
             },
@@ -466,15 +525,7 @@ mod tests {
             ..Default::default()
         };
         // The reference session of the in-memory runner, every message as it was published.
-        let mut msgs = Vec::new();
-        tutelage_sim::runner::play(
-            &spec,
-            tutelage_sim::runner::Hooks {
-                swap: None,
-                observe: Some(&mut |m, _| msgs.push(m.clone())),
-            },
-        )
-        .unwrap();
+        let msgs = tutelage_sim::runner::messages(&spec).unwrap();
         (spec, msgs)
     }
 

@@ -60,6 +60,20 @@ pub fn run_session(spec: &RunSpec) -> Result<RunResult, RunError> {
     play(spec, Hooks::default())
 }
 
+/// Every message of one session, in the order it was published (what the services' logs would
+/// give a recorder).
+pub fn messages(spec: &RunSpec) -> Result<Vec<Logged>, RunError> {
+    let mut msgs = Vec::new();
+    play(
+        spec,
+        Hooks {
+            swap: None,
+            observe: Some(&mut |m, _| msgs.push(m.clone())),
+        },
+    )?;
+    Ok(msgs)
+}
+
 /// Plays one session on a virtual clock, with the same cores and session protocols as the
 /// services. Lockstep: every message is delivered at once, in the only order lockstep allows.
 /// Real time: the teacher's answer is published its delay after the observation, and the

@@ -89,9 +89,41 @@ pub async fn open_read_only(path: &Path) -> Result<SqliteConnection, StoreError>
     Ok(conn)
 }
 
+/// What a batch did beyond writing its rows: the rows it refused because a different row
+/// was already recorded under the same key (the recorded one is kept; each refusal is also
+/// written to `rejected`).
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct Written {
+    /// (table, run, how many rows, or a description) of every refusal.
+    pub conflicts: Vec<Conflict>,
+    /// Rows left out because their run had a refused row before: once a run's record holds a
+    /// row of another session, nothing more of that delivery is mixed in.
+    pub skipped: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Conflict {
+    pub table: &'static str,
+    pub run: String,
+    pub rows: u64,
+    pub what: String,
+}
+
+impl std::fmt::Display for Conflict {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} row(s) of {} for run {} differ from the rows recorded under the same key ({}): \
+             the recorded rows were kept",
+            self.rows, self.table, self.run, self.what
+        )
+    }
+}
+
 /// A place rows can be written to, one batch at a time.
 pub trait Store: Send {
-    fn write(&mut self, rows: Vec<Row>) -> impl Future<Output = Result<(), StoreError>> + Send;
+    fn write(&mut self, rows: Vec<Row>)
+        -> impl Future<Output = Result<Written, StoreError>> + Send;
 }
 
 /// The row counts of the multi-row `INSERT`s: a batch is cut into statements of these sizes,
@@ -112,6 +144,8 @@ fn shaped<T>(mut rows: &[T]) -> impl Iterator<Item = &[T]> {
 
 pub struct SqliteStore {
     conn: SqliteConnection,
+    /// Runs with a refused row: the rest of what is delivered for them is left out.
+    refused: std::collections::HashSet<String>,
 }
 
 pub fn outcome(o: Outcome) -> &'static str {
@@ -137,9 +171,28 @@ fn json(p: &tutelage_schemas::Params) -> String {
 impl SqliteStore {
     /// Opens (creating if missing) the database at `path` and applies the migrations.
     pub async fn open(path: &Path) -> Result<Self, StoreError> {
-        let mut conn = writable(path).connect().await?;
+        // Foreign keys are off while the migrations run (a migration that rebuilds a table
+        // needs them off, and SQLite cannot turn them off inside a migration's transaction),
+        // then checked and turned on.
+        let mut conn = writable(path).foreign_keys(false).connect().await?;
         MIGRATOR.run(&mut conn).await?;
-        Ok(SqliteStore { conn })
+        let broken: Vec<(String,)> =
+            sqlx::query_as("SELECT \"table\" FROM pragma_foreign_key_check")
+                .fetch_all(&mut conn)
+                .await?;
+        if let Some((table,)) = broken.first() {
+            return Err(StoreError::NotOurs {
+                path: path.to_owned(),
+                reason: format!("its table {table} has rows that refer to nothing"),
+            });
+        }
+        sqlx::query("PRAGMA foreign_keys = ON")
+            .execute(&mut conn)
+            .await?;
+        Ok(SqliteStore {
+            conn,
+            refused: Default::default(),
+        })
     }
 
     /// The experiments the database holds, with the plan each was run from.
@@ -159,11 +212,513 @@ impl SqliteStore {
     }
 }
 
-impl Store for SqliteStore {
-    async fn write(&mut self, rows: Vec<Row>) -> Result<(), StoreError> {
-        if rows.is_empty() {
+type Binder<'r, R> =
+    &'r (dyn Fn(&mut sqlx::query_builder::Separated<'_, 'r, Sqlite, &'static str>, &'r R) + Sync);
+
+/// One table's idempotent insert: `columns` in order, of which `key` is the primary key and
+/// `content` (every other column but the recorder's own receive times) what makes two rows the
+/// same row.
+struct Table {
+    name: &'static str,
+    columns: &'static str,
+    content: &'static [&'static str],
+}
+
+const STEPS: Table = Table {
+    name: "steps",
+    columns: "run_id, step, phase, episode, state, action, action_name, chosen_by, strategy, \
+              next_state, outcome, env_reward, credited, decided_us, request, belief, confidence",
+    content: &[
+        "run_id",
+        "step",
+        "phase",
+        "episode",
+        "state",
+        "action",
+        "action_name",
+        "chosen_by",
+        "strategy",
+        "next_state",
+        "outcome",
+        "env_reward",
+        "credited",
+        "decided_us",
+        "request",
+        "belief",
+        "confidence",
+    ],
+};
+const EPISODES: Table = Table {
+    name: "episodes",
+    columns: "run_id, episode, phase, outcome, first_step, last_step, actions",
+    content: &[
+        "run_id",
+        "episode",
+        "phase",
+        "outcome",
+        "first_step",
+        "last_step",
+        "actions",
+    ],
+};
+const FEEDBACK: Table = Table {
+    name: "feedback",
+    columns: "run_id, source, seq, step, reward, guidance, end_training, sent_us, received_us",
+    content: &[
+        "run_id",
+        "source",
+        "seq",
+        "step",
+        "reward",
+        "guidance",
+        "end_training",
+        "sent_us",
+    ],
+};
+const CREDITS: Table = Table {
+    name: "credits",
+    columns: "run_id, source, feedback_seq, step, reward, credited_at",
+    content: &[
+        "run_id",
+        "source",
+        "feedback_seq",
+        "step",
+        "reward",
+        "credited_at",
+    ],
+};
+const CHANGES: Table = Table {
+    name: "strategy_changes",
+    columns: "run_id, seq, step, from_strategy, to_strategy, to_params, received_us",
+    content: &[
+        "run_id",
+        "seq",
+        "step",
+        "from_strategy",
+        "to_strategy",
+        "to_params",
+    ],
+};
+
+/// What a segment's writes found, and the runs refused so far.
+struct Segment<'a> {
+    conflicts: &'a mut Vec<Conflict>,
+    refused: &'a mut std::collections::HashSet<String>,
+    skipped: u64,
+}
+
+/// Inserts `rows` into `t` (but those of a refused run); a row whose key is taken is left out. If some were left out,
+/// those that differ from the recorded row are counted, per run, into `conflicts`: the same row
+/// twice is a no-op, a different row under the same key is refused and reported.
+async fn insert_idempotent<'r, R>(
+    c: &mut SqliteConnection,
+    t: &Table,
+    rows: &'r [R],
+    run_of: fn(&R) -> &tutelage_schemas::RunId,
+    bind: Binder<'r, R>,
+    out: &mut Segment<'_>,
+) -> Result<(), sqlx::Error> {
+    let kept: Vec<&'r R> = rows
+        .iter()
+        .filter(|r| !out.refused.contains(run_of(r).as_str()))
+        .collect();
+    out.skipped += (rows.len() - kept.len()) as u64;
+    let rows = kept;
+    for chunk in shaped(&rows) {
+        let mut q = QueryBuilder::<Sqlite>::new(format!("INSERT INTO {} ({}) ", t.name, t.columns));
+        q.push_values(chunk, |mut b, r| bind(&mut b, r));
+        q.push(" ON CONFLICT DO NOTHING");
+        let inserted = q.build().execute(&mut *c).await?.rows_affected();
+        if inserted == chunk.len() as u64 {
+            continue;
+        }
+        // The slow path, only when a key was taken: which of these rows has no identical
+        // recorded row (the ones just inserted have, trivially).
+        let same = t
+            .content
+            .iter()
+            .map(|col| format!("t.{col} IS v.{col}"))
+            .collect::<Vec<_>>()
+            .join(" AND ");
+        let mut q = QueryBuilder::<Sqlite>::new(format!("WITH v({}) AS (", t.columns));
+        q.push_values(chunk, |mut b, r| bind(&mut b, r));
+        q.push(format!(
+            ") SELECT v.run_id, COUNT(*) FROM v WHERE NOT EXISTS (SELECT 1 FROM {} t WHERE {same}) GROUP BY v.run_id",
+            t.name
+        ));
+        let differing: Vec<(String, i64)> = q.build_query_as().fetch_all(&mut *c).await?;
+        for (run, n) in differing {
+            out.refused.insert(run.clone());
+            out.conflicts.push(Conflict {
+                table: t.name,
+                run,
+                rows: n as u64,
+                what: "another delivery or another session under this run id".into(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The run a row of a run's tables belongs to.
+fn row_run(r: &Row) -> &tutelage_schemas::RunId {
+    match r {
+        Row::Step { run, .. }
+        | Row::Episode { run, .. }
+        | Row::Feedback { run, .. }
+        | Row::Credit { run, .. }
+        | Row::StrategyChange { run, .. }
+        | Row::Finished { run, .. } => run,
+        Row::Run { spec, .. } => &spec.run,
+        Row::Experiment { .. } | Row::Rejected { .. } => unreachable!("not a run's row"),
+    }
+}
+
+/// The spec columns of `runs` that say which session a run is, as one string to compare.
+const RUN_IDENTITY: &str = "experiment || '|' || condition || '|' || strategy || '|' || strategy_params || '|' || \
+     environment || '|' || environment_params || '|' || learner || '|' || learner_params || '|' || \
+     teacher_model || '|' || teacher_params || '|' || teacher_index || '|' || seed || '|' || pacing || '|' || \
+     COALESCE(wait_ms, '') || '|' || credit_rule || '|' || max_training_actions || '|' || max_test_actions";
+
+fn run_identity(s: &tutelage_schemas::RunSpec) -> String {
+    let (pacing, wait) = match s.protocol.pacing {
+        Pacing::Lockstep => ("lockstep", String::new()),
+        Pacing::RealTime { wait_ms } => ("realtime", wait_ms.to_string()),
+    };
+    [
+        s.experiment.clone(),
+        s.condition.clone(),
+        s.strategy.name.clone(),
+        json(&s.strategy.params),
+        s.environment.name.clone(),
+        json(&s.environment.params),
+        s.learner.name.clone(),
+        json(&s.learner.params),
+        s.teacher.name.clone(),
+        json(&s.teacher.params),
+        s.teacher_index.to_string(),
+        (s.seed as i64).to_string(),
+        pacing.to_owned(),
+        wait,
+        s.protocol.credit.name.clone(),
+        s.protocol.max_training_actions.to_string(),
+        s.protocol.max_test_actions.to_string(),
+    ]
+    .join("|")
+}
+
+/// The tables that hold an attempt's rows, removed when a later attempt starts.
+const ATTEMPT_TABLES: [&str; 6] = [
+    "steps",
+    "episodes",
+    "feedback",
+    "credits",
+    "strategy_changes",
+    "sessions",
+];
+
+/// Writes a run's `Run` row: a new run; the next attempt of a known run (the earlier attempt's
+/// rows go, in this transaction); the same attempt again (a recorder taking over a run in
+/// flight, or the same plan run again: the run is kept as it is, the recorder noted). A row
+/// that does not fit (another session under the id, an older attempt) is refused.
+async fn write_run(
+    c: &mut SqliteConnection,
+    r: &Row,
+    out: &mut Segment<'_>,
+) -> Result<(), sqlx::Error> {
+    let Row::Run {
+        spec: s,
+        attempt,
+        assignment,
+        goal,
+        started_us,
+    } = r
+    else {
+        unreachable!()
+    };
+    let run = s.run.to_string();
+    let instance =
+        |f: fn(&tutelage_schemas::Assignment) -> &String| assignment.as_ref().map(|a| f(a).clone());
+    let known: Option<(i64, String)> = sqlx::query_as(&format!(
+        "SELECT attempt, {RUN_IDENTITY} FROM runs WHERE run_id = ?"
+    ))
+    .bind(&run)
+    .fetch_optional(&mut *c)
+    .await?;
+    let attempt = i64::from(*attempt);
+    let refuse = |what: String, out: &mut Segment<'_>| {
+        out.refused.insert(run.clone());
+        out.conflicts.push(Conflict {
+            table: "runs",
+            run: run.clone(),
+            rows: 1,
+            what,
+        });
+    };
+    match known {
+        Some((a, identity)) if identity != run_identity(s) => {
+            refuse(
+                format!("attempt {attempt} of another session than the recorded attempt {a}"),
+                out,
+            );
             return Ok(());
         }
+        Some((a, _)) if a > attempt => {
+            refuse(
+                format!("attempt {attempt}, older than the recorded attempt {a}"),
+                out,
+            );
+            return Ok(());
+        }
+        Some((a, _)) if a == attempt => {
+            sqlx::query("UPDATE runs SET recorder_instance = ? WHERE run_id = ?")
+                .bind(instance(|a| &a.recorder))
+                .bind(&run)
+                .execute(&mut *c)
+                .await?;
+            sqlx::query(
+                "UPDATE attempts SET recorder_instance = ? WHERE run_id = ? AND attempt = ?",
+            )
+            .bind(instance(|a| &a.recorder))
+            .bind(&run)
+            .bind(attempt)
+            .execute(&mut *c)
+            .await?;
+            return Ok(());
+        }
+        Some((a, _)) => {
+            // A later attempt starts clean: what was refused of an earlier one is gone with it.
+            out.refused.remove(&run);
+            for t in ATTEMPT_TABLES {
+                sqlx::query(&format!("DELETE FROM {t} WHERE run_id = ?"))
+                    .bind(&run)
+                    .execute(&mut *c)
+                    .await?;
+            }
+            sqlx::query(
+                "UPDATE attempts SET status = 'aborted', reason = COALESCE(reason, ?), finished_us = COALESCE(finished_us, ?) \
+                 WHERE run_id = ? AND attempt = ? AND status = 'running'",
+            )
+            .bind(format!("replaced by attempt {attempt}"))
+            .bind(*started_us as i64)
+            .bind(&run)
+            .bind(a)
+            .execute(&mut *c)
+            .await?;
+            sqlx::query(
+                "UPDATE runs SET attempt = ?, status = 'running', gap = NULL, reason = NULL, test_success = NULL, \
+                 test_actions = NULL, started_us = ?, finished_us = NULL, environment_instance = ?, learner_instance = ?, \
+                 teacher_instance = ?, recorder_instance = ? WHERE run_id = ?",
+            )
+            .bind(attempt)
+            .bind(*started_us as i64)
+            .bind(instance(|a| &a.environment))
+            .bind(instance(|a| &a.learner))
+            .bind(instance(|a| &a.teacher))
+            .bind(instance(|a| &a.recorder))
+            .bind(&run)
+            .execute(&mut *c)
+            .await?;
+        }
+        None => {
+            let (pacing, wait) = match s.protocol.pacing {
+                Pacing::Lockstep => ("lockstep", None),
+                Pacing::RealTime { wait_ms } => ("realtime", Some(i64::from(wait_ms))),
+            };
+            sqlx::query(
+                "INSERT INTO runs (run_id, experiment, condition, strategy, strategy_params, environment, \
+                 environment_params, learner, learner_params, teacher_model, teacher_params, teacher_index, seed, \
+                 pacing, wait_ms, credit_rule, max_training_actions, max_test_actions, status, started_us, \
+                 environment_instance, learner_instance, teacher_instance, recorder_instance, goal, attempt) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(&run)
+            .bind(&s.experiment)
+            .bind(&s.condition)
+            .bind(&s.strategy.name)
+            .bind(json(&s.strategy.params))
+            .bind(&s.environment.name)
+            .bind(json(&s.environment.params))
+            .bind(&s.learner.name)
+            .bind(json(&s.learner.params))
+            .bind(&s.teacher.name)
+            .bind(json(&s.teacher.params))
+            .bind(i64::from(s.teacher_index))
+            .bind(s.seed as i64)
+            .bind(pacing)
+            .bind(wait)
+            .bind(&s.protocol.credit.name)
+            .bind(i64::from(s.protocol.max_training_actions))
+            .bind(i64::from(s.protocol.max_test_actions))
+            .bind(*started_us as i64)
+            .bind(instance(|a| &a.environment))
+            .bind(instance(|a| &a.learner))
+            .bind(instance(|a| &a.teacher))
+            .bind(instance(|a| &a.recorder))
+            .bind(goal.clone())
+            .bind(attempt)
+            .execute(&mut *c)
+            .await?;
+        }
+    }
+    sqlx::query(
+        "INSERT INTO attempts (run_id, attempt, status, started_us, environment_instance, learner_instance, \
+         teacher_instance, recorder_instance) VALUES (?, ?, 'running', ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
+    )
+    .bind(&run)
+    .bind(attempt)
+    .bind(*started_us as i64)
+    .bind(instance(|a| &a.environment))
+    .bind(instance(|a| &a.learner))
+    .bind(instance(|a| &a.teacher))
+    .bind(instance(|a| &a.recorder))
+    .execute(&mut *c)
+    .await?;
+    Ok(())
+}
+
+/// A run's final state: its `runs` row (only for the attempt it is about, and a complete run
+/// stays complete), its `attempts` row and, when complete, its measures in `sessions`.
+async fn write_finished(c: &mut SqliteConnection, r: &Row) -> Result<(), sqlx::Error> {
+    let Row::Finished {
+        run,
+        attempt,
+        state,
+        finished_us,
+    } = r
+    else {
+        unreachable!()
+    };
+    let (gap, reason, success, actions) = match state {
+        RunState::Complete { measures: m } => (
+            None,
+            None,
+            Some(m.test_success),
+            Some(i64::from(m.test_actions)),
+        ),
+        RunState::Gap { missing } => (Some(missing.clone()), None, None, None),
+        RunState::Aborted { reason } | RunState::Abandoned { reason } => {
+            (None, Some(reason.clone()), None, None)
+        }
+        // A refused run has no row to finish.
+        RunState::Running | RunState::Unknown | RunState::Refused { .. } => return Ok(()),
+    };
+    let status = state.as_str();
+    let (run, attempt) = (run.to_string(), i64::from(*attempt));
+    sqlx::query(
+        "UPDATE runs SET status = ?, gap = ?, reason = ?, test_success = ?, test_actions = ?, finished_us = ? \
+         WHERE run_id = ? AND attempt = ? AND status != 'complete'",
+    )
+    .bind(status)
+    .bind(&gap)
+    .bind(&reason)
+    .bind(success)
+    .bind(actions)
+    .bind(*finished_us as i64)
+    .bind(&run)
+    .bind(attempt)
+    .execute(&mut *c)
+    .await?;
+    sqlx::query(
+        "UPDATE attempts SET status = ?, reason = ?, finished_us = ? WHERE run_id = ? AND attempt = ? AND status != 'complete'",
+    )
+    .bind(status)
+    .bind(gap.or(reason))
+    .bind(*finished_us as i64)
+    .bind(&run)
+    .bind(attempt)
+    .execute(&mut *c)
+    .await?;
+    if let RunState::Complete { measures: m } = state {
+        sqlx::query(
+            "INSERT INTO sessions (run_id, experiment, condition, unique_states, failures, \
+             failures_before_goal, actions_to_goal, actions, goals, test_success, test_actions, positive_share_q1) \
+             SELECT run_id, experiment, condition, ?, ?, ?, ?, ?, ?, ?, ?, ? FROM runs WHERE run_id = ? AND attempt = ? \
+             ON CONFLICT DO NOTHING",
+        )
+        .bind(i64::from(m.unique_states))
+        .bind(i64::from(m.failures))
+        .bind(i64::from(m.failures_before_goal))
+        .bind(m.actions_to_goal.map(i64::from))
+        .bind(i64::from(m.actions))
+        .bind(i64::from(m.goals))
+        .bind(m.test_success)
+        .bind(i64::from(m.test_actions))
+        .bind(m.first_quarter_positive)
+        .bind(&run)
+        .bind(attempt)
+        .execute(&mut *c)
+        .await?;
+    }
+    Ok(())
+}
+
+impl Store for SqliteStore {
+    async fn write(&mut self, rows: Vec<Row>) -> Result<Written, StoreError> {
+        let mut written = Written::default();
+        if rows.is_empty() {
+            return Ok(written);
+        }
+        let (c, refused) = (&mut self.conn, &mut self.refused);
+        sqlx::query("BEGIN IMMEDIATE").execute(&mut *c).await?;
+        let result: Result<(), sqlx::Error> = async {
+            // A `Run` row may start a run's next attempt, which removes the rows of the earlier
+            // one: the rows before it are written before it, those after it after.
+            let mut rows = rows.into_iter().peekable();
+            while rows.peek().is_some() {
+                let mut segment = vec![rows.next().expect("peeked")];
+                while let Some(r) = rows.next_if(|r| !matches!(r, Row::Run { .. })) {
+                    segment.push(r);
+                }
+                let mut out = Segment {
+                    conflicts: &mut written.conflicts,
+                    refused: &mut *refused,
+                    skipped: 0,
+                };
+                write_segment(&mut *c, segment, &mut out).await?;
+                written.skipped += out.skipped;
+            }
+            // Every refusal is kept with the rejected messages.
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_micros() as u64);
+            let refusals: Vec<Row> = written
+                .conflicts
+                .iter()
+                .map(|k| Row::Rejected {
+                    key: format!("{}/{}", k.table, k.run),
+                    reason: k.to_string(),
+                    received_us: now,
+                })
+                .collect();
+            let mut out = Segment {
+                conflicts: &mut Vec::new(),
+                refused: &mut Default::default(),
+                skipped: 0,
+            };
+            write_segment(&mut *c, refusals, &mut out).await
+        }
+        .await;
+        match result {
+            Ok(()) => {
+                sqlx::query("COMMIT").execute(&mut *c).await?;
+                Ok(written)
+            }
+            Err(e) => {
+                let _ = sqlx::query("ROLLBACK").execute(&mut *c).await;
+                Err(e.into())
+            }
+        }
+    }
+}
+
+/// Writes rows in the open transaction, a multi-row statement per table and shape.
+async fn write_segment(
+    c: &mut SqliteConnection,
+    rows: Vec<Row>,
+    out: &mut Segment<'_>,
+) -> Result<(), sqlx::Error> {
+    {
         let mut experiments = Vec::new();
         let mut runs = Vec::new();
         let mut steps = Vec::new();
@@ -186,9 +741,7 @@ impl Store for SqliteStore {
                 Row::Rejected { .. } => rejected.push(r),
             }
         }
-        let c = &mut self.conn;
-        sqlx::query("BEGIN IMMEDIATE").execute(&mut *c).await?;
-        let result: Result<(), sqlx::Error> = async {
+        {
             for chunk in shaped(&experiments) {
                 let mut q = QueryBuilder::<Sqlite>::new(
                     "INSERT OR IGNORE INTO experiments (name, plan, created_us) ",
@@ -203,54 +756,23 @@ impl Store for SqliteStore {
                 });
                 q.build().execute(&mut *c).await?;
             }
-            for chunk in shaped(&runs) {
-                let mut q = QueryBuilder::<Sqlite>::new(
-                    "INSERT OR REPLACE INTO runs (run_id, experiment, condition, strategy, strategy_params, environment, \
-                     environment_params, learner, learner_params, teacher_model, teacher_params, teacher_index, seed, \
-                     pacing, wait_ms, credit_rule, max_training_actions, max_test_actions, status, started_us, \
-                     environment_instance, learner_instance, teacher_instance, recorder_instance, goal) ",
-                );
-                q.push_values(chunk, |mut b, r| {
-                    let Row::Run { spec: s, assignment, goal, started_us } = r else { unreachable!() };
-                    let (pacing, wait) = match s.protocol.pacing {
-                        Pacing::Lockstep => ("lockstep", None),
-                        Pacing::RealTime { wait_ms } => ("realtime", Some(i64::from(wait_ms))),
-                    };
-                    b.push_bind(s.run.to_string())
-                        .push_bind(s.experiment.clone())
-                        .push_bind(s.condition.clone())
-                        .push_bind(s.strategy.name.clone())
-                        .push_bind(json(&s.strategy.params))
-                        .push_bind(s.environment.name.clone())
-                        .push_bind(json(&s.environment.params))
-                        .push_bind(s.learner.name.clone())
-                        .push_bind(json(&s.learner.params))
-                        .push_bind(s.teacher.name.clone())
-                        .push_bind(json(&s.teacher.params))
-                        .push_bind(i64::from(s.teacher_index))
-                        .push_bind(s.seed as i64)
-                        .push_bind(pacing)
-                        .push_bind(wait)
-                        .push_bind(s.protocol.credit.name.clone())
-                        .push_bind(i64::from(s.protocol.max_training_actions))
-                        .push_bind(i64::from(s.protocol.max_test_actions))
-                        .push_bind("running")
-                        .push_bind(*started_us as i64)
-                        .push_bind(assignment.as_ref().map(|a| a.environment.clone()))
-                        .push_bind(assignment.as_ref().map(|a| a.learner.clone()))
-                        .push_bind(assignment.as_ref().map(|a| a.teacher.clone()))
-                        .push_bind(assignment.as_ref().map(|a| a.recorder.clone()))
-                        .push_bind(goal.clone());
-                });
-                q.build().execute(&mut *c).await?;
+            for r in &runs {
+                write_run(&mut *c, r, out).await?;
             }
-            for chunk in shaped(&steps) {
-                let mut q = QueryBuilder::<Sqlite>::new(
-                    "INSERT OR REPLACE INTO steps (run_id, step, phase, episode, state, action, action_name, chosen_by, \
-                     strategy, next_state, outcome, env_reward, credited, decided_us, request, belief, confidence) ",
-                );
-                q.push_values(chunk, |mut b, r| {
-                    let Row::Step { run, step: s, action_name } = r else { unreachable!() };
+            insert_idempotent(
+                &mut *c,
+                &STEPS,
+                &steps,
+                row_run,
+                &|b, r| {
+                    let Row::Step {
+                        run,
+                        step: s,
+                        action_name,
+                    } = r
+                    else {
+                        unreachable!()
+                    };
                     b.push_bind(run.to_string())
                         .push_bind(s.step as i64)
                         .push_bind(s.phase.as_str())
@@ -268,15 +790,26 @@ impl Store for SqliteStore {
                         .push_bind(s.request)
                         .push_bind(s.belief.as_ref().map(|b| b.0.clone()))
                         .push_bind(s.belief.as_ref().map(|b| b.1));
-                });
-                q.build().execute(&mut *c).await?;
-            }
-            for chunk in shaped(&episodes) {
-                let mut q = QueryBuilder::<Sqlite>::new(
-                    "INSERT OR REPLACE INTO episodes (run_id, episode, phase, outcome, first_step, last_step, actions) ",
-                );
-                q.push_values(chunk, |mut b, r| {
-                    let Row::Episode { run, episode, phase: p, outcome: o, first_step, last_step, actions } = r else {
+                },
+                out,
+            )
+            .await?;
+            insert_idempotent(
+                &mut *c,
+                &EPISODES,
+                &episodes,
+                row_run,
+                &|b, r| {
+                    let Row::Episode {
+                        run,
+                        episode,
+                        phase: p,
+                        outcome: o,
+                        first_step,
+                        last_step,
+                        actions,
+                    } = r
+                    else {
                         unreachable!()
                     };
                     b.push_bind(run.to_string())
@@ -286,16 +819,24 @@ impl Store for SqliteStore {
                         .push_bind(*first_step as i64)
                         .push_bind(*last_step as i64)
                         .push_bind(*actions as i64);
-                });
-                q.build().execute(&mut *c).await?;
-            }
-            for chunk in shaped(&feedback) {
-                let mut q = QueryBuilder::<Sqlite>::new(
-                    "INSERT OR IGNORE INTO feedback (run_id, source, seq, step, reward, guidance, end_training, sent_us, \
-                     received_us) ",
-                );
-                q.push_values(chunk, |mut b, r| {
-                    let Row::Feedback { run, feedback: f, received_us } = r else { unreachable!() };
+                },
+                out,
+            )
+            .await?;
+            insert_idempotent(
+                &mut *c,
+                &FEEDBACK,
+                &feedback,
+                row_run,
+                &|b, r| {
+                    let Row::Feedback {
+                        run,
+                        feedback: f,
+                        received_us,
+                    } = r
+                    else {
+                        unreachable!()
+                    };
                     b.push_bind(run.to_string())
                         .push_bind(source(f.source))
                         .push_bind(f.seq as i64)
@@ -305,31 +846,48 @@ impl Store for SqliteStore {
                         .push_bind(f.end_training)
                         .push_bind(f.sent_at_us as i64)
                         .push_bind(*received_us as i64);
-                });
-                q.build().execute(&mut *c).await?;
-            }
-            for chunk in shaped(&credits) {
-                let mut q = QueryBuilder::<Sqlite>::new(
-                    "INSERT OR IGNORE INTO credits (run_id, source, feedback_seq, step, reward, credited_at) ",
-                );
-                q.push_values(chunk, |mut b, r| {
-                    let Row::Credit { run, credit, credited_at } = r else { unreachable!() };
+                },
+                out,
+            )
+            .await?;
+            insert_idempotent(
+                &mut *c,
+                &CREDITS,
+                &credits,
+                row_run,
+                &|b, r| {
+                    let Row::Credit {
+                        run,
+                        credit,
+                        credited_at,
+                    } = r
+                    else {
+                        unreachable!()
+                    };
                     b.push_bind(run.to_string())
                         .push_bind(source(credit.source))
                         .push_bind(credit.feedback_seq as i64)
                         .push_bind(credit.step as i64)
                         .push_bind(credit.reward)
                         .push_bind(*credited_at as i64);
-                });
-                q.build().execute(&mut *c).await?;
-            }
-            for chunk in shaped(&changes) {
-                let mut q = QueryBuilder::<Sqlite>::new(
-                    "INSERT OR IGNORE INTO strategy_changes (run_id, seq, step, from_strategy, to_strategy, to_params, \
-                     received_us) ",
-                );
-                q.push_values(chunk, |mut b, r| {
-                    let Row::StrategyChange { run, change, received_us } = r else { unreachable!() };
+                },
+                out,
+            )
+            .await?;
+            insert_idempotent(
+                &mut *c,
+                &CHANGES,
+                &changes,
+                row_run,
+                &|b, r| {
+                    let Row::StrategyChange {
+                        run,
+                        change,
+                        received_us,
+                    } = r
+                    else {
+                        unreachable!()
+                    };
                     b.push_bind(run.to_string())
                         .push_bind(change.seq as i64)
                         .push_bind(change.step as i64)
@@ -337,70 +895,32 @@ impl Store for SqliteStore {
                         .push_bind(change.to.name.clone())
                         .push_bind(json(&change.to.params))
                         .push_bind(*received_us as i64);
-                });
-                q.build().execute(&mut *c).await?;
-            }
+                },
+                out,
+            )
+            .await?;
             for r in &finished {
-                let Row::Finished { run, state, finished_us } = r else { unreachable!() };
-                let (status, gap, success, actions) = match state {
-                    RunState::Complete { measures: m } => {
-                        ("complete", None, Some(m.test_success), Some(i64::from(m.test_actions)))
-                    }
-                    RunState::Gap { missing } => ("gap", Some(missing.clone()), None, None),
-                    // A refused run has no row to finish.
-                    RunState::Running | RunState::Unknown | RunState::Refused { .. } => continue,
-                };
-                sqlx::query(
-                    "UPDATE runs SET status = ?, gap = ?, test_success = ?, test_actions = ?, finished_us = ? WHERE run_id = ?",
-                )
-                .bind(status)
-                .bind(gap)
-                .bind(success)
-                .bind(actions)
-                .bind(*finished_us as i64)
-                .bind(run.to_string())
-                .execute(&mut *c)
-                .await?;
-                if let RunState::Complete { measures: m } = state {
-                    sqlx::query(
-                        "INSERT OR REPLACE INTO sessions (run_id, experiment, condition, unique_states, failures, \
-                         failures_before_goal, actions_to_goal, actions, goals, test_success, test_actions, positive_share_q1) \
-                         SELECT run_id, experiment, condition, ?, ?, ?, ?, ?, ?, ?, ?, ? FROM runs WHERE run_id = ?",
-                    )
-                    .bind(i64::from(m.unique_states))
-                    .bind(i64::from(m.failures))
-                    .bind(i64::from(m.failures_before_goal))
-                    .bind(m.actions_to_goal.map(i64::from))
-                    .bind(i64::from(m.actions))
-                    .bind(i64::from(m.goals))
-                    .bind(m.test_success)
-                    .bind(i64::from(m.test_actions))
-                    .bind(m.first_quarter_positive)
-                    .bind(run.to_string())
-                    .execute(&mut *c)
-                    .await?;
-                }
+                write_finished(&mut *c, r).await?;
             }
             for chunk in shaped(&rejected) {
-                let mut q = QueryBuilder::<Sqlite>::new("INSERT INTO rejected (key, reason, received_us) ");
+                let mut q =
+                    QueryBuilder::<Sqlite>::new("INSERT INTO rejected (key, reason, received_us) ");
                 q.push_values(chunk, |mut b, r| {
-                    let Row::Rejected { key, reason, received_us } = r else { unreachable!() };
-                    b.push_bind(key.clone()).push_bind(reason.clone()).push_bind(*received_us as i64);
+                    let Row::Rejected {
+                        key,
+                        reason,
+                        received_us,
+                    } = r
+                    else {
+                        unreachable!()
+                    };
+                    b.push_bind(key.clone())
+                        .push_bind(reason.clone())
+                        .push_bind(*received_us as i64);
                 });
                 q.build().execute(&mut *c).await?;
             }
             Ok(())
-        }
-        .await;
-        match result {
-            Ok(()) => {
-                sqlx::query("COMMIT").execute(&mut *c).await?;
-                Ok(())
-            }
-            Err(e) => {
-                let _ = sqlx::query("ROLLBACK").execute(&mut *c).await;
-                Err(e.into())
-            }
         }
     }
 }
@@ -443,6 +963,178 @@ mod tests {
             .await
             .unwrap();
         open_read_only(&ours).await.unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A short session's rows, as the recorder's core makes them from the in-memory runner's
+    /// messages (attempt `attempt`).
+    fn session_rows(seed: u64, attempt: u32) -> Vec<Row> {
+        use tutelage_schemas::spec::{PluginSpec, SessionProtocol};
+        let named = PluginSpec::named;
+        let mut spec = tutelage_schemas::RunSpec::lone(
+            "idem.undo.t000.r0",
+            named("kitchen"),
+            named("q-learning"),
+            named("undo"),
+            named("oracle"),
+        );
+        spec.seed = seed;
+        spec.protocol = SessionProtocol {
+            max_training_actions: 80,
+            max_test_actions: 20,
+            ..Default::default()
+        };
+        let msgs = tutelage_sim::runner::messages(&spec).unwrap();
+        let assignment = tutelage_schemas::Assignment {
+            attempt,
+            environment: "e".into(),
+            learner: "l".into(),
+            teacher: "t".into(),
+            recorder: "r".into(),
+        };
+        let mut core = tutelage_recorder::RecorderCore::new();
+        let mut rows = core.start(&spec, Some(&assignment), 1).unwrap();
+        for m in &msgs {
+            rows.extend(core.logged(m, 2));
+        }
+        rows.extend(core.poll(3).0);
+        rows
+    }
+
+    async fn counts(s: &mut SqliteStore) -> Vec<i64> {
+        let mut v = Vec::new();
+        for t in [
+            "steps", "feedback", "credits", "episodes", "sessions", "runs", "rejected",
+        ] {
+            let n: i64 = sqlx::query_scalar(&format!("SELECT COUNT(*) FROM {t}"))
+                .fetch_one(s.connection())
+                .await
+                .unwrap();
+            v.push(n);
+        }
+        v
+    }
+
+    /// The same rows delivered twice change nothing; a different row under a recorded key is
+    /// refused, reported and kept in `rejected`, and the recorded row stays; a later attempt's
+    /// `Run` row replaces the earlier attempt's rows in its transaction.
+    #[tokio::test]
+    async fn the_same_row_twice_is_a_no_op_and_a_different_row_is_refused_never_replaces() {
+        let dir = std::env::temp_dir().join(format!("tutelage-idem-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("idem.db");
+        let _ = std::fs::remove_file(&path);
+        let mut store = SqliteStore::open(&path).await.unwrap();
+        let rows = session_rows(3, 1);
+        assert!(store
+            .write(rows.clone())
+            .await
+            .unwrap()
+            .conflicts
+            .is_empty());
+        let first = counts(&mut store).await;
+        assert!(first[0] > 80 && first[4] == 1, "{first:?}");
+        let steps_before: Vec<(i64, Option<i64>)> =
+            sqlx::query_as("SELECT step, action FROM steps ORDER BY step")
+                .fetch_all(store.connection())
+                .await
+                .unwrap();
+        // Again, all of it: a recorder that recovered the run from the services' logs.
+        assert!(store
+            .write(rows.clone())
+            .await
+            .unwrap()
+            .conflicts
+            .is_empty());
+        assert_eq!(
+            counts(&mut store).await,
+            first,
+            "a second delivery changed the tables"
+        );
+        // The same session with one step that differs (a forged or corrupted delivery): that
+        // row is refused, and the rest of the delivery is left out.
+        let mut forged = rows.clone();
+        for r in forged.iter_mut() {
+            if let Row::Step { step, .. } = r {
+                if step.step == 5 {
+                    step.state = tutelage_schemas::StateIndex(step.state.0 + 1);
+                }
+            }
+        }
+        let w = store.write(forged).await.unwrap();
+        assert!(
+            w.conflicts
+                .iter()
+                .any(|k| k.table == "steps" && k.rows == 1),
+            "{:?}",
+            w.conflicts
+        );
+        let after = counts(&mut store).await;
+        assert_eq!(after[..6], first[..6], "a conflicting row was written");
+        assert!(after[6] > 0, "the refusals are not in `rejected`");
+        // Another session under the same run id and attempt (another seed): its `Run` row is
+        // refused, and nothing of it is written.
+        let other = session_rows(4, 1);
+        let w = store.write(other).await.unwrap();
+        assert!(
+            w.conflicts.iter().any(|k| k.table == "runs"),
+            "{:?}",
+            w.conflicts
+        );
+        assert!(w.skipped > 80, "{w:?}");
+        assert_eq!(
+            counts(&mut store).await[..6],
+            first[..6],
+            "another session's rows were mixed in"
+        );
+        let steps_after: Vec<(i64, Option<i64>)> =
+            sqlx::query_as("SELECT step, action FROM steps ORDER BY step")
+                .fetch_all(store.connection())
+                .await
+                .unwrap();
+        assert_eq!(steps_before, steps_after, "a recorded row was replaced");
+        // Attempt 2 of the run; one step that differs stands for anything the retry did
+        // differently from the first attempt. It is accepted, and only its rows remain.
+        let mut retry = session_rows(3, 2);
+        for r in retry.iter_mut() {
+            if let Row::Step { step, .. } = r {
+                if step.step == 7 {
+                    step.state = tutelage_schemas::StateIndex(step.state.0 + 1);
+                }
+            }
+        }
+        let w = store.write(retry.clone()).await.unwrap();
+        assert!(w.conflicts.is_empty() && w.skipped == 0, "{w:?}");
+        let (attempt, status): (i64, String) = sqlx::query_as("SELECT attempt, status FROM runs")
+            .fetch_one(store.connection())
+            .await
+            .unwrap();
+        assert_eq!((attempt, status.as_str()), (2, "complete"));
+        let attempts: Vec<(i64, String)> =
+            sqlx::query_as("SELECT attempt, status FROM attempts ORDER BY attempt")
+                .fetch_all(store.connection())
+                .await
+                .unwrap();
+        assert_eq!(
+            attempts,
+            [(1, "complete".to_owned()), (2, "complete".to_owned())]
+        );
+        let mut fresh_path = dir.join("fresh.db");
+        fresh_path.set_extension("db");
+        let _ = std::fs::remove_file(&fresh_path);
+        let mut fresh = SqliteStore::open(&fresh_path).await.unwrap();
+        fresh.write(retry).await.unwrap();
+        let retried: Vec<(i64, Option<i64>)> =
+            sqlx::query_as("SELECT step, action FROM steps ORDER BY step")
+                .fetch_all(store.connection())
+                .await
+                .unwrap();
+        let clean: Vec<(i64, Option<i64>)> =
+            sqlx::query_as("SELECT step, action FROM steps ORDER BY step")
+                .fetch_all(fresh.connection())
+                .await
+                .unwrap();
+        assert_eq!(retried, clean, "rows of attempt 1 mixed with attempt 2's");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -54,7 +54,12 @@ impl Lockstep {
         )
         .await?;
         let secs = t0.elapsed().as_secs_f64();
-        let m = done[0].1;
+        anyhow::ensure!(
+            done.all_complete(),
+            "the run did not complete: {:?}",
+            done.problems()
+        );
+        let m = done.complete()[0].1;
         let mut conn = sqlx::ConnectOptions::connect(
             &tutelage_store::options(&self.services.db).read_only(true),
         )

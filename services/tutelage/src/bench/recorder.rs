@@ -16,6 +16,7 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
     let batch = |service: Service, entries: Vec<(u64, Logged)>, last: bool| {
         let n = entries.len();
         let b = LogBatch {
+            attempt: 1,
             run: spec.run.clone(),
             service,
             instance: "bench".into(),
@@ -125,7 +126,7 @@ pub async fn recorder(runs_n: u32, actions: u32) -> Result<()> {
     let (_r, mut ready) = bus.subscribe(&keys::all_runs(Topic::Ready)).await?;
     for spec in &runs {
         // Only the recorder plays these runs: the benchmark sends it the others' logs.
-        let msg = crate::submit::start(spec, 1, |s| match s {
+        let msg = crate::submit::start(spec, 1, 1, |s| match s {
             Service::Recorder => recorder.clone(),
             _ => "none".into(),
         });

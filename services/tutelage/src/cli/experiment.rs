@@ -30,6 +30,10 @@ pub struct ExperimentCmd {
     /// Override the file's number of teachers per condition.
     #[arg(long)]
     teachers: Option<u32>,
+    /// Seconds without a new recorded step after which a run is judged stalled: its attempt is
+    /// aborted and a simulated run played again. A slow run that makes progress never is.
+    #[arg(long, default_value_t = 60)]
+    stall: u64,
 }
 
 /// Waits until the services are on the bus: the ones started here, or any instance of each.
@@ -76,29 +80,42 @@ impl ExperimentCmd {
                 runs.len()
             );
             let t0 = Instant::now();
-            let results =
-                submit::run_all(&bus, &runs, self.window, true, Duration::from_secs(120)).await?;
-            let steps: u64 = results
+            let report =
+                submit::run_all(&bus, &runs, self.window, true, Duration::from_secs(self.stall)).await?;
+            let complete = report.complete();
+            let steps: u64 = complete
                 .iter()
                 .map(|(_, m)| u64::from(m.actions + m.test_actions))
                 .sum();
+            let counts: Vec<String> = report
+                .counts()
+                .iter()
+                .map(|(k, n)| format!("{n} {k}"))
+                .collect();
             eprintln!(
-                "  {} sessions, {steps} actions recorded in {:.1} s",
-                results.len(),
-                t0.elapsed().as_secs_f64()
+                "  {} sessions ended in {:.1} s: {} ({steps} actions recorded); {} attempts played again, {} runs handed to another recorder",
+                report.runs.len(),
+                t0.elapsed().as_secs_f64(),
+                counts.join(", "),
+                report.retried,
+                report.handed_over,
             );
-            anyhow::Ok(results)
+            for p in report.problems() {
+                eprintln!("  {p}");
+            }
+            anyhow::Ok(report)
         }
         .await;
         if let Some(s) = services {
             s.stop().await;
         }
         close(&bus.session).await?;
-        let results = result?;
+        let report = result?;
         let conditions: Vec<String> = e.conditions.iter().map(|c| c.name.clone()).collect();
-        let sessions: Vec<_> = results
-            .iter()
-            .map(|(s, m)| (s.condition.clone(), *m))
+        let sessions: Vec<_> = report
+            .complete()
+            .into_iter()
+            .map(|(s, m)| (s.condition, m))
             .collect();
         print!("{}", summary(&sessions, &conditions));
         if started_here && conditions.len() > 1 {
@@ -114,6 +131,13 @@ impl ExperimentCmd {
             println!(
                 "\n`tutelage compare --experiment {}` on the services' database prints Table I.",
                 e.name
+            );
+        }
+        if !report.all_complete() {
+            anyhow::bail!(
+                "{} of {} sessions did not end complete (above); the summary counts only the complete ones",
+                report.runs.len() - sessions.len(),
+                report.runs.len()
             );
         }
         Ok(())

@@ -25,6 +25,11 @@ pub struct Study {
     hub: HubArgs,
     #[arg(long, default_value = "tutelage.db")]
     db: PathBuf,
+    /// Seconds without a heartbeat from a participant's page (it sends several a second while
+    /// open) after which the participant has left: their run is stopped and recorded
+    /// `abandoned`, and `compare` leaves it out.
+    #[arg(long, default_value_t = 60)]
+    abandon_after: u64,
 }
 
 /// Serve the teaching page for one running run (for a remote teacher).
@@ -65,7 +70,11 @@ impl Execute for Study {
                 e.conditions.len(),
                 self.listen
             );
-            let gateway = Gateway::new(bus, Some(StudyMode::new(e)));
+            let gateway = Gateway::new(
+                bus,
+                Some(StudyMode::new(e)),
+                Some(std::time::Duration::from_secs(self.abandon_after)),
+            );
             let served = serve(gateway, &self.listen, shutdown_signal()).await;
             if let Some(s) = services {
                 s.stop().await;
@@ -80,7 +89,7 @@ impl Execute for Teach {
         runtime()?.block_on(async move {
             let run = RunId::new(self.run)?;
             let bus = self.hub.open("gateway").await?;
-            let gateway = Gateway::new(bus, None);
+            let gateway = Gateway::new(bus, None, None);
             let token = gateway.serve_run(run.clone(), &PluginSpec::named("kitchen"))?;
             eprintln!(
                 "tutelage: teaching page for {run} at http://{}/teach?token={token}",

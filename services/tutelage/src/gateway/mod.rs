@@ -37,6 +37,9 @@ pub struct Study {
     counts: HashMap<String, u32>,
     rng: rand_chacha::ChaCha8Rng,
     next: u32,
+    /// When the study was opened (seconds since 1970): part of every participant's run id, so
+    /// that a study restarted on the same database never reuses an id.
+    opened: u64,
 }
 
 impl Study {
@@ -50,6 +53,7 @@ impl Study {
             counts: HashMap::new(),
             rng,
             next: 0,
+            opened: tutelage_bus::now_us() / 1_000_000,
         }
     }
 
@@ -83,6 +87,9 @@ pub struct Gateway {
     runs: Mutex<HashMap<String, Arc<Mutex<RunView>>>>,
     by_run: Mutex<HashMap<RunId, Arc<Mutex<RunView>>>>,
     study: Option<Mutex<Study>>,
+    /// A participant whose page has not asked for the state for this long has left: their run
+    /// is stopped and recorded `abandoned`. `None`: never (a remote teacher's page).
+    abandon_after: Option<std::time::Duration>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -99,13 +106,48 @@ fn token() -> String {
 }
 
 impl Gateway {
-    pub fn new(bus: Bus, study: Option<Study>) -> Arc<Self> {
+    pub fn new(
+        bus: Bus,
+        study: Option<Study>,
+        abandon_after: Option<std::time::Duration>,
+    ) -> Arc<Self> {
         Arc::new(Gateway {
             bus,
             runs: Mutex::default(),
             by_run: Mutex::default(),
             study: study.map(Mutex::new),
+            abandon_after,
         })
+    }
+
+    /// Stops the runs of participants who left (no heartbeat for `abandon_after`), every
+    /// second, until the bus closes: each is ended as `abandoned` with the reason, and the
+    /// page, should it come back, says so.
+    pub async fn watch_heartbeats(self: Arc<Self>) -> Result<(), BusError> {
+        let Some(limit) = self.abandon_after else {
+            return Ok(());
+        };
+        let mut tick = tokio::time::interval(std::time::Duration::from_secs(1));
+        loop {
+            tick.tick().await;
+            let views: Vec<Arc<Mutex<RunView>>> =
+                self.by_run.lock().unwrap().values().cloned().collect();
+            for view in views {
+                let mut v = view.lock().unwrap();
+                if v.is_over() || v.seen.elapsed() < limit {
+                    continue;
+                }
+                let reason = format!(
+                    "the participant's page sent no heartbeat for {} s (at step {})",
+                    limit.as_secs(),
+                    v.step()
+                );
+                tracing::warn!(run = %v.run, reason = %reason, "participant left");
+                let msg = crate::submit::abort(&v.run, 2, 1, reason.clone(), true);
+                self.bus.put(&keys::run(&v.run, Topic::Control), &msg)?;
+                v.ended = Some(reason);
+            }
+        }
     }
 
     /// Serves `run` (started elsewhere) behind a new token, which is returned.
@@ -143,8 +185,11 @@ impl Gateway {
                 .iter()
                 .find(|c| c.name == condition)
                 .expect("assigned a condition of the study");
+            let run = e
+                .participant_run_id(&condition, n, s.opened)
+                .map_err(|e| format!("the participant's run id: {e}"))?;
             e.run_spec(
-                e.participant_run_id(&condition, n),
+                run,
                 c,
                 n,
                 0,
@@ -167,7 +212,7 @@ impl Gateway {
         let t = self
             .serve_run(spec.run.clone(), &spec.environment)
             .map_err(|e| e.to_string())?;
-        let msg = crate::submit::start(&spec, 1, |s| pick(s).unwrap_or_default());
+        let msg = crate::submit::start(&spec, 1, 1, |s| pick(s).unwrap_or_default());
         self.bus
             .put(&keys::run(&spec.run, Topic::Control), &msg)
             .map_err(|e| e.to_string())?;
@@ -274,7 +319,11 @@ struct TokenQuery {
 
 async fn state(State(g): State<Arc<Gateway>>, Query(q): Query<TokenQuery>) -> Response {
     match g.view(&q.token) {
-        Some(v) => Json(v.lock().unwrap().json()).into_response(),
+        Some(v) => {
+            let mut v = v.lock().unwrap();
+            v.seen = std::time::Instant::now();
+            Json(v.json()).into_response()
+        }
         None => (StatusCode::NOT_FOUND, "unknown token").into_response(),
     }
 }
@@ -312,6 +361,7 @@ pub async fn serve(
         .map_err(|e| GatewayError::Listen(listen.into(), e))?;
     tracing::info!(listen = %listener.local_addr().map(|a| a.to_string()).unwrap_or_default(), "teaching page served");
     tokio::spawn(gateway.clone().follow());
+    tokio::spawn(gateway.clone().watch_heartbeats());
     axum::serve(listener, gateway.router())
         .with_graceful_shutdown(shutdown)
         .await

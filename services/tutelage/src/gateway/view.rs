@@ -20,6 +20,10 @@ pub struct RunView {
     pub seq: u64,
     sent: u64,
     updated_us: u64,
+    /// When the page last asked for the state (its heartbeat: it asks several times a second).
+    pub seen: std::time::Instant,
+    /// Why the session was ended before it finished (the person left), if it was.
+    pub ended: Option<String>,
 }
 
 impl RunView {
@@ -33,7 +37,18 @@ impl RunView {
             seq: 0,
             sent: 0,
             updated_us: 0,
+            seen: std::time::Instant::now(),
+            ended: None,
         })
+    }
+
+    /// Whether the session is over: the test finished, or it was ended.
+    pub fn is_over(&self) -> bool {
+        self.ended.is_some()
+            || self
+                .latest
+                .as_ref()
+                .is_some_and(|o| matches!(o.status, SessionStatus::Finished { .. }))
     }
 
     pub fn objects(&self) -> usize {
@@ -114,6 +129,7 @@ impl RunView {
             "asking": o.asking,
             "score": score,
             "sent": self.sent,
+            "ended": self.ended,
             "updated_us": self.updated_us,
             "render": self.model.render(o.state),
         })

@@ -7,7 +7,7 @@
 //! `Start` (they all receive it independently): such early words are kept until the run
 //! starts here.
 
-use super::Runs;
+use super::{ControlEvent, Runs};
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use tracing::{error, info, info_span, warn, Instrument};
@@ -21,8 +21,8 @@ use tutelage_schemas::{Decision, Ready, RunId, Service, SessionStatus};
 #[derive(Default)]
 struct State {
     live: HashMap<RunId, EnvironmentCore>,
-    /// Services ready for a run this instance has not seen start yet.
-    early: HashMap<RunId, HashSet<Service>>,
+    /// Services ready for an attempt this instance has not seen start yet.
+    early: HashMap<RunId, (u32, HashSet<Service>)>,
     runs: Runs,
 }
 
@@ -54,16 +54,23 @@ pub async fn run(
                 _ = &mut stop => break,
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
-                    let Some((spec, mine)) = st.runs.take_start(&bus, &raw, Service::Environment) else { continue };
-                    if !mine {
-                        st.early.remove(&spec.run);
-                        continue;
-                    }
+                    let (spec, attempt) = match st.runs.take_control(&bus, &raw, Service::Environment) {
+                        ControlEvent::Begin(spec, a) => (spec, a.attempt),
+                        ControlEvent::Abort(run) => {
+                            st.live.remove(&run);
+                            st.early.remove(&run);
+                            continue;
+                        }
+                        ControlEvent::SetStrategy(..) | ControlEvent::Nothing => {
+                            continue;
+                        }
+                    };
                     match EnvironmentCore::new(&spec) {
                         Ok(mut core) => {
                             info!(run = %spec.run, "run started");
                             bus.follow(&spec.run, &[Topic::Decision])?;
-                            for s in st.early.remove(&spec.run).unwrap_or_default() {
+                            let early = st.early.remove(&spec.run).filter(|(a, _)| *a == attempt);
+                            for s in early.map(|(_, s)| s).unwrap_or_default() {
                                 if let Some(first) = core.handle_ready(s) {
                                     bus.publish(first)?;
                                 }
@@ -77,11 +84,21 @@ pub async fn run(
                     let Some(r) = bus.decode::<Ready>(&raw) else { continue };
                     let mut st = state.lock().unwrap();
                     let State { live, early, runs } = &mut *st;
-                    let Some(l) = live.get_mut(&r.run) else {
-                        if !runs.is_other(&r.run) {
-                            early.entry(r.run.clone()).or_default().insert(r.service);
+                    let playing = runs.attempt(&r.run);
+                    let l = match live.get_mut(&r.run) {
+                        Some(l) if playing == Some(r.attempt) => l,
+                        // An attempt this instance has not seen start yet: kept until it does.
+                        _ if !runs.is_other(&r.run) && playing.is_none_or(|a| a < r.attempt) => {
+                            let e = early.entry(r.run.clone()).or_insert_with(|| (r.attempt, HashSet::new()));
+                            if e.0 < r.attempt {
+                                *e = (r.attempt, HashSet::new());
+                            }
+                            if e.0 == r.attempt {
+                                e.1.insert(r.service);
+                            }
+                            continue;
                         }
-                        continue;
+                        _ => continue,
                     };
                     if let Some(first) = l.handle_ready(r.service) {
                         bus.publish(first)?;

@@ -7,7 +7,7 @@
 //! the session emits, and sleeps until the earliest deadline of its runs. Strategy changes
 //! (per run, or per condition) are queued in the session and take effect at the next decision.
 
-use super::Runs;
+use super::{ControlEvent, Runs};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use tokio::sync::Notify;
@@ -77,34 +77,33 @@ pub async fn run(
                 _ = tokio::time::sleep_until(wake) => {}
                 _ = timers.notified() => {}
                 Some(raw) = control.recv() => {
-                    let Some(msg) = bus.decode::<ControlMsg>(&raw) else { continue };
                     let mut st = state.lock().unwrap();
                     let State { live, runs } = &mut *st;
-                    match msg.control {
-                        Control::Start { spec, assignment } => {
-                            if runs.start(&spec.run, &assignment, Service::Learner, &bus.instance) {
-                                match LearnerSession::new(&spec) {
-                                    Ok(session) => {
-                                        bus.follow(&spec.run, &[Topic::Obs, Topic::Feedback])?;
-                                        live.insert(spec.run.clone(), Live {
-                                            session,
-                                            experiment: spec.experiment.clone(),
-                                            condition: spec.condition.clone(),
-                                        });
-                                        super::say_ready(&bus, &spec.run, Service::Learner)?;
-                                    }
-                                    Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
-                                }
+                    match runs.take_control(&bus, &raw, Service::Learner) {
+                        ControlEvent::Begin(spec, assignment) => match LearnerSession::new(&spec) {
+                            Ok(session) => {
+                                bus.follow(&spec.run, &[Topic::Obs, Topic::Feedback])?;
+                                live.insert(spec.run.clone(), Live {
+                                    session,
+                                    experiment: spec.experiment.clone(),
+                                    condition: spec.condition.clone(),
+                                });
+                                super::say_ready(&bus, &spec.run, assignment.attempt, Service::Learner)?;
                             }
+                            Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
+                        },
+                        ControlEvent::Abort(run) => {
+                            live.remove(&run);
                         }
-                        Control::SetStrategy { strategy } => {
-                            if let Some(l) = live.get_mut(&msg.run) {
+                        ControlEvent::SetStrategy(run, strategy) => {
+                            if let Some(l) = live.get_mut(&run) {
                                 match l.session.set_strategy(&strategy) {
-                                    Ok(()) => info!(run = %msg.run, strategy = %strategy.name, "strategy change queued"),
+                                    Ok(()) => info!(run = %run, strategy = %strategy.name, "strategy change queued"),
                                     Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                                 }
                             }
                         }
+                        ControlEvent::Nothing => {}
                     }
                 }
                 Some(raw) = condition_control.recv() => {

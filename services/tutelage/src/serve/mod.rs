@@ -29,6 +29,20 @@ use tutelage_schemas::{Assignment, Control, ControlMsg, Ready, RunId, RunSpec, S
 pub struct Runs {
     others: HashSet<RunId>,
     finished: HashSet<RunId>,
+    /// The attempt of each run this instance plays or played.
+    attempts: HashMap<RunId, u32>,
+}
+
+/// What a `Start` means to an instance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Started {
+    /// A new attempt for this instance: build its part (an older attempt's is dropped).
+    Begin,
+    /// The attempt this instance already plays (the `Start` hands the run to another recorder):
+    /// nothing changes here.
+    Playing,
+    /// Another instance's, or an attempt older than this instance's.
+    NotMine,
 }
 
 /// What an instance makes of a message's run.
@@ -40,28 +54,54 @@ pub enum Whose {
 }
 
 impl Runs {
-    /// Records a started run; whether this instance plays it.
+    /// Records a started run; what this instance makes of it.
     pub fn start(
         &mut self,
         run: &RunId,
         assignment: &Assignment,
         service: Service,
         instance: &str,
-    ) -> bool {
+    ) -> Started {
         let who = match service {
             Service::Environment => &assignment.environment,
             Service::Learner => &assignment.learner,
             Service::Teacher => &assignment.teacher,
             Service::Recorder => &assignment.recorder,
         };
+        let known = self.attempts.get(run).copied();
+        if known.is_some_and(|a| a > assignment.attempt) {
+            return Started::NotMine;
+        }
+        if known == Some(assignment.attempt) && who == instance {
+            return Started::Playing;
+        }
         self.finished.remove(run);
         if who == instance {
             self.others.remove(run);
+            self.attempts.insert(run.clone(), assignment.attempt);
+            Started::Begin
+        } else {
+            // An attempt played elsewhere: whatever this instance had of the run is over.
+            self.others.insert(run.clone());
+            self.attempts.remove(run);
+            Started::NotMine
+        }
+    }
+
+    /// An `Abort` of `attempt`: whether this instance was playing that attempt (it then drops
+    /// its part; the run's late messages are ignored quietly).
+    pub fn abort(&mut self, run: &RunId, attempt: u32) -> bool {
+        if self.attempts.get(run) == Some(&attempt) && !self.finished.contains(run) {
+            self.finished.insert(run.clone());
             true
         } else {
-            self.others.insert(run.clone());
             false
         }
+    }
+
+    /// The attempt this instance plays or played of `run`.
+    pub fn attempt(&self, run: &RunId) -> Option<u32> {
+        self.attempts.get(run).copied()
     }
 
     /// Whether another instance plays this run.
@@ -98,9 +138,10 @@ impl Runs {
 }
 
 /// Tells the run's environment that this instance has subscribed to the run's keys.
-pub fn say_ready(bus: &Bus, run: &RunId, service: Service) -> Result<(), BusError> {
+pub fn say_ready(bus: &Bus, run: &RunId, attempt: u32, service: Service) -> Result<(), BusError> {
     let ready = Ready {
         run: run.clone(),
+        attempt,
         service,
         instance: bus.instance.clone(),
     };
@@ -116,21 +157,48 @@ pub fn stop(bus: &Bus, live: usize) -> Result<(), BusError> {
     Ok(())
 }
 
+/// What a service's task makes of a message on a run's control key.
+pub enum ControlEvent {
+    /// Build this instance's part of a new attempt (the bus's log of the run starts anew).
+    Begin(RunSpec, Assignment),
+    /// Drop this instance's part of the run (an `Abort` of the attempt it plays).
+    Abort(RunId),
+    /// A strategy change for the run.
+    SetStrategy(RunId, tutelage_schemas::PluginSpec),
+    /// Nothing for this instance.
+    Nothing,
+}
+
 impl Runs {
-    /// A control message that starts a run: its spec, and whether this instance plays it
-    /// (recorded either way). `None` for anything else (a refused message is counted).
-    pub fn take_start(
-        &mut self,
-        bus: &Bus,
-        raw: &Raw,
-        service: Service,
-    ) -> Option<(RunSpec, bool)> {
-        let msg = bus.decode::<ControlMsg>(raw)?;
-        let Control::Start { spec, assignment } = msg.control else {
-            return None;
+    /// A message on a run's control key, as this instance takes it: `Start`s and `Abort`s are
+    /// recorded either way; a refused message is counted and logged.
+    pub fn take_control(&mut self, bus: &Bus, raw: &Raw, service: Service) -> ControlEvent {
+        let Some(msg) = bus.decode::<ControlMsg>(raw) else {
+            return ControlEvent::Nothing;
         };
-        let mine = self.start(&spec.run, &assignment, service, &bus.instance);
-        Some((spec, mine))
+        match msg.control {
+            Control::Start { spec, assignment } => {
+                match self.start(&spec.run, &assignment, service, &bus.instance) {
+                    Started::Begin => {
+                        bus.begin_run(&spec.run, assignment.attempt);
+                        ControlEvent::Begin(spec, assignment)
+                    }
+                    Started::Playing | Started::NotMine => ControlEvent::Nothing,
+                }
+            }
+            Control::Abort {
+                attempt, reason, ..
+            } => {
+                if self.abort(&msg.run, attempt) {
+                    info!(run = %msg.run, attempt, reason = %reason, "attempt aborted");
+                    bus.abort_run(&msg.run, attempt);
+                    ControlEvent::Abort(msg.run)
+                } else {
+                    ControlEvent::Nothing
+                }
+            }
+            Control::SetStrategy { strategy } => ControlEvent::SetStrategy(msg.run, strategy),
+        }
     }
 }
 

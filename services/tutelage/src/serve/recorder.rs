@@ -14,7 +14,7 @@
 //! complete?" on its queryable, with the same meaning. On SIGINT or SIGTERM it stops taking
 //! messages, writes what it has and closes the database.
 
-use super::{unknown, Runs, Whose};
+use super::{unknown, Runs, Started, Whose};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -82,7 +82,10 @@ pub async fn writer(
             }
         }
         written += rows.len() as u64;
-        store.write(rows).await?;
+        let w = store.write(rows).await?;
+        for k in &w.conflicts {
+            error!(table = k.table, run = %k.run, rows = k.rows, "refused: {k}");
+        }
         for s in statuses {
             match &s.state {
                 RunState::Complete { .. } => info!(run = %s.run, steps = s.steps, "run complete"),
@@ -143,6 +146,44 @@ struct Recorder {
     /// The feedback subscription of each live run whose teacher is a person: what a person
     /// sends reaches the recorder directly, as no service logs it.
     people: HashMap<RunId, zenoh::pubsub::Subscriber<()>>,
+    /// Statuses of attempts ended by an `Abort`, to announce once their rows are committed.
+    ended: Vec<RunStatus>,
+}
+
+/// How long a recorder waits for the services' answers about a run's kept log.
+const RECOVERY_WAIT: Duration = Duration::from_secs(5);
+
+/// Asks the services for what they kept of `run`'s log; their answers join the inbound
+/// messages as log batches (the recorder's record takes each message once, whichever way it
+/// came).
+async fn recover(bus: Bus, run: RunId, inbound: mpsc::UnboundedSender<Raw>) {
+    let key = keys::run(&run, Topic::Log);
+    // Every reply counts: Zenoh's default consolidation would keep one per key.
+    let replies = match bus
+        .session
+        .get(&key)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(RECOVERY_WAIT)
+        .await
+    {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::warn!(run = %run, error = %e, "asking for the services' logs");
+            return;
+        }
+    };
+    let mut batches = 0;
+    while let Ok(reply) = replies.recv_async().await {
+        let Ok(sample) = reply.result() else { continue };
+        batches += 1;
+        let _ = inbound.send(Raw {
+            key: sample.key_expr().as_str().to_owned(),
+            payload: sample.payload().to_bytes().into_owned(),
+            format: tutelage_schemas::codec::Format::Bincode,
+            received_us: now_us(),
+        });
+    }
+    tracing::debug!(run = %run, batches, "the services' kept logs");
 }
 
 /// Records until `shutdown` completes; then everything received is committed before it returns.
@@ -178,6 +219,7 @@ pub async fn run(
             runs: Runs::default(),
             inbound: tx,
             people: HashMap::new(),
+            ended: Vec::new(),
         };
         // An experiment in the database stays bound to the plan it was run from.
         for (name, plan) in &experiments {
@@ -218,8 +260,9 @@ pub async fn run(
                     while let Ok(raw) = inbound.try_recv() {
                         r.take(&raw, &mut rows).await?;
                     }
-                    if !rows.is_empty() {
-                        let _ = rows_tx.send(ToWrite { rows, statuses: Vec::new() });
+                    let statuses = std::mem::take(&mut r.ended);
+                    if !rows.is_empty() || !statuses.is_empty() {
+                        let _ = rows_tx.send(ToWrite { rows, statuses });
                     }
                 }
             }
@@ -229,8 +272,9 @@ pub async fn run(
         while let Ok(raw) = inbound.try_recv() {
             r.take(&raw, &mut rows).await?;
         }
-        let (more, statuses) = r.core.poll(now_us());
+        let (more, mut statuses) = r.core.poll(now_us());
         rows.extend(more);
+        statuses.append(&mut r.ended);
         let _ = rows_tx.send(ToWrite { rows, statuses });
         drop(rows_tx);
         let written = writer.await.expect("writer task")?;
@@ -259,41 +303,32 @@ impl Recorder {
                 self.refused(raw, "see the recorder's log", rows);
                 return Ok(());
             };
-            if let Control::Start { spec, assignment } = msg.control {
-                if self
-                    .runs
-                    .start(&spec.run, &assignment, Service::Recorder, &bus.instance)
-                {
-                    match self.core.start(&spec, Some(&assignment), now) {
-                        Ok(started) => {
-                            rows.extend(started);
-                            bus.follow(&spec.run, &[Topic::Log])?;
-                            // A person's feedback comes straight from the page, not in a log.
-                            if spec.taught_by_a_person() {
-                                let key = keys::run(&spec.run, Topic::Feedback);
-                                let sub = bus.subscribe_into(&key, self.inbound.clone()).await?;
-                                self.people.insert(spec.run.clone(), sub);
-                            }
-                            let logs: Vec<Service> = spec
-                                .participants()
-                                .iter()
-                                .copied()
-                                .filter(|s| *s != Service::Recorder)
-                                .collect();
-                            self.core.expect_logs(&spec.run, &logs);
-                            super::say_ready(bus, &spec.run, Service::Recorder)?;
-                        }
-                        Err(e) => {
-                            bus.reject(&raw.key, &Invalid::Refused(e.to_string()));
-                            // The submitter hears it at once, and nothing is written.
-                            let status = self.core.status(&spec.run);
-                            if matches!(status.state, RunState::Refused { .. }) {
-                                self.runs.finish(&spec.run);
-                                bus.put(&keys::run(&spec.run, Topic::Status), &status)?;
-                            }
-                        }
+            match msg.control {
+                Control::Start { spec, assignment } => {
+                    if self
+                        .runs
+                        .start(&spec.run, &assignment, Service::Recorder, &bus.instance)
+                        == Started::Begin
+                    {
+                        self.begin(spec, assignment, now, &raw.key, rows).await?;
                     }
                 }
+                Control::Abort {
+                    attempt,
+                    reason,
+                    abandoned,
+                } => {
+                    if let Some((row, status)) =
+                        self.core.abort(&run, attempt, &reason, abandoned, now)
+                    {
+                        info!(run = %run, attempt, reason = %reason, abandoned, "attempt ended");
+                        self.runs.abort(&run, attempt);
+                        self.people.remove(&run);
+                        rows.push(row);
+                        self.ended.push(status);
+                    }
+                }
+                Control::SetStrategy { .. } => {}
             }
             return Ok(());
         }
@@ -311,6 +346,12 @@ impl Recorder {
                     self.refused(raw, "see the recorder's log", rows);
                     return Ok(());
                 };
+                // A batch of another attempt than the one recorded is late: its rows are not this
+                // attempt's.
+                if self.core.attempt(&run) != Some(batch.attempt) {
+                    tracing::debug!(run = %run, attempt = batch.attempt, "a log batch of another attempt, ignored");
+                    return Ok(());
+                }
                 for (at, m) in &batch.entries {
                     rows.extend(self.core.logged(m, *at));
                 }
@@ -323,6 +364,51 @@ impl Recorder {
                 None => self.refused(raw, "see the recorder's log", rows),
             },
             _ => {}
+        }
+        Ok(())
+    }
+
+    /// Starts recording an attempt assigned to this instance: its rows, its keys, and a query of
+    /// the services' kept logs (what they published before this recorder had the run: all of
+    /// it when this recorder takes over a run from one that died).
+    async fn begin(
+        &mut self,
+        spec: tutelage_schemas::RunSpec,
+        assignment: tutelage_schemas::Assignment,
+        now: u64,
+        key: &str,
+        rows: &mut Vec<Row>,
+    ) -> Result<(), BusError> {
+        let bus = &self.bus;
+        match self.core.start(&spec, Some(&assignment), now) {
+            Ok(started) => {
+                rows.extend(started);
+                bus.follow(&spec.run, &[Topic::Log])?;
+                // A person's feedback comes straight from the page, not in a log.
+                if spec.taught_by_a_person() {
+                    let key = keys::run(&spec.run, Topic::Feedback);
+                    let sub = bus.subscribe_into(&key, self.inbound.clone()).await?;
+                    self.people.insert(spec.run.clone(), sub);
+                }
+                let logs: Vec<Service> = spec
+                    .participants()
+                    .iter()
+                    .copied()
+                    .filter(|s| *s != Service::Recorder)
+                    .collect();
+                self.core.expect_logs(&spec.run, &logs);
+                super::say_ready(bus, &spec.run, assignment.attempt, Service::Recorder)?;
+                tokio::spawn(recover(bus.clone(), spec.run.clone(), self.inbound.clone()));
+            }
+            Err(e) => {
+                bus.reject(key, &Invalid::Refused(e.to_string()));
+                // The submitter hears it at once, and nothing is written.
+                let status = self.core.status(&spec.run);
+                if matches!(status.state, RunState::Refused { .. }) {
+                    self.runs.finish(&spec.run);
+                    bus.put(&keys::run(&spec.run, Topic::Status), &status)?;
+                }
+            }
         }
         Ok(())
     }
@@ -370,6 +456,7 @@ mod tests {
             }],
             statuses: vec![RunStatus {
                 run: run.clone(),
+                attempt: 1,
                 state: RunState::Gap {
                     missing: "none, a test".into(),
                 },

@@ -4,7 +4,7 @@
 //! [`super`]); the `Start` of a run is taken in the service's task. In lockstep each answer is
 //! published at once; in real time after the teacher model's delay, as a person's would arrive.
 
-use super::Runs;
+use super::{ControlEvent, Runs};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use tracing::{error, info, info_span, Instrument};
@@ -31,7 +31,11 @@ pub async fn run(
     async move {
         let state: Arc<Mutex<State>> = Arc::default();
         let (_c, mut control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
-        let (b, st, rt) = (bus.clone(), state.clone(), tokio::runtime::Handle::current());
+        let (b, st, rt) = (
+            bus.clone(),
+            state.clone(),
+            tokio::runtime::Handle::current(),
+        );
         let _o = bus
             .subscribe_with(&keys::all_runs(Topic::Obs), move |raw| {
                 if let Err(e) = on_observation(&b, &mut st.lock().unwrap(), &raw, &rt) {
@@ -48,12 +52,19 @@ pub async fn run(
                 _ = &mut stop => break,
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
-                    let Some((spec, true)) = st.runs.take_start(&bus, &raw, Service::Teacher) else { continue };
+                    let (spec, assignment) = match st.runs.take_control(&bus, &raw, Service::Teacher) {
+                        ControlEvent::Begin(spec, assignment) => (spec, assignment),
+                        ControlEvent::Abort(run) => {
+                            st.live.remove(&run);
+                            continue;
+                        }
+                        ControlEvent::SetStrategy(..) | ControlEvent::Nothing => continue,
+                    };
                     match TeacherCore::new(&spec) {
                         Ok(core) => {
                             bus.follow(&spec.run, &[Topic::Obs])?;
                             st.live.insert(spec.run.clone(), (core, spec.protocol.pacing));
-                            super::say_ready(&bus, &spec.run, Service::Teacher)?;
+                            super::say_ready(&bus, &spec.run, assignment.attempt, Service::Teacher)?;
                         }
                         Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                     }

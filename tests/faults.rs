@@ -1,0 +1,137 @@
+//! Faults as test cases: a service killed with SIGKILL in the middle of an experiment under
+//! `tutelage up`, a fresh instance started by `up`, and the record as if nothing had happened.
+//! Real processes, the real bus, the real SQLite file.
+
+mod common;
+
+use common::*;
+use std::time::{Duration, Instant};
+use tutelage_sim::plan;
+
+/// An experiment long enough that every run of it is in flight when the kill comes: 4 teachers
+/// × 2 conditions, 2,000 training actions (about 17,000 steps, a few seconds on the bus).
+fn long_experiment(name: &str) -> String {
+    small_experiment(name, 4, "")
+        .replace("max_training_actions = 400", "max_training_actions = 2000")
+}
+
+/// Steps of the experiment's runs in the database so far.
+async fn steps_recorded(db: &std::path::Path, experiment: &str) -> i64 {
+    let Ok(mut conn) = tutelage_store::open_read_only(db).await else {
+        return 0;
+    };
+    sqlx::query_scalar(
+        "SELECT COUNT(*) FROM steps s JOIN runs r ON r.run_id = s.run_id WHERE r.experiment = ?",
+    )
+    .bind(experiment)
+    .fetch_one(&mut conn)
+    .await
+    .unwrap_or(0)
+}
+
+/// For each of the four services: SIGKILL mid-experiment, `up` starts a fresh instance, the
+/// experiment finishes with every run `complete`, and the steps and feedback tables equal the
+/// in-memory runner's for the same file. A killed environment, learner or teacher ends its
+/// runs' attempts as `aborted` (in `attempts`) and they are played again as attempt 2; a killed
+/// recorder is not a reason to play again: its runs are handed to the new recorder, which gets
+/// what it lacks from the services' kept logs. The database passes `PRAGMA integrity_check`.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_as_in_memory() {
+    let dir = scratch("faults");
+    let db = dir.join("faults.db");
+    let hub = free_endpoint();
+    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
+    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    for (n, service) in ["environment", "learner", "teacher", "recorder"]
+        .into_iter()
+        .enumerate()
+    {
+        let name = format!("kill{service}");
+        let text = long_experiment(&name);
+        let file = write(&dir, &format!("{name}.toml"), &text);
+        let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
+        // Mid-experiment: some steps of it are in the database, and it is still running.
+        let t0 = Instant::now();
+        while steps_recorded(&db, &name).await < 300 {
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "no steps recorded; {}\n{}",
+                exp.log(),
+                up.log()
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        assert!(exp.is_running(), "over before the kill: {}", exp.log());
+        let pid = pid_of(&up.log(), service);
+        // SAFETY: kill(2) on a process id read from `up`'s log, a child of ours.
+        unsafe {
+            libc::kill(pid, libc::SIGKILL);
+        }
+        up.wait_for(
+            &format!("the {service} is running again"),
+            1,
+            Duration::from_secs(30),
+        );
+        let status = exp.wait(Duration::from_secs(180));
+        let log = exp.log();
+        assert!(status.success(), "{log}\n{}", up.log());
+        let counted = format!("{} sessions ended", 8);
+        assert!(
+            log.contains(&counted) && log.contains("8 complete"),
+            "{log}"
+        );
+        if service == "recorder" {
+            assert!(!log.contains(" 0 runs handed to another recorder"), "{log}");
+        } else {
+            assert!(!log.contains(" 0 attempts played again"), "{log}");
+        }
+        let (_, runs) = plan::load(&text).unwrap();
+        let mut conn = open_db(&db).await;
+        for spec in &runs {
+            assert_recorded_as_in_memory(&mut conn, spec).await;
+        }
+        let states: Vec<(String, String)> = sqlx::query_as(
+            "SELECT run_id, status FROM runs WHERE experiment = ? AND status != 'complete'",
+        )
+        .bind(&name)
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+        assert!(states.is_empty(), "{states:?}");
+        let aborted: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM attempts a JOIN runs r ON r.run_id = a.run_id \
+             WHERE r.experiment = ? AND a.status = 'aborted' AND a.reason LIKE ?",
+        )
+        .bind(&name)
+        .bind(format!("the {service} instance % disappeared"))
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+        if service == "recorder" {
+            assert_eq!(aborted, 0, "runs were played again for a recorder's death");
+        } else {
+            assert!(
+                aborted > 0,
+                "no attempt was aborted when the {service} died"
+            );
+        }
+        let duplicated: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM rejected WHERE key LIKE 'steps/%' OR key LIKE 'feedback/%'",
+        )
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+        assert_eq!(duplicated, 0, "conflicting rows were refused");
+        let integrity: String = sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+        assert_eq!(integrity, "ok");
+        assert!(
+            up.is_running(),
+            "up stopped after the {n}th kill: {}",
+            up.log()
+        );
+    }
+    assert!(up.terminate().success(), "{}", up.log());
+}
