@@ -261,3 +261,137 @@ async fn a_python_teacher_in_real_time() {
         );
     }
 }
+
+/// One HTTP/1.1 request to the study's page on loopback: (status code, body); a redirect's
+/// target is given as its body.
+fn http(port: u16, method: &str, path: &str, body: &str) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    let code = out[9..12].parse().unwrap();
+    let (head, body) = out.split_once("\r\n\r\n").unwrap_or((&out, ""));
+    let location = head.lines().find_map(|l| {
+        l.strip_prefix("location: ")
+            .or(l.strip_prefix("Location: "))
+    });
+    (code, location.unwrap_or(body).to_owned())
+}
+
+/// A participant joins, rewards a few actions and closes the page: after the study's limit
+/// without a heartbeat the run is stopped and recorded `abandoned`, with the reason, and
+/// `compare` leaves it out and says so. The study is then restarted on the same database:
+/// the next participant gets a new run id, and the first participant's rows are unchanged.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_participant_who_leaves_is_abandoned_and_a_restarted_study_keeps_every_earlier_row() {
+    let dir = scratch("abandon");
+    let text = STUDY.replace("name = \"pagetest\"", "name = \"left\"");
+    let file = write(&dir, "left.toml", &text);
+    let db = dir.join("left.db");
+    let snapshot = |db: std::path::PathBuf, run: String| async move {
+        let mut conn = open_db(&db).await;
+        let steps = steps(&mut conn, &run).await;
+        let fb = feedback(&mut conn, &run).await;
+        (steps, fb)
+    };
+    let mut first_run = String::new();
+    let mut first_rows = None;
+    for opening in 0..2 {
+        let port = free_port();
+        let mut study = Proc::start(&[
+            "study",
+            file.to_str().unwrap(),
+            "--listen",
+            &format!("127.0.0.1:{port}"),
+            "--connect",
+            &free_endpoint(),
+            "--db",
+            db.to_str().unwrap(),
+            "--abandon-after",
+            "2",
+        ]);
+        study.wait_for("open at http://", 1, Duration::from_secs(60));
+        let (code, to) = http(port, "POST", "/join", "");
+        assert_eq!(code, 303, "{to}\n{}", study.log());
+        let token = to.rsplit_once("token=").unwrap().1.to_owned();
+        // A few rewards while the page is open (it asks for the state several times a second).
+        for r in ["0.5", "-0.5", "0.8"] {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            let (code, _) = http(port, "GET", &format!("/api/state?token={token}"), "");
+            assert_eq!(code, 200);
+            let (code, body) = http(
+                port,
+                "POST",
+                "/api/feedback",
+                &format!(r#"{{"token":"{token}","reward":{r}}}"#),
+            );
+            assert_eq!(code, 204, "{body}");
+        }
+        let (_, state) = http(port, "GET", &format!("/api/state?token={token}"), "");
+        let run = serde_json::from_str::<serde_json::Value>(&state).unwrap()["run"]
+            .as_str()
+            .unwrap()
+            .to_owned();
+        // The participant closes the page: no more heartbeats.
+        let t0 = Instant::now();
+        let (status, reason) = loop {
+            let mut conn = open_db(&db).await;
+            let row: Option<(String, Option<String>)> =
+                sqlx::query_as("SELECT status, reason FROM runs WHERE run_id = ?")
+                    .bind(&run)
+                    .fetch_optional(&mut conn)
+                    .await
+                    .unwrap();
+            if let Some((s, r)) = row.filter(|(s, _)| s != "running") {
+                break (s, r);
+            }
+            assert!(t0.elapsed() < Duration::from_secs(30), "{}", study.log());
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        };
+        assert_eq!(status, "abandoned", "{}", study.log());
+        assert!(reason.unwrap().contains("no heartbeat for 2 s"));
+        let (_, after) = http(port, "GET", &format!("/api/state?token={token}"), "");
+        assert!(
+            after.contains("no heartbeat"),
+            "the page is not told: {after}"
+        );
+        assert!(study.terminate().success(), "{}", study.log());
+        if opening == 0 {
+            first_rows = Some(snapshot(db.clone(), run.clone()).await);
+            assert!(
+                !first_rows.as_ref().unwrap().1.is_empty(),
+                "no feedback recorded"
+            );
+            first_run = run;
+        } else {
+            assert_ne!(
+                run, first_run,
+                "a restarted study reused a participant's id"
+            );
+            assert_eq!(
+                snapshot(db.clone(), first_run.clone()).await,
+                first_rows.clone().unwrap(),
+                "the first participant's rows changed"
+            );
+        }
+    }
+    let out = std::process::Command::new(bin())
+        .args([
+            "compare",
+            "--db",
+            db.to_str().unwrap(),
+            "--experiment",
+            "left",
+        ])
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(text.contains("2 abandoned"), "{text}");
+}

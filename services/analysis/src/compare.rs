@@ -90,8 +90,21 @@ pub async fn compare(
         .bind(&experiment)
         .fetch_all(&mut *db)
         .await?;
+    let left_out: Vec<(String, i64)> = sqlx::query_as(
+        "SELECT status, COUNT(*) FROM runs WHERE experiment = ? AND status != 'complete' GROUP BY status ORDER BY status",
+    )
+    .bind(&experiment)
+    .fetch_all(&mut *db)
+    .await?;
     if rows.is_empty() {
-        return Err(CompareError::Empty(format!(" of experiment {experiment}")));
+        let left = if left_out.is_empty() {
+            String::new()
+        } else {
+            format!(" (left out: {})", left_out_words(&left_out))
+        };
+        return Err(CompareError::Empty(format!(
+            " of experiment {experiment}{left}"
+        )));
     }
     let mut values: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
     for r in rows {
@@ -153,18 +166,18 @@ pub async fn compare(
             });
         }
     }
-    let left_out: Vec<(String, i64)> = sqlx::query_as(
-        "SELECT status, COUNT(*) FROM runs WHERE experiment = ? AND status != 'complete' GROUP BY status ORDER BY status",
-    )
-    .bind(&experiment)
-    .fetch_all(&mut *db)
-    .await?;
     Ok(Comparison {
         experiment,
         baseline,
         lines,
         left_out,
     })
+}
+
+/// "2 abandoned, 1 aborted".
+fn left_out_words(left_out: &[(String, i64)]) -> String {
+    let what: Vec<String> = left_out.iter().map(|(k, n)| format!("{n} {k}")).collect();
+    what.join(", ")
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
@@ -278,12 +291,10 @@ pub fn render(c: &Comparison, format: Format) -> String {
                 }
             }
             if !c.left_out.is_empty() {
-                let what: Vec<String> =
-                    c.left_out.iter().map(|(k, n)| format!("{n} {k}")).collect();
                 let _ = writeln!(
                     out,
                     "\nLeft out (only complete sessions are compared): {}.",
-                    what.join(", ")
+                    left_out_words(&c.left_out)
                 );
             }
             if !md {
