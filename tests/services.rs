@@ -579,7 +579,7 @@ async fn up_starts_a_killed_service_again_and_the_next_experiment_is_recorded() 
 
 /// An experiment in a database is bound to its plan: the same file again adds to it, a
 /// changed file under the same name is refused with the name and what to do, and the database
-/// is left as it was.
+/// is left as it was; with `--replace` the changed file runs and nothing of the old one stays.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() {
     let dir = scratch("identity");
@@ -634,4 +634,36 @@ async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() 
         "{log}"
     );
     assert_eq!(snapshot(db.clone()).await, before, "the database changed");
+    // With --replace, the changed file runs under the name, and nothing of the old one stays.
+    let file = write(&dir, "same.toml", &changed);
+    let mut third = Proc::start(&[
+        "experiment",
+        file.to_str().unwrap(),
+        "--db",
+        db.to_str().unwrap(),
+        "--connect",
+        &free_endpoint(),
+        "--replace",
+    ]);
+    assert!(
+        third.wait(Duration::from_secs(120)).success(),
+        "{}",
+        third.log()
+    );
+    let after = snapshot(db.clone()).await;
+    assert_ne!(after.1, before.1, "the plan was not replaced");
+    let (_, runs) = plan::load(&changed).unwrap();
+    let mut conn = open_db(&db).await;
+    for spec in &runs {
+        assert_recorded_as_in_memory(&mut conn, spec).await;
+    }
+    let seeds: Vec<i64> = sqlx::query_scalar("SELECT DISTINCT seed FROM runs")
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+    let new: Vec<i64> = runs.iter().map(|r| r.seed as i64).collect();
+    assert!(
+        seeds.iter().all(|s| new.contains(s)),
+        "a run of the old plan stayed: {seeds:?}"
+    );
 }

@@ -113,7 +113,8 @@ pub enum StartError {
     #[error(
         "the experiment {name:?} in this database was run from another plan (fingerprint \
          {recorded}, this run's {offered}): give the changed experiment a name of its own \
-         (`name = ...` in its file), or use another database; nothing was written"
+         (`name = ...` in its file), use another database, or run it with `tutelage experiment \
+         --replace` to remove the old one; nothing was written"
     )]
     OtherPlan {
         name: String,

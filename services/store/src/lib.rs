@@ -202,6 +202,43 @@ impl SqliteStore {
             .await?)
     }
 
+    /// Removes everything recorded of experiment `name` (its runs, their rows and attempts,
+    /// the experiment and its plan), in one transaction; the number of runs removed.
+    pub async fn remove_experiment(&mut self, name: &str) -> Result<u64, StoreError> {
+        let c = &mut self.conn;
+        sqlx::query("BEGIN IMMEDIATE").execute(&mut *c).await?;
+        let result: Result<u64, sqlx::Error> = async {
+            let of_runs = "WHERE run_id IN (SELECT run_id FROM runs WHERE experiment = ?)";
+            for t in ATTEMPT_TABLES.iter().chain(&["attempts"]) {
+                sqlx::query(&format!("DELETE FROM {t} {of_runs}"))
+                    .bind(name)
+                    .execute(&mut *c)
+                    .await?;
+            }
+            let runs = sqlx::query("DELETE FROM runs WHERE experiment = ?")
+                .bind(name)
+                .execute(&mut *c)
+                .await?
+                .rows_affected();
+            sqlx::query("DELETE FROM experiments WHERE name = ?")
+                .bind(name)
+                .execute(&mut *c)
+                .await?;
+            Ok(runs)
+        }
+        .await;
+        match result {
+            Ok(n) => {
+                sqlx::query("COMMIT").execute(&mut *c).await?;
+                Ok(n)
+            }
+            Err(e) => {
+                let _ = sqlx::query("ROLLBACK").execute(&mut *c).await;
+                Err(e.into())
+            }
+        }
+    }
+
     pub fn connection(&mut self) -> &mut SqliteConnection {
         &mut self.conn
     }

@@ -34,6 +34,11 @@ pub struct ExperimentCmd {
     /// aborted and a simulated run played again. A slow run that makes progress never is.
     #[arg(long, default_value_t = 60)]
     stall: u64,
+    /// Remove everything the database holds of an experiment of this name first (its runs and
+    /// their rows, its plan), so that a changed file can be run under the same name. Only with
+    /// the database of the services started for this experiment (`--db`).
+    #[arg(long)]
+    replace: bool,
 }
 
 /// Waits until the services are on the bus: the ones started here, or any instance of each.
@@ -56,6 +61,21 @@ impl ExperimentCmd {
         let connect = &self.hub.connect;
         let started_here = !is_listening(connect);
         let mut hub = self.hub.clone();
+        if self.replace {
+            anyhow::ensure!(
+                started_here,
+                "--replace removes rows from the database, which here is the running services' \
+                 (at {connect}): stop them, or run the changed file under another name"
+            );
+            let mut store = tutelage_store::SqliteStore::open(&self.db).await?;
+            let n = store.remove_experiment(&e.name).await?;
+            store.close().await?;
+            eprintln!(
+                "tutelage: removed experiment {:?} ({n} runs) from {}",
+                e.name,
+                self.db.display()
+            );
+        }
         let services = if started_here {
             eprintln!(
                 "tutelage: no services at {connect}; starting four for this experiment (database {})",
