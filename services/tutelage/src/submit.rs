@@ -97,6 +97,19 @@ pub struct Report {
     pub retried: usize,
     /// Runs handed to another recorder because theirs disappeared.
     pub handed_over: usize,
+    /// When what happened happened (for `bench faults`).
+    pub events: Vec<(Instant, Event)>,
+}
+
+/// Something the submitter did about a fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Event {
+    /// An instance of this service that played runs disappeared.
+    Disappeared(Service),
+    /// A run's next attempt was started.
+    PlayedAgain,
+    /// A run was handed to another recorder.
+    HandedOver,
 }
 
 impl Report {
@@ -251,6 +264,7 @@ pub async fn run_all(
     let mut orphans: Vec<RunId> = Vec::new();
     let mut ended: Vec<Option<RunState>> = vec![None; runs.len()];
     let (mut retried, mut handed_over, mut seq) = (0usize, 0usize, 0u64);
+    let mut events = Vec::new();
     let mut done = 0;
     let t0 = Instant::now();
     let mut look = tokio::time::interval(stall.min(Duration::from_secs(20)) / 4);
@@ -273,6 +287,7 @@ pub async fn run_all(
             bus.put(&keys::run(&spec.run, Topic::Control), &msg)?;
             if attempt > 1 {
                 info!(run = %spec.run, attempt, "playing the run again");
+                events.push((Instant::now(), Event::PlayedAgain));
             }
             flying.insert(
                 spec.run.clone(),
@@ -291,7 +306,7 @@ pub async fn run_all(
                     live.add(service, &instance);
                     if service == Service::Recorder {
                         for run in std::mem::take(&mut orphans) {
-                            handed_over += hand_over(bus, runs, &mut flying, &live, &run, &mut seq)? as usize;
+                            handed_over += hand_over(bus, runs, &mut flying, &live, &run, &mut seq, &mut events)? as usize;
                         }
                     }
                     continue;
@@ -303,12 +318,13 @@ pub async fn run_all(
                     .map(|(r, _)| r.clone())
                     .collect();
                 if !hit.is_empty() {
+                    events.push((Instant::now(), Event::Disappeared(service)));
                     warn!(service = service.as_str(), instance = %instance, runs = hit.len(), "an instance playing runs disappeared");
                 }
                 for run in hit {
                     if service == Service::Recorder {
                         if live.instances.get(&Service::Recorder).is_some_and(|v| !v.is_empty()) {
-                            handed_over += hand_over(bus, runs, &mut flying, &live, &run, &mut seq)? as usize;
+                            handed_over += hand_over(bus, runs, &mut flying, &live, &run, &mut seq, &mut events)? as usize;
                         } else {
                             orphans.push(run);
                         }
@@ -387,6 +403,7 @@ pub async fn run_all(
         runs,
         retried,
         handed_over,
+        events,
     })
 }
 
@@ -424,6 +441,7 @@ fn hand_over(
     live: &Live,
     run: &RunId,
     seq: &mut u64,
+    events: &mut Vec<(Instant, Event)>,
 ) -> Result<bool, SubmitError> {
     let Some(f) = flying.get_mut(run) else {
         return Ok(false);
@@ -438,6 +456,7 @@ fn hand_over(
     });
     bus.put(&keys::run(run, Topic::Control), &msg)?;
     f.progress_at = Instant::now();
+    events.push((Instant::now(), Event::HandedOver));
     Ok(true)
 }
 

@@ -176,28 +176,48 @@ impl Services {
                     _ = &mut stop => return,
                     _ = tokio::time::sleep(wait) => {}
                 }
-                let others: Vec<String> = self
-                    .children
-                    .iter()
-                    .enumerate()
-                    .filter(|(j, _)| *j != i)
-                    .map(|(_, c)| c.listen.clone())
-                    .collect();
-                let (service, listen) = (self.children[i].service, self.children[i].listen.clone());
-                match self.start(service, &listen, &others).await {
-                    Ok(child) => {
-                        let c = &mut self.children[i];
-                        c.child = child;
-                        c.started = Instant::now();
-                        eprintln!(
-                            "tutelage: the {name} is running again (pid {})",
-                            c.child.id().unwrap_or(0)
-                        );
-                    }
+                match self.restart(i).await {
+                    Ok(pid) => eprintln!("tutelage: the {name} is running again (pid {pid})"),
                     Err(e) => eprintln!("tutelage: starting the {name} again failed: {e}"),
                 }
             }
         }
+    }
+
+    /// Starts child `i` again on its endpoint, connected to the others; its new process id.
+    async fn restart(&mut self, i: usize) -> Result<u32, UpError> {
+        let others: Vec<String> = self
+            .children
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, c)| c.listen.clone())
+            .collect();
+        let (service, listen) = (self.children[i].service, self.children[i].listen.clone());
+        let child = self.start(service, &listen, &others).await?;
+        let c = &mut self.children[i];
+        c.child = child;
+        c.started = Instant::now();
+        Ok(c.child.id().unwrap_or(0))
+    }
+
+    /// A fault, for the fault benchmark: `service` is killed with SIGKILL; returns once it has
+    /// exited. [`Services::start_again`] brings it back.
+    pub async fn kill(&mut self, service: Service) {
+        if let Some(c) = self.children.iter_mut().find(|c| c.service == service) {
+            let _ = c.child.start_kill();
+            let _ = c.child.wait().await;
+        }
+    }
+
+    /// Starts `service` again on its endpoint (after [`Services::kill`]).
+    pub async fn start_again(&mut self, service: Service) -> Result<u32, UpError> {
+        let i = self
+            .children
+            .iter()
+            .position(|c| c.service == service)
+            .expect("the four services are children");
+        self.restart(i).await
     }
 
     /// The process ids of the services, by name (for a person who wants to stop one).

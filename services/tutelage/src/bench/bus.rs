@@ -15,19 +15,7 @@ struct Lockstep {
 impl Lockstep {
     async fn start(actions: u32, dir: &Path) -> Result<Lockstep> {
         let (_, runs) = plan::load(&bench_experiment("benchbus", 1, actions))?;
-        let services = Services::spawn(None, &dir.join("bench-bus.db"), true).await?;
-        let bus = Bus::open(
-            &BusConfig {
-                connect: vec![services.hub.clone()],
-                listen: vec![free_loopback_endpoint()?],
-                ..Default::default()
-            },
-            "bench",
-        )
-        .await?;
-        services
-            .wait_ready(&bus.session, Duration::from_secs(30))
-            .await?;
+        let (services, bus) = super::services_and_bus(&dir.join("bench-bus.db")).await?;
         Ok(Lockstep {
             services,
             bus,

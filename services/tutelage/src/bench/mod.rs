@@ -11,19 +11,25 @@
 //! - `bench recorder`: the recorder fed the log batches of 64 concurrent sessions as fast as the
 //!   bus takes them, against a plain multi-row `INSERT` into SQLite measured in the same run.
 //!
+//! - `bench faults`: each service killed mid-experiment: the time to detect it, to retry, and
+//!   the experiment's extra time.
+//!
 //! Nothing here asserts: the machines are noisy, so the figures are printed for a person.
 //!
 //! One file a benchmark: `transport.rs` (the ping-pong and the bare relay), `bus.rs`
-//! (`bench bus`), `recorder.rs` (`bench recorder`), `compare.rs` (`bench compare`); what they
+//! (`bench bus`), `recorder.rs` (`bench recorder`), `compare.rs` (`bench compare`), `faults.rs`
+//! (`bench faults`); what they
 //! share is here.
 
 mod bus;
 mod compare;
+mod faults;
 mod recorder;
 mod transport;
 
 pub use bus::bus;
 pub use compare::compare;
+pub use faults::faults;
 pub use recorder::recorder;
 pub use transport::{pong, relay, RelayRole};
 
@@ -70,6 +76,25 @@ async fn hub_bus(name: &'static str) -> Result<(Bus, String)> {
     )
     .await?;
     Ok((bus, hub))
+}
+
+/// The four services as processes on `db`, and a bus of this process connected to them, once
+/// all four are up.
+async fn services_and_bus(db: &Path) -> Result<(Services, Bus)> {
+    let services = Services::spawn(None, db, true).await?;
+    let bus = Bus::open(
+        &BusConfig {
+            connect: vec![services.hub.clone()],
+            listen: vec![free_loopback_endpoint()?],
+            ..Default::default()
+        },
+        "bench",
+    )
+    .await?;
+    services
+        .wait_ready(&bus.session, Duration::from_secs(30))
+        .await?;
+    Ok((services, bus))
 }
 
 /// Waits until `n` liveliness tokens match `key`: the children are up.

@@ -29,6 +29,16 @@ enum What {
         #[arg(long, default_value_t = 1000)]
         actions: u32,
     },
+    /// Each service killed mid-experiment: time to detection, to the retry, and the extra time.
+    Faults {
+        /// Concurrent lockstep runs of each experiment.
+        #[arg(long, default_value_t = 8)]
+        runs: u32,
+        #[arg(long, default_value_t = 3000)]
+        actions: u32,
+        #[arg(long, default_value_t = 1)]
+        rounds: u32,
+    },
     /// `tutelage compare` on a database of many sessions.
     Compare {
         #[arg(long, default_value_t = 1000)]
@@ -59,6 +69,11 @@ impl Execute for Bench {
                 What::Bus { actions, rounds } => bench::bus(actions, rounds).await,
                 What::Recorder { runs, actions } => bench::recorder(runs, actions).await,
                 What::Compare { sessions } => bench::compare(sessions).await,
+                What::Faults {
+                    runs,
+                    actions,
+                    rounds,
+                } => bench::faults(runs, actions, rounds).await,
                 What::Pong { connect } => bench::pong(connect).await,
                 What::Relay {
                     role,
