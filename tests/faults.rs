@@ -110,9 +110,17 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
         if service == "recorder" {
             assert_eq!(aborted, 0, "runs were played again for a recorder's death");
         } else {
+            let all: Vec<(String, i64, String, Option<String>)> = sqlx::query_as(
+                "SELECT a.run_id, a.attempt, a.status, a.reason FROM attempts a JOIN runs r ON r.run_id = a.run_id \
+                 WHERE r.experiment = ? ORDER BY 1, 2",
+            )
+            .bind(&name)
+            .fetch_all(&mut conn)
+            .await
+            .unwrap();
             assert!(
                 aborted > 0,
-                "no attempt was aborted when the {service} died"
+                "no attempt was aborted when the {service} died: {all:?}\n{log}"
             );
         }
         let duplicated: i64 = sqlx::query_scalar(

@@ -141,3 +141,17 @@ fn key_expressions_are_built_only_in_schemas_keys() {
         );
     }
 }
+
+/// A write never replaces a recorded row: no statement of the sources says `OR REPLACE` (the
+/// store inserts with `ON CONFLICT DO NOTHING` and refuses a different row; `docs/protocol.md`).
+#[test]
+fn no_statement_replaces_a_recorded_row() {
+    for f in sources(&root().join("services")) {
+        let text = std::fs::read_to_string(&f).unwrap().to_uppercase();
+        assert!(
+            !text.contains(&["OR", "REPLACE"].join(" ")),
+            "{} may replace a recorded row",
+            f.display()
+        );
+    }
+}

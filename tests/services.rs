@@ -100,9 +100,12 @@ async fn bad_messages_are_counted_and_change_nothing() {
             wrong_version[0] = 7;
             let puts: Vec<(String, Vec<u8>)> = vec![
                 (keys::run(r, Topic::Obs), vec![0xde, 0xad, 0xbe, 0xef]),
-                (keys::run(r, Topic::Decision), vec![1, 2, 3]),
+                (
+                    keys::run(r, Topic::Decision),
+                    vec![codec::WIRE_VERSION, 2, 3],
+                ),
                 (keys::run(r, Topic::Control), b"not a message".to_vec()),
-                (keys::run(r, Topic::Log), vec![1, 9, 9, 9]),
+                (keys::run(r, Topic::Log), vec![codec::WIRE_VERSION, 9, 9, 9]),
                 (keys::run(r, Topic::Feedback), wrong_version),
                 (
                     keys::run(r, Topic::Feedback),

@@ -104,6 +104,7 @@ async fn every_query_in_the_sql_docs_runs_and_gives_the_right_answer() {
     let qs = queries();
     let expected = [
         "agree",
+        "attempts",
         "chosen-by",
         "credited-late",
         "disasters",
@@ -166,6 +167,15 @@ async fn every_query_in_the_sql_docs_runs_and_gives_the_right_answer() {
                 }
             }
             "agree" | "credited-late" | "rejected" => assert!(rows.is_empty(), "{name}: {texts:?}"),
+            "attempts" => {
+                // Written in one process: every run complete, no attempt aborted.
+                assert_eq!(texts.len(), 1);
+                assert_eq!(texts[0][..2], ["table1", "complete"]);
+                assert_eq!(
+                    (col(0, "runs"), col(0, "aborted_attempts")),
+                    (sessions, 0.0)
+                );
+            }
             "failures-by-bias" => {
                 assert!(rows.len() >= 4, "{name}");
                 assert_eq!(

@@ -175,7 +175,7 @@ mod tests {
             decode::<Feedback>(&v),
             Err(Invalid::WireVersion {
                 got: 9,
-                expected: 1
+                expected: WIRE_VERSION
             })
         );
         assert!(matches!(

@@ -269,7 +269,32 @@ pub async fn run_all(
     let t0 = Instant::now();
     let mut look = tokio::time::interval(stall.min(Duration::from_secs(20)) / 4);
     look.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    // Since when runs have waited for a service with no live instance.
+    let mut waiting_since: Option<Instant> = None;
     while done < runs.len() {
+        if live.all_present() || queue.is_empty() {
+            waiting_since = None;
+        } else if waiting_since.get_or_insert_with(Instant::now).elapsed() > stall {
+            // Nobody to play them: they end aborted rather than wait for ever.
+            let missing: Vec<&str> = Service::ALL
+                .iter()
+                .filter(|s| live.instances.get(s).is_none_or(|v| v.is_empty()))
+                .map(|s| s.as_str())
+                .collect();
+            let reason = format!(
+                "no live {} instance to play it for {} s",
+                missing.join(" or "),
+                stall.as_secs()
+            );
+            warn!(runs = queue.len(), reason = %reason, "giving up on the runs that wait");
+            for (i, _) in queue.drain(..) {
+                ended[i] = Some(RunState::Aborted {
+                    reason: reason.clone(),
+                });
+                done += 1;
+            }
+            continue;
+        }
         // Start what the window and the live instances allow.
         while live.all_present() && flying.len() < window.max(1) {
             let Some((i, attempt)) = queue.pop_front() else {

@@ -76,7 +76,7 @@ impl ExperimentCmd {
                 self.db.display()
             );
         }
-        let services = if started_here {
+        let mut services = if started_here {
             eprintln!(
                 "tutelage: no services at {connect}; starting four for this experiment (database {})",
                 self.db.display()
@@ -89,8 +89,8 @@ impl ExperimentCmd {
             None
         };
         let bus = hub.open("experiment").await?;
+        services_ready(&bus, services.as_ref()).await?;
         let result = async {
-            services_ready(&bus, services.as_ref()).await?;
             eprintln!(
                 "{}: {} conditions x {} teachers x {} replicates = {} sessions",
                 e.name,
@@ -100,8 +100,14 @@ impl ExperimentCmd {
                 runs.len()
             );
             let t0 = Instant::now();
-            let report =
-                submit::run_all(&bus, &runs, self.window, true, Duration::from_secs(self.stall)).await?;
+            let report = submit::run_all(
+                &bus,
+                &runs,
+                self.window,
+                true,
+                Duration::from_secs(self.stall),
+            )
+            .await?;
             let complete = report.complete();
             let steps: u64 = complete
                 .iter()
@@ -124,8 +130,15 @@ impl ExperimentCmd {
                 eprintln!("  {p}");
             }
             anyhow::Ok(report)
-        }
-        .await;
+        };
+        // The services started here are supervised like `up`'s: one that dies is started again.
+        let result = match services.as_mut() {
+            Some(s) => tokio::select! {
+                r = result => r,
+                _ = s.supervise(std::future::pending()) => unreachable!("supervises until dropped"),
+            },
+            None => result.await,
+        };
         if let Some(s) = services {
             s.stop().await;
         }
