@@ -8,11 +8,17 @@ use common::*;
 use std::time::{Duration, Instant};
 use tutelage_sim::plan;
 
-/// An experiment long enough that every run of it is in flight when the kill comes: 4 teachers
-/// × 2 conditions, 2,000 training actions (about 17,000 steps, a few seconds on the bus).
+/// An experiment long enough that every run of it is still playing when the kill comes (the
+/// recorder, which the test watches, lags the players): 4 teachers × 2 conditions, 4,000
+/// training actions each (teachers who never end training early), about 32,000 steps: several
+/// seconds on the bus.
 fn long_experiment(name: &str) -> String {
-    small_experiment(name, 4, "")
-        .replace("max_training_actions = 400", "max_training_actions = 2000")
+    small_experiment(
+        name,
+        4,
+        "population = { goals_to_finish = [1000000, 1000000] }",
+    )
+    .replace("max_training_actions = 400", "max_training_actions = 4000")
 }
 
 /// Steps of the experiment's runs in the database so far.
@@ -72,7 +78,7 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
             1,
             Duration::from_secs(30),
         );
-        let status = exp.wait(Duration::from_secs(180));
+        let status = exp.wait_or_dump(Duration::from_secs(180), &up);
         let log = exp.log();
         assert!(status.success(), "{log}\n{}", up.log());
         let counted = format!("{} sessions ended", 8);
@@ -120,7 +126,8 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
             .unwrap();
             assert!(
                 aborted > 0,
-                "no attempt was aborted when the {service} died: {all:?}\n{log}"
+                "no attempt was aborted when the {service} died: {all:?}\n{log}\n{}",
+                up.log()
             );
         }
         let duplicated: i64 = sqlx::query_scalar(

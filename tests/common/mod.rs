@@ -106,6 +106,26 @@ impl Proc {
         }
     }
 
+    /// Like [`Proc::wait`], with `other`'s log too if it times out.
+    pub fn wait_or_dump(&mut self, limit: Duration, other: &Proc) -> std::process::ExitStatus {
+        let t0 = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                std::thread::sleep(Duration::from_millis(100));
+                return s;
+            }
+            if t0.elapsed() > limit {
+                let _ = self.child.kill();
+                panic!(
+                    "timed out after {limit:?}; log:\n{}\n{}",
+                    self.log(),
+                    other.log()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     /// SIGTERM, then waits.
     pub fn terminate(&mut self) -> std::process::ExitStatus {
         tutelage::process::terminate(self.child.id());

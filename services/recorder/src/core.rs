@@ -396,9 +396,13 @@ impl RecorderCore {
         self.live.get(run).map(|l| l.attempt)
     }
 
-    /// Ends attempt `attempt` of a live run before its session finished: the row that says so
-    /// and the status to announce (`None` if that attempt is not being recorded here). The rows
-    /// already written stay; a retry's `Run` row replaces them.
+    /// Ends attempt `attempt` of a run before its session finished, as the submitter asks: the
+    /// row that says so (if any) and the status that answers the request, which the submitter
+    /// waits for before it plays the run again. A live attempt ends `aborted` (the rows already
+    /// written stay; a retry's `Run` row replaces them). An attempt that ended here first (the
+    /// session finished, say, while its player died) keeps its state, which is the answer once
+    /// committed (`None` until then: the writer announces it). An attempt this recorder does not
+    /// know is answered `aborted` too, so that the submitter never waits for nobody.
     pub fn abort(
         &mut self,
         run: &RunId,
@@ -406,22 +410,37 @@ impl RecorderCore {
         reason: &str,
         abandoned: bool,
         now_us: u64,
-    ) -> Option<(Row, RunStatus)> {
-        if self.live.get(run).is_none_or(|l| l.attempt != attempt) {
-            return None;
+    ) -> (Option<Row>, Option<RunStatus>) {
+        if let Some(done) = self.done.get(run).filter(|d| d.attempt == attempt) {
+            let answer = (!self.uncommitted.contains(run)).then(|| done.clone());
+            return (None, answer);
         }
-        let live = self.live.remove(run).expect("just checked");
         let reason = reason.to_owned();
         let state = if abandoned {
             RunState::Abandoned { reason }
         } else {
             RunState::Aborted { reason }
         };
+        let written = match self.live.get(run) {
+            Some(l) if l.attempt == attempt => l.written,
+            // Not this attempt's recorder (another attempt is recorded here): the answer only.
+            Some(_) => {
+                let status = RunStatus {
+                    run: run.clone(),
+                    attempt,
+                    state,
+                    steps: 0,
+                };
+                return (None, Some(status));
+            }
+            None => 0,
+        };
+        self.live.remove(run);
         let status = RunStatus {
             run: run.clone(),
             attempt,
             state: state.clone(),
-            steps: live.written,
+            steps: written,
         };
         self.done.insert(run.clone(), status.clone());
         self.uncommitted.insert(run.clone());
@@ -431,7 +450,7 @@ impl RecorderCore {
             state,
             finished_us: now_us,
         };
-        Some((row, status))
+        (Some(row), Some(status))
     }
 
     /// The store has committed everything up to and including `run`'s final status.
@@ -610,6 +629,50 @@ mod tests {
         assert_eq!(core.status(&spec.run).state, RunState::Running);
         core.committed(&spec.run);
         assert!(matches!(core.status(&spec.run).state, RunState::Gap { .. }));
+    }
+
+    /// An abort is a request the recorder always answers: a live attempt ends aborted (with a
+    /// row), an attempt that finished first keeps its state (answered once committed), one it
+    /// does not know is answered aborted, so that the submitter never waits for nobody.
+    #[test]
+    fn an_abort_is_answered_with_how_the_attempt_ended() {
+        let (spec, msgs) = session();
+        let mut core = RecorderCore::new();
+        core.start(&spec, None, 0).unwrap();
+        feed(&mut core, &msgs[..10]);
+        let (row, answer) = core.abort(&spec.run, 1, "the learner died", false, 5);
+        assert!(matches!(
+            row,
+            Some(Row::Finished {
+                state: RunState::Aborted { .. },
+                attempt: 1,
+                ..
+            })
+        ));
+        assert!(matches!(answer.unwrap().state, RunState::Aborted { .. }));
+        assert!(!core.is_live(&spec.run));
+
+        // Finished before the abort came: complete, and said so once committed.
+        let mut core = RecorderCore::new();
+        core.start(&spec, None, 0).unwrap();
+        feed(&mut core, &msgs);
+        let (_, statuses) = core.poll(10);
+        assert!(matches!(statuses[0].state, RunState::Complete { .. }));
+        assert_eq!(
+            core.abort(&spec.run, 1, "too late", false, 11),
+            (None, None)
+        );
+        core.committed(&spec.run);
+        let (row, answer) = core.abort(&spec.run, 1, "too late", false, 12);
+        assert!(row.is_none());
+        assert!(matches!(answer.unwrap().state, RunState::Complete { .. }));
+
+        // Never heard of: answered aborted.
+        let other = RunId::new("never.seen.t000.r0").unwrap();
+        let (_, answer) = RecorderCore::new().abort(&other, 2, "gone", true, 1);
+        let answer = answer.unwrap();
+        assert_eq!(answer.attempt, 2);
+        assert!(matches!(answer.state, RunState::Abandoned { .. }));
     }
 
     #[test]

@@ -211,6 +211,300 @@ fn instance_of(a: &Assignment, s: Service) -> &str {
 /// A liveliness change: (service, instance, alive).
 type Presence = (Service, String, bool);
 
+/// An experiment being played: what waits, what plays, what is being aborted, what ended.
+struct Submission<'a> {
+    bus: &'a Bus,
+    runs: &'a [RunSpec],
+    live: Live,
+    /// (run index, attempt) to start, first first.
+    queue: VecDeque<(usize, u32)>,
+    flying: HashMap<RunId, InFlight>,
+    /// Attempts whose `Abort` was sent: the recorder's answer (its final status for that
+    /// attempt) says whether it ended aborted, or had already ended otherwise.
+    aborting: HashMap<RunId, (InFlight, Instant)>,
+    /// Runs whose recorder died while no other was live.
+    orphans: Vec<RunId>,
+    ended: Vec<Option<RunState>>,
+    done: usize,
+    retried: usize,
+    handed_over: usize,
+    seq: u64,
+    events: Vec<(Instant, Event)>,
+}
+
+impl Submission<'_> {
+    fn next_seq(&mut self) -> u64 {
+        self.seq += 1;
+        self.seq
+    }
+
+    fn finish(&mut self, index: usize, state: RunState) {
+        self.ended[index] = Some(state);
+        self.done += 1;
+    }
+
+    /// Starts what the window and the live instances allow.
+    fn start_queued(&mut self, window: usize) -> Result<(), SubmitError> {
+        while self.live.all_present() && self.flying.len() + self.aborting.len() < window.max(1) {
+            let Some((i, attempt)) = self.queue.pop_front() else {
+                break;
+            };
+            let spec = &self.runs[i];
+            let (seq, turn) = (self.next_seq(), self.live.turn);
+            self.live.turn += 1;
+            let msg = start(spec, seq, attempt, |s| self.live.pick(s, turn));
+            let Control::Start { assignment, .. } = &msg.control else {
+                unreachable!()
+            };
+            let assignment = assignment.clone();
+            self.bus.put(&keys::run(&spec.run, Topic::Control), &msg)?;
+            if attempt > 1 {
+                info!(run = %spec.run, attempt, "playing the run again");
+                self.events.push((Instant::now(), Event::PlayedAgain));
+            }
+            let f = InFlight {
+                index: i,
+                attempt,
+                assignment,
+                steps: 0,
+                progress_at: Instant::now(),
+            };
+            self.flying.insert(spec.run.clone(), f);
+        }
+        Ok(())
+    }
+
+    /// Asks for the end of `run`'s attempt (in flight): its players drop it, and the recorder
+    /// answers with how the attempt ended.
+    fn request_abort(&mut self, run: &RunId, reason: String) -> Result<(), SubmitError> {
+        let Some(f) = self.flying.remove(run) else {
+            return Ok(());
+        };
+        let msg = abort(run, self.next_seq(), f.attempt, reason, false);
+        self.bus.put(&keys::run(run, Topic::Control), &msg)?;
+        self.aborting.insert(run.clone(), (f, Instant::now()));
+        Ok(())
+    }
+
+    /// Attempt `f` ended aborted: the run is played again (first, if `first`), unless a person
+    /// taught it or it is out of attempts.
+    fn after_abort(&mut self, f: InFlight, reason: String, first: bool) {
+        if self.runs[f.index].taught_by_a_person() || f.attempt >= MAX_ATTEMPTS {
+            self.finish(f.index, RunState::Aborted { reason });
+        } else {
+            self.retried += 1;
+            let again = (f.index, f.attempt + 1);
+            if first {
+                self.queue.push_front(again);
+            } else {
+                self.queue.push_back(again);
+            }
+        }
+    }
+
+    /// A liveliness token appeared or went.
+    fn presence(
+        &mut self,
+        service: Service,
+        instance: &str,
+        alive: bool,
+    ) -> Result<(), SubmitError> {
+        if alive {
+            self.live.add(service, instance);
+            if service == Service::Recorder {
+                for run in std::mem::take(&mut self.orphans) {
+                    self.hand_over(&run)?;
+                }
+            }
+            return Ok(());
+        }
+        self.live.remove(service, instance);
+        let hit: Vec<RunId> = self
+            .flying
+            .iter()
+            .filter(|(_, f)| instance_of(&f.assignment, service) == instance)
+            .map(|(r, _)| r.clone())
+            .collect();
+        if !hit.is_empty() {
+            self.events
+                .push((Instant::now(), Event::Disappeared(service)));
+            warn!(service = service.as_str(), instance = %instance, runs = hit.len(), "an instance playing runs disappeared");
+        }
+        for run in hit {
+            if service == Service::Recorder {
+                if self
+                    .live
+                    .instances
+                    .get(&Service::Recorder)
+                    .is_some_and(|v| !v.is_empty())
+                {
+                    self.hand_over(&run)?;
+                } else {
+                    self.orphans.push(run);
+                }
+            } else {
+                let reason = format!("the {} instance {instance} disappeared", service.as_str());
+                self.request_abort(&run, reason)?;
+            }
+        }
+        if service == Service::Recorder {
+            // Aborts that recorder would have answered: ended here, as no one else will.
+            let unanswered: Vec<RunId> = self
+                .aborting
+                .iter()
+                .filter(|(_, (f, _))| f.assignment.recorder == instance)
+                .map(|(r, _)| r.clone())
+                .collect();
+            for run in unanswered {
+                let (f, _) = self.aborting.remove(&run).expect("aborting");
+                self.after_abort(f, format!("its recorder {instance} disappeared"), true);
+            }
+        }
+        Ok(())
+    }
+
+    /// A run's status from its recorder: the end of an attempt in flight, or the answer to an
+    /// abort. Refused: every run of the plan would be, so the submission stops.
+    fn status(
+        &mut self,
+        status: RunStatus,
+        progress: bool,
+        t0: Instant,
+    ) -> Result<(), SubmitError> {
+        if !status.state.is_final() {
+            return Ok(());
+        }
+        let f = if self
+            .flying
+            .get(&status.run)
+            .is_some_and(|f| f.attempt == status.attempt)
+        {
+            self.flying.remove(&status.run).expect("in flight")
+        } else if self
+            .aborting
+            .get(&status.run)
+            .is_some_and(|(f, _)| f.attempt == status.attempt)
+        {
+            let (f, _) = self.aborting.remove(&status.run).expect("aborting");
+            if let RunState::Aborted { reason } = status.state {
+                self.after_abort(f, reason, true);
+                return Ok(());
+            }
+            f
+        } else {
+            return Ok(());
+        };
+        if let RunState::Refused { reason } = &status.state {
+            return Err(SubmitError::Refused {
+                run: status.run,
+                reason: reason.clone(),
+            });
+        }
+        self.finish(f.index, status.state);
+        if progress && (self.done % 10 == 0 || self.done == self.runs.len()) {
+            eprintln!(
+                "  {}/{} sessions ended ({:.1} s)",
+                self.done,
+                self.runs.len(),
+                t0.elapsed().as_secs_f64()
+            );
+        }
+        Ok(())
+    }
+
+    /// Aborts the runs with no new recorded step for `stall` (the steps are asked of the
+    /// recorders), and ends as aborted the aborts nobody answered within `stall`.
+    async fn look_for_stalls(&mut self, stall: Duration) -> Result<(), SubmitError> {
+        let mut asks = tokio::task::JoinSet::new();
+        for run in self.flying.keys() {
+            let (bus, run) = (self.bus.clone(), run.clone());
+            asks.spawn(async move {
+                let steps = bus.run_steps(&run, Duration::from_secs(2)).await;
+                (run, steps)
+            });
+        }
+        let mut stalled = Vec::new();
+        while let Some(Ok((run, steps))) = asks.join_next().await {
+            let Some(f) = self.flying.get_mut(&run) else {
+                continue;
+            };
+            match steps {
+                Ok(Some(n)) if n != f.steps => {
+                    f.steps = n;
+                    f.progress_at = Instant::now();
+                }
+                _ if f.progress_at.elapsed() > stall => stalled.push((run, f.steps, f.attempt)),
+                _ => {}
+            }
+        }
+        for (run, steps, attempt) in stalled {
+            let reason = format!("no progress for {} s (step {steps})", stall.as_secs());
+            warn!(run = %run, attempt, reason = %reason, "stalled");
+            self.request_abort(&run, reason)?;
+        }
+        let unanswered: Vec<RunId> = self
+            .aborting
+            .iter()
+            .filter(|(_, (_, at))| at.elapsed() > stall)
+            .map(|(r, _)| r.clone())
+            .collect();
+        for run in unanswered {
+            let (f, _) = self.aborting.remove(&run).expect("aborting");
+            self.after_abort(
+                f,
+                format!("no answer to its abort for {} s", stall.as_secs()),
+                false,
+            );
+        }
+        Ok(())
+    }
+
+    /// Ends as aborted the runs that have waited `stall` for a service with no live instance.
+    fn give_up_waiting(&mut self, stall: Duration) {
+        let missing: Vec<&str> = Service::ALL
+            .iter()
+            .filter(|s| self.live.instances.get(s).is_none_or(|v| v.is_empty()))
+            .map(|s| s.as_str())
+            .collect();
+        let reason = format!(
+            "no live {} instance to play it for {} s",
+            missing.join(" or "),
+            stall.as_secs()
+        );
+        warn!(runs = self.queue.len(), reason = %reason, "giving up on the runs that wait");
+        for (i, _) in std::mem::take(&mut self.queue) {
+            self.finish(
+                i,
+                RunState::Aborted {
+                    reason: reason.clone(),
+                },
+            );
+        }
+    }
+
+    /// Gives the recording of `run` (in flight) to a live recorder: the same `Start`, the same
+    /// attempt, another recorder.
+    fn hand_over(&mut self, run: &RunId) -> Result<(), SubmitError> {
+        let Some(f) = self.flying.get(run) else {
+            return Ok(());
+        };
+        let recorder = self.live.pick(Service::Recorder, f.index);
+        info!(run = %run, attempt = f.attempt, recorder = %recorder, "handing the run to another recorder");
+        let seq = self.next_seq();
+        let f = self.flying.get_mut(run).expect("in flight");
+        f.assignment.recorder = recorder;
+        f.progress_at = Instant::now();
+        let a = f.assignment.clone();
+        let msg = start(&self.runs[f.index], seq, f.attempt, |s| {
+            instance_of(&a, s).to_owned()
+        });
+        self.bus.put(&keys::run(run, Topic::Control), &msg)?;
+        self.handed_over += 1;
+        self.events.push((Instant::now(), Event::HandedOver));
+        Ok(())
+    }
+}
+
 /// Plays every run on the services, `window` at a time, until each has ended; a run with no
 /// progress for `stall` is aborted (and played again, if it is simulated).
 pub async fn run_all(
@@ -234,255 +528,82 @@ pub async fn run_all(
         })
         .await
         .map_err(BusError::from)?;
+    let mut sub = Submission {
+        bus,
+        runs,
+        live: Live::default(),
+        queue: (0..runs.len()).map(|i| (i, 1)).collect(),
+        flying: HashMap::new(),
+        aborting: HashMap::new(),
+        orphans: Vec::new(),
+        ended: vec![None; runs.len()],
+        done: 0,
+        retried: 0,
+        handed_over: 0,
+        seq: 0,
+        events: Vec::new(),
+    };
     // The instances alive now: the subscription's history, and a query to be sure.
-    let mut live = Live::default();
     for (s, v) in tutelage_bus::discover(&bus.session, Duration::from_secs(1)).await? {
         for i in v {
-            live.add(s, &i);
+            sub.live.add(s, &i);
         }
     }
     let t0 = Instant::now();
-    while !live.all_present() && t0.elapsed() < Duration::from_secs(10) {
+    while !sub.live.all_present() && t0.elapsed() < Duration::from_secs(10) {
         if let Ok(Some((service, instance, alive))) =
             tokio::time::timeout(Duration::from_millis(200), presence.recv()).await
         {
-            if alive {
-                live.add(service, &instance);
-            } else {
-                live.remove(service, &instance);
-            }
+            sub.presence(service, &instance, alive)?;
         }
     }
     for s in Service::ALL {
-        if live.instances.get(&s).is_none_or(|v| v.is_empty()) {
+        if sub.live.instances.get(&s).is_none_or(|v| v.is_empty()) {
             return Err(SubmitError::NoInstance(s.as_str()));
         }
     }
     let (_sub, mut statuses) = bus.subscribe(&keys::all_runs(Topic::Status)).await?;
-    let mut queue: VecDeque<(usize, u32)> = (0..runs.len()).map(|i| (i, 1)).collect();
-    let mut flying: HashMap<RunId, InFlight> = HashMap::new();
-    let mut orphans: Vec<RunId> = Vec::new();
-    let mut ended: Vec<Option<RunState>> = vec![None; runs.len()];
-    let (mut retried, mut handed_over, mut seq) = (0usize, 0usize, 0u64);
-    let mut events = Vec::new();
-    let mut done = 0;
-    let t0 = Instant::now();
     let mut look = tokio::time::interval(stall.min(Duration::from_secs(20)) / 4);
     look.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     // Since when runs have waited for a service with no live instance.
     let mut waiting_since: Option<Instant> = None;
-    while done < runs.len() {
-        if live.all_present() || queue.is_empty() {
+    while sub.done < runs.len() {
+        if sub.live.all_present() || sub.queue.is_empty() {
             waiting_since = None;
         } else if waiting_since.get_or_insert_with(Instant::now).elapsed() > stall {
             // Nobody to play them: they end aborted rather than wait for ever.
-            let missing: Vec<&str> = Service::ALL
-                .iter()
-                .filter(|s| live.instances.get(s).is_none_or(|v| v.is_empty()))
-                .map(|s| s.as_str())
-                .collect();
-            let reason = format!(
-                "no live {} instance to play it for {} s",
-                missing.join(" or "),
-                stall.as_secs()
-            );
-            warn!(runs = queue.len(), reason = %reason, "giving up on the runs that wait");
-            for (i, _) in queue.drain(..) {
-                ended[i] = Some(RunState::Aborted {
-                    reason: reason.clone(),
-                });
-                done += 1;
-            }
+            sub.give_up_waiting(stall);
             continue;
         }
-        // Start what the window and the live instances allow.
-        while live.all_present() && flying.len() < window.max(1) {
-            let Some((i, attempt)) = queue.pop_front() else {
-                break;
-            };
-            let spec = &runs[i];
-            seq += 1;
-            let turn = live.turn;
-            live.turn += 1;
-            let msg = start(spec, seq, attempt, |s| live.pick(s, turn));
-            let Control::Start { assignment, .. } = &msg.control else {
-                unreachable!()
-            };
-            let assignment = assignment.clone();
-            bus.put(&keys::run(&spec.run, Topic::Control), &msg)?;
-            if attempt > 1 {
-                info!(run = %spec.run, attempt, "playing the run again");
-                events.push((Instant::now(), Event::PlayedAgain));
-            }
-            flying.insert(
-                spec.run.clone(),
-                InFlight {
-                    index: i,
-                    attempt,
-                    assignment,
-                    steps: 0,
-                    progress_at: Instant::now(),
-                },
-            );
-        }
+        sub.start_queued(window)?;
         tokio::select! {
-            Some((service, instance, alive)) = presence.recv() => {
-                if alive {
-                    live.add(service, &instance);
-                    if service == Service::Recorder {
-                        for run in std::mem::take(&mut orphans) {
-                            handed_over += hand_over(bus, runs, &mut flying, &live, &run, &mut seq, &mut events)? as usize;
-                        }
-                    }
-                    continue;
-                }
-                live.remove(service, &instance);
-                let hit: Vec<RunId> = flying
-                    .iter()
-                    .filter(|(_, f)| instance_of(&f.assignment, service) == instance)
-                    .map(|(r, _)| r.clone())
-                    .collect();
-                if !hit.is_empty() {
-                    events.push((Instant::now(), Event::Disappeared(service)));
-                    warn!(service = service.as_str(), instance = %instance, runs = hit.len(), "an instance playing runs disappeared");
-                }
-                for run in hit {
-                    if service == Service::Recorder {
-                        if live.instances.get(&Service::Recorder).is_some_and(|v| !v.is_empty()) {
-                            handed_over += hand_over(bus, runs, &mut flying, &live, &run, &mut seq, &mut events)? as usize;
-                        } else {
-                            orphans.push(run);
-                        }
-                        continue;
-                    }
-                    let reason = format!("the {} instance {instance} disappeared", service.as_str());
-                    let f = flying.remove(&run).expect("in flight");
-                    // Played again first: its place in the window was taken by the dead.
-                    if let Some(again) = end_attempt(bus, runs, &run, &f, reason, &mut seq, &mut ended, &mut done)? {
-                        retried += 1;
-                        queue.push_front(again);
-                    }
-                }
-            }
+            Some((service, instance, alive)) = presence.recv() => sub.presence(service, &instance, alive)?,
             Some(raw) = statuses.recv() => {
-                let Some(status) = bus.decode::<RunStatus>(&raw) else { continue };
-                if !status.state.is_final() {
-                    continue;
-                }
-                let Some(f) = flying.get(&status.run) else { continue };
-                if f.attempt != status.attempt {
-                    continue;
-                }
-                let f = flying.remove(&status.run).expect("in flight");
-                if let RunState::Refused { reason } = &status.state {
-                    // Every run of the plan would be refused alike: stop at the first.
-                    return Err(SubmitError::Refused { run: status.run, reason: reason.clone() });
-                }
-                ended[f.index] = Some(status.state);
-                done += 1;
-                if progress && (done % 10 == 0 || done == runs.len()) {
-                    eprintln!("  {done}/{} sessions ended ({:.1} s)", runs.len(), t0.elapsed().as_secs_f64());
+                if let Some(status) = bus.decode::<RunStatus>(&raw) {
+                    sub.status(status, progress, t0)?;
                 }
             }
-            _ = look.tick() => {
-                // A run is stalled when its recorder has seen no new step for `stall`.
-                let mut stalled = Vec::new();
-                let mut asks = tokio::task::JoinSet::new();
-                for run in flying.keys() {
-                    let (bus, run) = (bus.clone(), run.clone());
-                    asks.spawn(async move {
-                        let steps = bus.run_steps(&run, Duration::from_secs(2)).await;
-                        (run, steps)
-                    });
-                }
-                while let Some(Ok((run, steps))) = asks.join_next().await {
-                    let Some(f) = flying.get_mut(&run) else { continue };
-                    match steps {
-                        Ok(Some(n)) if n != f.steps => {
-                            f.steps = n;
-                            f.progress_at = Instant::now();
-                        }
-                        _ if f.progress_at.elapsed() > stall => stalled.push(run),
-                        _ => {}
-                    }
-                }
-                for run in stalled {
-                    let f = flying.remove(&run).expect("in flight");
-                    let reason = format!("no progress for {} s (step {})", stall.as_secs(), f.steps);
-                    warn!(run = %run, attempt = f.attempt, reason = %reason, "stalled");
-                    if let Some(again) = end_attempt(bus, runs, &run, &f, reason, &mut seq, &mut ended, &mut done)? {
-                        retried += 1;
-                        queue.push_back(again);
-                    }
-                }
-            }
+            _ = look.tick() => sub.look_for_stalls(stall).await?,
         }
     }
-    let runs = runs
-        .iter()
-        .cloned()
-        .zip(ended)
-        .map(|(s, e)| (s, e.expect("every run ended")))
-        .collect();
+    let Submission {
+        ended,
+        retried,
+        handed_over,
+        events,
+        ..
+    } = sub;
     Ok(Report {
-        runs,
+        runs: runs
+            .iter()
+            .cloned()
+            .zip(ended)
+            .map(|(s, e)| (s, e.expect("every run ended")))
+            .collect(),
         retried,
         handed_over,
         events,
     })
-}
-
-/// Ends the attempt `f` of `run` (an `Abort` with the reason): the next attempt to play, or,
-/// for a run taught by a person or out of attempts, `None` (it has ended as aborted).
-#[allow(clippy::too_many_arguments)]
-fn end_attempt(
-    bus: &Bus,
-    runs: &[RunSpec],
-    run: &RunId,
-    f: &InFlight,
-    reason: String,
-    seq: &mut u64,
-    ended: &mut [Option<RunState>],
-    done: &mut usize,
-) -> Result<Option<(usize, u32)>, SubmitError> {
-    *seq += 1;
-    let msg = abort(run, *seq, f.attempt, reason.clone(), false);
-    bus.put(&keys::run(run, Topic::Control), &msg)?;
-    if runs[f.index].taught_by_a_person() || f.attempt >= MAX_ATTEMPTS {
-        ended[f.index] = Some(RunState::Aborted { reason });
-        *done += 1;
-        Ok(None)
-    } else {
-        Ok(Some((f.index, f.attempt + 1)))
-    }
-}
-
-/// Gives the recording of `run` (in flight) to a live recorder: the same `Start`, the same
-/// attempt, another recorder. Whether it was handed over (it is still in flight).
-fn hand_over(
-    bus: &Bus,
-    runs: &[RunSpec],
-    flying: &mut HashMap<RunId, InFlight>,
-    live: &Live,
-    run: &RunId,
-    seq: &mut u64,
-    events: &mut Vec<(Instant, Event)>,
-) -> Result<bool, SubmitError> {
-    let Some(f) = flying.get_mut(run) else {
-        return Ok(false);
-    };
-    let recorder = live.pick(Service::Recorder, f.index);
-    info!(run = %run, attempt = f.attempt, recorder = %recorder, "handing the run to another recorder");
-    f.assignment.recorder = recorder;
-    *seq += 1;
-    let a = f.assignment.clone();
-    let msg = start(&runs[f.index], *seq, f.attempt, |s| {
-        instance_of(&a, s).to_owned()
-    });
-    bus.put(&keys::run(run, Topic::Control), &msg)?;
-    f.progress_at = Instant::now();
-    events.push((Instant::now(), Event::HandedOver));
-    Ok(true)
 }
 
 /// Sends a strategy change to one run, or to every run of a condition.

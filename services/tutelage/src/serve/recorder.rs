@@ -318,15 +318,15 @@ impl Recorder {
                     reason,
                     abandoned,
                 } => {
-                    if let Some((row, status)) =
-                        self.core.abort(&run, attempt, &reason, abandoned, now)
-                    {
+                    // Every request is answered (after the commit of its row, if it has one).
+                    let (row, answer) = self.core.abort(&run, attempt, &reason, abandoned, now);
+                    if let Some(row) = row {
                         info!(run = %run, attempt, reason = %reason, abandoned, "attempt ended");
                         self.runs.abort(&run, attempt);
                         self.people.remove(&run);
                         rows.push(row);
-                        self.ended.push(status);
                     }
+                    self.ended.extend(answer);
                 }
                 Control::SetStrategy { .. } => {}
             }
