@@ -284,7 +284,8 @@ fn http(port: u16, method: &str, path: &str, body: &str) -> (u16, String) {
     (code, location.unwrap_or(body).to_owned())
 }
 
-/// A participant joins, rewards a few actions and closes the page: after the study's limit
+/// A participant joins, rewards a few actions (a flood of rewards is limited to the rate people
+/// send at, and counted) and closes the page: after the study's limit
 /// without a heartbeat the run is stopped and recorded `abandoned`, with the reason, and
 /// `compare` leaves it out and says so. The study is then restarted on the same database:
 /// the next participant gets a new run id, and the first participant's rows are unchanged.
@@ -333,7 +334,21 @@ async fn a_participant_who_leaves_is_abandoned_and_a_restarted_study_keeps_every
             );
             assert_eq!(code, 204, "{body}");
         }
+        // A flood from one page: refused beyond the rate people send at (counted, said so).
+        let codes: Vec<u16> = (0..60)
+            .map(|_| {
+                let body = format!(r#"{{"token":"{token}","reward":0.1}}"#);
+                http(port, "POST", "/api/feedback", &body).0
+            })
+            .collect();
+        let accepted = codes.iter().filter(|c| **c == 204).count();
+        assert!(codes.contains(&429), "a flood was not limited: {codes:?}");
+        assert!(accepted <= 25, "{accepted} of a flood of 60 accepted");
         let (_, state) = http(port, "GET", &format!("/api/state?token={token}"), "");
+        let refused = serde_json::from_str::<serde_json::Value>(&state).unwrap()["refused"]
+            .as_u64()
+            .unwrap();
+        assert_eq!(refused as usize, 60 - accepted);
         let run = serde_json::from_str::<serde_json::Value>(&state).unwrap()["run"]
             .as_str()
             .unwrap()

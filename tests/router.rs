@@ -42,13 +42,34 @@ async fn client(
 async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     let dir = scratch("router");
     // The deployment's files, with this test's run in place of the example participant's.
-    let router_conf = deploy("router.json5")
+    // Passwords of its own, as a lab must choose (the router refuses the placeholders).
+    let own = |text: String| text.replace("change-me", "t3st-secret");
+    let router_conf = own(deploy("router.json5"))
         .replace("deploy/zenoh/credentials.txt", "credentials.txt")
         .replace("study.undo.p000.r0", RUN);
     write(&dir, "router.json5", &router_conf);
-    write(&dir, "credentials.txt", &deploy("credentials.txt"));
-    write(&dir, "services.json5", &deploy("services.json5"));
-    write(&dir, "teacher.json5", &deploy("teacher.json5"));
+    let credentials = write(&dir, "credentials.txt", &own(deploy("credentials.txt")));
+    write(&dir, "services.json5", &own(deploy("services.json5")));
+    write(&dir, "teacher.json5", &own(deploy("teacher.json5")));
+    // The shipped placeholders, and a credentials file others can read, are refused at start.
+    write(&dir, "placeholder.json5", &deploy("router.json5"));
+    let refused = std::process::Command::new(bin())
+        .current_dir(&dir)
+        .args(["router", "--config", "placeholder.json5"])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("placeholder password"));
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let refused = std::process::Command::new(bin())
+        .current_dir(&dir)
+        .args(["router", "--config", "router.json5"])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("chmod 600"));
+    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
     let experiment = r#"name = "acl"
 seed = 2
 teachers = 2

@@ -134,26 +134,54 @@ pub struct SeqTracker {
     seen: usize,
 }
 
+/// How far beyond the next expected sequence number a message may be: a publisher's batches
+/// arrive in order, so only a forged number is farther (it would make the run a `gap`).
+pub const SEQ_WINDOW: u64 = 1 << 16;
+
+/// What a sequence number is to its publisher's tracker.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Seen {
+    New,
+    /// Seen before: the message was delivered twice (a recovery, a replay).
+    Again,
+    /// More than [`SEQ_WINDOW`] beyond the next expected one (or 0): refused.
+    OutOfWindow,
+}
+
 impl SeqTracker {
-    pub fn see(&mut self, seq: u64) {
-        self.seen += 1;
+    /// Takes a sequence number: whether it is new, a duplicate, or refused.
+    pub fn see(&mut self, seq: u64) -> Seen {
         let next = self.next.max(1);
+        if seq == 0 || seq > next.saturating_add(SEQ_WINDOW) {
+            return Seen::OutOfWindow;
+        }
+        if seq < next || self.beyond.contains(&seq) {
+            return Seen::Again;
+        }
+        self.seen += 1;
         if seq == next {
             self.next = next + 1;
             while self.beyond.remove(&self.next) {
                 self.next += 1;
             }
-        } else if seq > next {
+        } else {
             self.beyond.insert(seq);
         }
+        Seen::New
     }
+
+    /// The next number expected.
+    pub fn next(&self) -> u64 {
+        self.next.max(1)
+    }
+
     /// The sequence numbers missing below the highest one seen (they start at 1), as
     /// inclusive ranges: as many as the numbers seen out of order at most, however large the
     /// numbers (a forged 2^40 is one range, not a list of a trillion).
     pub fn gaps(&self) -> Vec<(u64, u64)> {
         missing_ranges(self.next.max(1), self.beyond.iter().copied())
     }
-    /// How many messages were seen, duplicates included.
+    /// How many distinct messages were seen.
     pub fn count(&self) -> usize {
         self.seen
     }
@@ -208,6 +236,8 @@ pub struct RunRecord {
     pub environment_seq: SeqTracker,
     pub learner_seq: SeqTracker,
     pub teacher_seq: SeqTracker,
+    /// A person's feedback, by its client's numbers (never part of the gap check).
+    pub human_seq: SeqTracker,
 }
 
 impl RunRecord {
@@ -220,8 +250,9 @@ impl RunRecord {
         r
     }
 
-    /// Folds in any of a run's messages.
-    pub fn logged(&mut self, m: &tutelage_schemas::Logged) {
+    /// Folds in any of a run's messages, once: a duplicate, or a sequence number out of the
+    /// window, changes nothing (which of them it was is returned).
+    pub fn logged(&mut self, m: &tutelage_schemas::Logged) -> Seen {
         use tutelage_schemas::Logged;
         match m {
             Logged::Observation(o) => self.observation(o),
@@ -231,8 +262,11 @@ impl RunRecord {
         }
     }
 
-    pub fn observation(&mut self, o: &Observation) {
-        self.environment_seq.see(o.seq);
+    pub fn observation(&mut self, o: &Observation) -> Seen {
+        let seen = self.environment_seq.see(o.seq);
+        if seen != Seen::New {
+            return seen;
+        }
         let row = self.rows.entry(o.step);
         row.phase = Some(o.phase);
         row.episode = o.episode;
@@ -251,10 +285,14 @@ impl RunRecord {
             self.finished = Some((test_success, test_actions));
             self.final_step = Some(o.step);
         }
+        Seen::New
     }
 
-    pub fn decision(&mut self, d: &Decision) {
-        self.learner_seq.see(d.seq);
+    pub fn decision(&mut self, d: &Decision) -> Seen {
+        let seen = self.learner_seq.see(d.seq);
+        if seen != Seen::New {
+            return seen;
+        }
         let row = self.rows.entry(d.step);
         row.command = Some(d.command);
         row.strategy = d.strategy.clone();
@@ -270,11 +308,17 @@ impl RunRecord {
             row.teacher_reward = Some(row.teacher_reward.unwrap_or(0.0) + c.reward);
             self.credits.insert((c.source, c.feedback_seq), c.step);
         }
+        Seen::New
     }
 
-    pub fn feedback(&mut self, f: &Feedback) {
-        if f.source == FeedbackSource::Simulated {
-            self.teacher_seq.see(f.seq);
+    pub fn feedback(&mut self, f: &Feedback) -> Seen {
+        // A person's client numbers its messages too, though nobody can prove them gap-free.
+        let seen = match f.source {
+            FeedbackSource::Simulated => self.teacher_seq.see(f.seq),
+            FeedbackSource::Human => self.human_seq.see(f.seq),
+        };
+        if seen != Seen::New {
+            return seen;
         }
         self.feedback.push(FeedbackRow {
             seq: f.seq,
@@ -285,6 +329,7 @@ impl RunRecord {
             source: f.source,
             sent_at_us: f.sent_at_us,
         });
+        Seen::New
     }
 
     /// The step each feedback message's reward was credited to, by (source, seq).
@@ -292,9 +337,12 @@ impl RunRecord {
         self.credits.get(&(source, seq)).copied()
     }
 
-    pub fn strategy_changed(&mut self, s: &StrategyChanged) {
-        self.learner_seq.see(s.seq);
-        self.strategy_changes.push(s.clone());
+    pub fn strategy_changed(&mut self, s: &StrategyChanged) -> Seen {
+        let seen = self.learner_seq.see(s.seq);
+        if seen == Seen::New {
+            self.strategy_changes.push(s.clone());
+        }
+        seen
     }
 
     /// Whether every message of the finished session has arrived: the final observation is
@@ -425,23 +473,27 @@ mod tests {
     fn sequence_gaps_are_found_whatever_the_order() {
         let mut t = SeqTracker::default();
         assert!(t.gaps().is_empty());
-        for q in [1, 2, 5, 3, 3, 8] {
-            t.see(q);
-        }
+        let seen: Vec<Seen> = [1, 2, 5, 3, 3, 8].into_iter().map(|q| t.see(q)).collect();
+        assert_eq!(seen[4], Seen::Again, "a duplicate is told apart");
         assert_eq!(t.gaps(), vec![(4, 4), (6, 7)]);
         for q in [7, 4, 6] {
             t.see(q);
         }
         assert!(t.gaps().is_empty());
-        assert_eq!(t.count(), 9);
+        assert_eq!(t.count(), 8, "each message counts once");
         let mut late = SeqTracker::default();
         late.see(2);
         assert_eq!(late.gaps(), vec![(1, 1)], "the first is missing");
-        // A forged number far ahead is one range, and its description stays short.
+        // A forged number far ahead is refused, and leaves no gap; within the window it is one
+        // range, and its description stays short.
         let mut forged = SeqTracker::default();
         forged.see(1);
-        forged.see(1 << 40);
-        assert_eq!(forged.gaps(), vec![(2, (1 << 40) - 1)]);
+        assert_eq!(forged.see(1 << 40), Seen::OutOfWindow);
+        assert_eq!(forged.see(900_001), Seen::OutOfWindow);
+        assert_eq!(forged.see(0), Seen::OutOfWindow);
+        assert!(forged.gaps().is_empty());
+        assert_eq!(forged.see(SEQ_WINDOW), Seen::New);
+        assert_eq!(forged.gaps(), vec![(2, SEQ_WINDOW - 1)]);
         let text = describe(&forged.gaps());
         assert!(text.len() < 60, "{text}");
         let many: Vec<(u64, u64)> = (0..1000).map(|i| (i * 3, i * 3)).collect();

@@ -6,11 +6,12 @@
 //! said its log of the run has ended. A finished session with a gap is reported as such after
 //! a grace period, never marked complete.
 
-use crate::assemble::{FeedbackRow, RunRecord, StepRow};
+use crate::assemble::{FeedbackRow, RunRecord, Seen, StepRow, SEQ_WINDOW};
 use crate::measures::measures;
 use std::collections::{HashMap, HashSet};
 use std::sync::Arc;
 use tutelage_environment::{make_model, Model};
+use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::spec::ParamError;
 use tutelage_schemas::{
     Credit, Decision, Feedback, Logged, Observation, Outcome, Phase, RunId, RunSpec, RunState,
@@ -92,6 +93,8 @@ struct Live {
     gap_reported: bool,
     /// The services whose log of this run has not ended yet: a message may still come.
     logs_open: HashSet<Service>,
+    /// Messages delivered more than once (a recovery, a replay), taken once.
+    duplicates: u64,
 }
 
 pub struct RecorderCore {
@@ -219,6 +222,7 @@ impl RecorderCore {
                 finished_seen_us: None,
                 gap_reported: false,
                 logs_open: HashSet::new(),
+                duplicates: 0,
             },
         );
         Ok(rows)
@@ -254,7 +258,10 @@ impl RecorderCore {
         let Some(live) = self.live.get_mut(&o.run) else {
             return Vec::new();
         };
-        live.record.observation(o);
+        let seen = live.record.observation(o);
+        if let Some(refused) = Self::not_new(live, seen, &o.run, Topic::Obs, o.seq, now_us) {
+            return refused;
+        }
         if live.record.finished.is_some() && live.finished_seen_us.is_none() {
             live.finished_seen_us = Some(now_us);
         }
@@ -265,7 +272,10 @@ impl RecorderCore {
         let Some(live) = self.live.get_mut(&d.run) else {
             return Vec::new();
         };
-        live.record.decision(d);
+        let seen = live.record.decision(d);
+        if let Some(refused) = Self::not_new(live, seen, &d.run, Topic::Decision, d.seq, 0) {
+            return refused;
+        }
         let mut rows: Vec<Row> = d
             .credits
             .iter()
@@ -283,7 +293,10 @@ impl RecorderCore {
         let Some(live) = self.live.get_mut(&f.run) else {
             return Vec::new();
         };
-        live.record.feedback(f);
+        let seen = live.record.feedback(f);
+        if let Some(refused) = Self::not_new(live, seen, &f.run, Topic::Feedback, f.seq, now_us) {
+            return refused;
+        }
         let row = live.record.feedback.last().expect("just pushed").clone();
         vec![Row::Feedback {
             run: f.run.clone(),
@@ -296,12 +309,41 @@ impl RecorderCore {
         let Some(live) = self.live.get_mut(&s.run) else {
             return Vec::new();
         };
-        live.record.strategy_changed(s);
+        let seen = live.record.strategy_changed(s);
+        if let Some(refused) = Self::not_new(live, seen, &s.run, Topic::Event, s.seq, now_us) {
+            return refused;
+        }
         vec![Row::StrategyChange {
             run: s.run.clone(),
             change: s.clone(),
             received_us: now_us,
         }]
+    }
+
+    /// The rows for a message the record did not take: none for a duplicate (counted), a
+    /// `Rejected` row for a sequence number out of the window. `None` for a new message.
+    fn not_new(
+        live: &mut Live,
+        seen: Seen,
+        run: &RunId,
+        topic: Topic,
+        seq: u64,
+        now_us: u64,
+    ) -> Option<Vec<Row>> {
+        match seen {
+            Seen::New => None,
+            Seen::Again => {
+                live.duplicates += 1;
+                Some(Vec::new())
+            }
+            Seen::OutOfWindow => Some(vec![Row::Rejected {
+                key: keys::run(run, topic),
+                reason: format!(
+                    "sequence number {seq} is out of its publisher's window (0, or more than {SEQ_WINDOW} beyond the next expected): a forged or corrupt message, not recorded"
+                ),
+                received_us: now_us,
+            }]),
+        }
     }
 
     fn ready_steps(run: &RunId, live: &mut Live) -> Vec<Row> {
@@ -337,6 +379,9 @@ impl RecorderCore {
                 .finished_seen_us
                 .is_some_and(|t| now_us.saturating_sub(t) > GAP_GRACE_US);
             if live.record.is_complete() && (live.logs_open.is_empty() || graced) {
+                if live.duplicates > 0 {
+                    tracing::info!(run = %run, duplicates = live.duplicates, "messages delivered more than once were taken once");
+                }
                 if !live.logs_open.is_empty() {
                     tracing::warn!(run = %run, open = ?live.logs_open, "completing a run whose logs did not all end");
                 }
@@ -673,6 +718,64 @@ mod tests {
         let answer = answer.unwrap();
         assert_eq!(answer.attempt, 2);
         assert!(matches!(answer.state, RunState::Abandoned { .. }));
+    }
+
+    /// Every message delivered twice (a recovered run: the live batches and the services' kept
+    /// logs) gives the same rows as once; a forged sequence number far ahead is refused with a
+    /// `Rejected` row, and the run is still complete.
+    #[test]
+    fn duplicates_change_nothing_and_a_forged_far_sequence_number_is_refused() {
+        let (spec, msgs) = session();
+        let rows_of = |msgs: &[Logged]| {
+            let mut core = RecorderCore::new();
+            core.start(&spec, None, 0).unwrap();
+            let mut rows = feed(&mut core, msgs);
+            let (more, statuses) = core.poll(10);
+            rows.extend(more);
+            (rows, statuses)
+        };
+        let (once, _) = rows_of(&msgs);
+        let twice: Vec<Logged> = msgs.iter().chain(&msgs).cloned().collect();
+        let (rows, statuses) = rows_of(&twice);
+        assert_eq!(rows, once, "a second delivery changed the rows");
+        assert!(matches!(statuses[0].state, RunState::Complete { .. }));
+
+        let mut forged = msgs.clone();
+        let Some(Logged::Feedback(f)) = forged
+            .iter()
+            .find(|m| matches!(m, Logged::Feedback(_)))
+            .cloned()
+        else {
+            panic!("no feedback")
+        };
+        forged.insert(
+            3,
+            Logged::Feedback(Feedback {
+                seq: 900_001,
+                reward: Some(1.0),
+                ..f
+            }),
+        );
+        let (rows, statuses) = rows_of(&forged);
+        assert!(
+            matches!(statuses[0].state, RunState::Complete { .. }),
+            "{:?}",
+            statuses[0]
+        );
+        let rejected: Vec<&Row> = rows
+            .iter()
+            .filter(|r| matches!(r, Row::Rejected { .. }))
+            .collect();
+        assert_eq!(rejected.len(), 1);
+        let kept: Vec<&Row> = rows
+            .iter()
+            .filter(|r| !matches!(r, Row::Rejected { .. }))
+            .collect();
+        assert_eq!(
+            kept,
+            once.iter().collect::<Vec<_>>(),
+            "the forged message reached the record"
+        );
     }
 
     #[test]

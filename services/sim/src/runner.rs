@@ -178,7 +178,7 @@ impl Session<'_> {
 
     /// Records a published message and shows it to the observer.
     fn publish(&mut self, m: Logged) -> Logged {
-        self.record.logged(&m);
+        let _ = self.record.logged(&m);
         if let Some(o) = self.hooks.observe.as_mut() {
             o(&m, self.now);
         }

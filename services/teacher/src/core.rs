@@ -21,6 +21,9 @@ pub struct TeacherCore {
     run: RunId,
     model: Box<dyn TeacherModel>,
     seq: u64,
+    /// The step of the last observation answered: an observation again (a duplicate, a
+    /// replay) or an older one gets no second answer.
+    answered: Option<u64>,
 }
 
 impl TeacherCore {
@@ -29,14 +32,17 @@ impl TeacherCore {
             run: spec.run.clone(),
             model: make_teacher(spec)?,
             seq: 0,
+            answered: None,
         })
     }
 
-    /// The answer to `obs`, or `None` when it needs none (test phase, session over).
+    /// The answer to `obs`, or `None` when it needs none (test phase, session over) or was
+    /// answered already (an observation is answered once, in step order).
     pub fn on_observation(&mut self, obs: &Observation) -> Option<Answer> {
-        if !obs.expects_feedback() {
+        if !obs.expects_feedback() || self.answered.is_some_and(|s| obs.step <= s) {
             return None;
         }
+        self.answered = Some(obs.step);
         let r = self.model.answer(obs);
         self.seq += 1;
         Some(Answer {
@@ -52,5 +58,52 @@ impl TeacherCore {
             },
             delay: r.delay,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tutelage_schemas::spec::PluginSpec;
+
+    /// A duplicated or replayed observation is not answered again: the teacher's feedback
+    /// (and so the learner's rewards) stay those of a clean run.
+    #[test]
+    fn an_observation_is_answered_once() {
+        let spec = RunSpec::lone(
+            "t",
+            PluginSpec::named("kitchen"),
+            PluginSpec::named("q-learning"),
+            PluginSpec::named("undo"),
+            PluginSpec::named("oracle"),
+        );
+        let msgs = two_observations(&spec);
+        let mut core = TeacherCore::new(&spec).unwrap();
+        let first = core.on_observation(&msgs[0]).expect("answered");
+        assert!(core.on_observation(&msgs[0]).is_none(), "answered twice");
+        let second = core.on_observation(&msgs[1]).expect("the next is answered");
+        assert_eq!(second.feedback.seq, first.feedback.seq + 1);
+        assert!(
+            core.on_observation(&msgs[0]).is_none(),
+            "an older one answered"
+        );
+    }
+
+    /// Two training observations of a kitchen session, from its environment core.
+    fn two_observations(spec: &RunSpec) -> Vec<Observation> {
+        let mut env = tutelage_environment::EnvironmentCore::new(spec).unwrap();
+        let mut out = Vec::new();
+        let mut first = None;
+        for s in spec.participants() {
+            if let Some(o) = env.handle_ready(*s) {
+                first = Some(o);
+            }
+        }
+        out.push(first.expect("the first observation"));
+        let mut o = out[0].clone();
+        o.step += 1;
+        o.seq += 1;
+        out.push(o);
+        out
     }
 }

@@ -16,8 +16,52 @@ pub struct Router {
     listen: Vec<String>,
 }
 
+/// What a deployment's files ship with in place of passwords (`deploy/zenoh/`).
+const PLACEHOLDER: &str = "change-me";
+
+/// Refuses a router configuration that still has the shipped placeholder passwords, or whose
+/// credentials file other users of the machine can read.
+fn check_secrets(config: &std::path::Path) -> Result<()> {
+    let text = std::fs::read_to_string(config)
+        .map_err(|e| anyhow::anyhow!("reading {}: {e}", config.display()))?;
+    anyhow::ensure!(
+        !text.contains(PLACEHOLDER),
+        "{} still has a placeholder password ({PLACEHOLDER}-…): choose passwords of your own \
+         (deploy/README.md, the router) before the router lets anyone in",
+        config.display()
+    );
+    let Some(at) = text.find("dictionary_file") else {
+        return Ok(());
+    };
+    let Some(path) = text[at..].split('"').nth(1) else {
+        return Ok(());
+    };
+    // Relative to where the router is started, as Zenoh reads it.
+    let dict = std::path::Path::new(path);
+    let secrets = std::fs::read_to_string(dict)
+        .map_err(|e| anyhow::anyhow!("reading the credentials file {}: {e}", dict.display()))?;
+    anyhow::ensure!(
+        !secrets.contains(PLACEHOLDER),
+        "the credentials file {} still has placeholder passwords ({PLACEHOLDER}-…): give each \
+         user a password of its own (and the same in its client configuration)",
+        dict.display()
+    );
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(dict)?.permissions().mode();
+    anyhow::ensure!(
+        mode & 0o077 == 0,
+        "the credentials file {} can be read by other users of this machine (mode {:o}): \
+         `chmod 600 {}`",
+        dict.display(),
+        mode & 0o777,
+        dict.display()
+    );
+    Ok(())
+}
+
 impl Execute for Router {
     fn execute(self) -> Result<()> {
+        check_secrets(&self.config)?;
         runtime()?.block_on(async move {
             let opts = BusConfig {
                 listen: self.listen,

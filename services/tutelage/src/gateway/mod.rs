@@ -90,7 +90,14 @@ pub struct Gateway {
     /// A participant whose page has not asked for the state for this long has left: their run
     /// is stopped and recorded `abandoned`. `None`: never (a remote teacher's page).
     abandon_after: Option<std::time::Duration>,
+    /// New participants: at most [`JOIN_RATE`] a second, in bursts of [`JOIN_BURST`].
+    joins: Mutex<view::Bucket>,
 }
+
+/// How many participants may join a second, and at once: a lab's participants arrive minutes
+/// apart; a script that opens runs in a loop is refused.
+pub const JOIN_RATE: f64 = 1.0;
+pub const JOIN_BURST: f64 = 5.0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum GatewayError {
@@ -117,6 +124,7 @@ impl Gateway {
             by_run: Mutex::default(),
             study: study.map(Mutex::new),
             abandon_after,
+            joins: Mutex::new(view::Bucket::new(JOIN_RATE, JOIN_BURST)),
         })
     }
 
@@ -173,8 +181,21 @@ impl Gateway {
         self.runs.lock().unwrap().get(token).cloned()
     }
 
-    /// Starts a participant's run and returns their token.
-    async fn join(&self) -> Result<String, String> {
+    /// A participant joins (at the rate people do): their token.
+    async fn join(&self) -> Result<String, (StatusCode, String)> {
+        if !self.joins.lock().unwrap().take() {
+            tracing::warn!("participants join faster than people do; refused");
+            return Err((StatusCode::TOO_MANY_REQUESTS, format!(
+                "too many participants are joining at once (at most {JOIN_BURST} together, then {JOIN_RATE} a second): try again in a moment"
+            )));
+        }
+        self.start_participant()
+            .await
+            .map_err(|e| (StatusCode::SERVICE_UNAVAILABLE, e))
+    }
+
+    /// Starts a new participant's run and returns their token.
+    async fn start_participant(&self) -> Result<String, String> {
         let study = self.study.as_ref().ok_or("this gateway runs no study")?;
         let spec: RunSpec = {
             let mut s = study.lock().unwrap();
@@ -238,6 +259,19 @@ impl Gateway {
             let mut v = view.lock().unwrap();
             if guidance.is_some_and(|g| g as usize >= v.objects()) {
                 return Err((StatusCode::BAD_REQUEST, "unknown object".into()));
+            }
+            if !v.bucket.take() {
+                v.refused += 1;
+                if v.refused.is_power_of_two() {
+                    tracing::warn!(run = %v.run, refused = v.refused, "a page sends feedback faster than people do; refused");
+                }
+                return Err((
+                    StatusCode::TOO_MANY_REQUESTS,
+                    format!(
+                        "too many messages at once (at most {} a second): this one was not sent",
+                        view::FEEDBACK_RATE
+                    ),
+                ));
             }
             v.seq += 1;
             Feedback {
@@ -308,7 +342,7 @@ async fn index(State(g): State<Arc<Gateway>>) -> Response {
 async fn join(State(g): State<Arc<Gateway>>) -> Response {
     match g.join().await {
         Ok(t) => Redirect::to(&format!("/teach?token={t}")).into_response(),
-        Err(e) => (StatusCode::SERVICE_UNAVAILABLE, e).into_response(),
+        Err((code, e)) => (code, e).into_response(),
     }
 }
 

@@ -24,6 +24,53 @@ pub struct RunView {
     pub seen: std::time::Instant,
     /// Why the session was ended before it finished (the person left), if it was.
     pub ended: Option<String>,
+    /// The participant's messages: at most [`FEEDBACK_RATE`] a second, in bursts of
+    /// [`FEEDBACK_BURST`]; what is over is refused and counted.
+    pub bucket: Bucket,
+    pub refused: u64,
+}
+
+/// The most feedback messages a second a page may send (a person drags or clicks a few times
+/// a second), and the largest burst.
+pub const FEEDBACK_RATE: f64 = 10.0;
+pub const FEEDBACK_BURST: f64 = 20.0;
+
+/// A token bucket: `rate` tokens a second, up to `burst`. Hand-written rather than `governor`:
+/// one counter per participant behind the view's own lock, no keyed store, no waiting.
+#[derive(Debug, Clone)]
+pub struct Bucket {
+    tokens: f64,
+    at: std::time::Instant,
+    rate: f64,
+    burst: f64,
+}
+
+impl Bucket {
+    pub fn new(rate: f64, burst: f64) -> Self {
+        Bucket {
+            tokens: burst,
+            at: std::time::Instant::now(),
+            rate,
+            burst,
+        }
+    }
+
+    /// Takes a token if there is one.
+    pub fn take(&mut self) -> bool {
+        self.take_at(std::time::Instant::now())
+    }
+
+    fn take_at(&mut self, now: std::time::Instant) -> bool {
+        let dt = now.saturating_duration_since(self.at).as_secs_f64();
+        self.tokens = (self.tokens + dt * self.rate).min(self.burst);
+        self.at = now;
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
 }
 
 impl RunView {
@@ -39,6 +86,8 @@ impl RunView {
             updated_us: 0,
             seen: std::time::Instant::now(),
             ended: None,
+            bucket: Bucket::new(FEEDBACK_RATE, FEEDBACK_BURST),
+            refused: 0,
         })
     }
 
@@ -130,8 +179,28 @@ impl RunView {
             "score": score,
             "sent": self.sent,
             "ended": self.ended,
+            "refused": self.refused,
             "updated_us": self.updated_us,
             "render": self.model.render(o.state),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Bucket;
+    use std::time::{Duration, Instant};
+
+    #[test]
+    fn the_bucket_lets_a_burst_through_then_the_rate() {
+        let t0 = Instant::now();
+        let mut b = Bucket::new(10.0, 20.0);
+        b.at = t0;
+        let burst = (0..100).filter(|_| b.take_at(t0)).count();
+        assert_eq!(burst, 20);
+        let later = (0..100)
+            .filter(|_| b.take_at(t0 + Duration::from_millis(500)))
+            .count();
+        assert_eq!(later, 5, "half a second at 10 a second");
     }
 }

@@ -17,12 +17,17 @@ use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{Decision, Ready, RunId, Service, SessionStatus};
 
+/// The most runs whose `Ready`s are kept before their `Start`.
+const MAX_EARLY: usize = 1024;
+
 /// What the callback and the task share.
 #[derive(Default)]
 struct State {
     live: HashMap<RunId, EnvironmentCore>,
-    /// Services ready for an attempt this instance has not seen start yet.
+    /// Services ready for an attempt this instance has not seen start yet (a `Ready` normally
+    /// precedes its `Start` by microseconds), at most [`MAX_EARLY`] runs, the oldest dropped.
     early: HashMap<RunId, (u32, HashSet<Service>)>,
+    early_order: std::collections::VecDeque<RunId>,
     runs: Runs,
 }
 
@@ -83,12 +88,21 @@ pub async fn run(
                 Some(raw) = ready.recv() => {
                     let Some(r) = bus.decode::<Ready>(&raw) else { continue };
                     let mut st = state.lock().unwrap();
-                    let State { live, early, runs } = &mut *st;
+                    let State { live, early, early_order, runs } = &mut *st;
                     let playing = runs.attempt(&r.run);
                     let l = match live.get_mut(&r.run) {
                         Some(l) if playing == Some(r.attempt) => l,
                         // An attempt this instance has not seen start yet: kept until it does.
                         _ if !runs.is_other(&r.run) && playing.is_none_or(|a| a < r.attempt) => {
+                            if !early.contains_key(&r.run) {
+                                // A flood of `Ready`s for runs nobody starts costs a bounded map.
+                                if early_order.len() >= MAX_EARLY {
+                                    if let Some(old) = early_order.pop_front() {
+                                        early.remove(&old);
+                                    }
+                                }
+                                early_order.push_back(r.run.clone());
+                            }
                             let e = early.entry(r.run.clone()).or_insert_with(|| (r.attempt, HashSet::new()));
                             if e.0 < r.attempt {
                                 *e = (r.attempt, HashSet::new());
