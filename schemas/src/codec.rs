@@ -179,7 +179,7 @@ mod tests {
             })
         );
         assert!(matches!(
-            decode::<Feedback>(&[1, 0xff, 0xff, 0xff]),
+            decode::<Feedback>(&[WIRE_VERSION, 0xff, 0xff, 0xff]),
             Err(Invalid::Malformed(_))
         ));
         let mut v = encode(&feedback(None));

@@ -39,6 +39,13 @@ enum What {
         #[arg(long, default_value_t = 1)]
         rounds: u32,
     },
+    /// Mutation fuzzing of the codec and every core's handler: executions, and how many decoded.
+    Fuzz {
+        #[arg(long, default_value_t = 1_000_000)]
+        executions: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// `tutelage compare` on a database of many sessions.
     Compare {
         #[arg(long, default_value_t = 1000)]
@@ -69,6 +76,21 @@ impl Execute for Bench {
                 What::Bus { actions, rounds } => bench::bus(actions, rounds).await,
                 What::Recorder { runs, actions } => bench::recorder(runs, actions).await,
                 What::Compare { sessions } => bench::compare(sessions).await,
+                What::Fuzz { executions, seed } => {
+                    let t0 = std::time::Instant::now();
+                    let s = tutelage_sim::fuzz::run(executions, seed);
+                    let secs = t0.elapsed().as_secs_f64();
+                    println!(
+                        "bench fuzz: {} mutated messages (seed {seed}) in {secs:.1} s ({:.0} a second), no panic; \
+                         {} decoded as some message ({:.1}%), {} hand-overs to a decoder or a core",
+                        s.executions,
+                        s.executions as f64 / secs,
+                        s.decoded,
+                        s.decoded as f64 * 100.0 / s.executions as f64,
+                        s.handled
+                    );
+                    Ok(())
+                }
                 What::Faults {
                     runs,
                     actions,
