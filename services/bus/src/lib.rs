@@ -522,6 +522,15 @@ impl Bus {
     /// Decodes a binary message of a per-run key, checking that it belongs to that run.
     /// A rejected message is counted and logged with its reason; `None` is returned.
     pub fn decode<T: serde::de::DeserializeOwned + Validate>(&self, raw: &Raw) -> Option<T> {
+        self.try_decode(raw).ok()
+    }
+
+    /// Like [`Bus::decode`], with the reason of a refusal (counted and logged all the same),
+    /// for whoever keeps a record of refusals.
+    pub fn try_decode<T: serde::de::DeserializeOwned + Validate>(
+        &self,
+        raw: &Raw,
+    ) -> Result<T, Invalid> {
         let result = match raw.format {
             Format::Bincode => codec::decode::<T>(&raw.payload),
             Format::Json => Err(Invalid::Encoding("application/json".into())),
@@ -580,21 +589,23 @@ impl Bus {
 
     /// Like [`Bus::decode`] for feedback, which may also be JSON.
     pub fn decode_feedback(&self, raw: &Raw) -> Option<tutelage_schemas::Feedback> {
+        self.try_decode_feedback(raw).ok()
+    }
+
+    /// Like [`Bus::decode_feedback`], with the reason of a refusal.
+    pub fn try_decode_feedback(&self, raw: &Raw) -> Result<tutelage_schemas::Feedback, Invalid> {
         self.check(raw, codec::decode_feedback(&raw.payload, raw.format))
     }
 
-    fn check<T: Validate>(&self, raw: &Raw, result: Result<T, Invalid>) -> Option<T> {
+    fn check<T: Validate>(&self, raw: &Raw, result: Result<T, Invalid>) -> Result<T, Invalid> {
         let result = result.and_then(|m| match keys::parse_run_key(&raw.key) {
             Some((run, _)) => tutelage_schemas::validate::on_key(run, m),
             None => Ok(m),
         });
-        match result {
-            Ok(m) => Some(m),
-            Err(e) => {
-                self.reject(&raw.key, &e);
-                None
-            }
+        if let Err(e) = &result {
+            self.reject(&raw.key, e);
         }
+        result
     }
 
     /// Counts and logs a rejected message.

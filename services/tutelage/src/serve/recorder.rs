@@ -299,9 +299,12 @@ impl Recorder {
         };
         let now = raw.received_us;
         if topic == Topic::Control {
-            let Some(msg) = bus.decode::<ControlMsg>(raw) else {
-                self.refused(raw, "see the recorder's log", rows);
-                return Ok(());
+            let msg = match bus.try_decode::<ControlMsg>(raw) {
+                Ok(m) => m,
+                Err(why) => {
+                    self.refused(raw, &why.to_string(), rows);
+                    return Ok(());
+                }
             };
             match msg.control {
                 Control::Start { spec, assignment } => {
@@ -342,9 +345,12 @@ impl Recorder {
         }
         match topic {
             Topic::Log => {
-                let Some(batch) = bus.decode::<LogBatch>(raw) else {
-                    self.refused(raw, "see the recorder's log", rows);
-                    return Ok(());
+                let batch = match bus.try_decode::<LogBatch>(raw) {
+                    Ok(b) => b,
+                    Err(why) => {
+                        self.refused(raw, &why.to_string(), rows);
+                        return Ok(());
+                    }
                 };
                 // A batch of another attempt than the one recorded is late: its rows are not this
                 // attempt's.
@@ -359,9 +365,9 @@ impl Recorder {
                     self.core.log_ended(&run, batch.service);
                 }
             }
-            Topic::Feedback => match bus.decode_feedback(raw) {
-                Some(f) => rows.extend(self.core.feedback(&f, now)),
-                None => self.refused(raw, "see the recorder's log", rows),
+            Topic::Feedback => match bus.try_decode_feedback(raw) {
+                Ok(f) => rows.extend(self.core.feedback(&f, now)),
+                Err(why) => self.refused(raw, &why.to_string(), rows),
             },
             _ => {}
         }
