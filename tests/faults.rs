@@ -6,6 +6,7 @@ mod common;
 
 use common::*;
 use std::time::{Duration, Instant};
+use tutelage_schemas::keys::{self, Topic};
 use tutelage_sim::plan;
 
 /// An experiment long enough that every run of it is still playing when the kill comes (the
@@ -21,20 +22,6 @@ fn long_experiment(name: &str) -> String {
     .replace("max_training_actions = 400", "max_training_actions = 4000")
 }
 
-/// Steps of the experiment's runs in the database so far.
-async fn steps_recorded(db: &std::path::Path, experiment: &str) -> i64 {
-    let Ok(mut conn) = tutelage_store::open_read_only(db).await else {
-        return 0;
-    };
-    sqlx::query_scalar(
-        "SELECT COUNT(*) FROM steps s JOIN runs r ON r.run_id = s.run_id WHERE r.experiment = ?",
-    )
-    .bind(experiment)
-    .fetch_one(&mut conn)
-    .await
-    .unwrap_or(0)
-}
-
 /// For each of the four services: SIGKILL mid-experiment, `up` starts a fresh instance, the
 /// experiment finishes with every run `complete`, and the steps and feedback tables equal the
 /// in-memory runner's for the same file. A killed environment, learner or teacher ends its
@@ -48,6 +35,12 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
     let hub = free_endpoint();
     let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
     up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let watcher = tutelage_bus::open_session(&tutelage_bus::BusConfig {
+        connect: vec![hub.clone()],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
     for (n, service) in ["environment", "learner", "teacher", "recorder"]
         .into_iter()
         .enumerate()
@@ -55,17 +48,32 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
         let name = format!("kill{service}");
         let text = long_experiment(&name);
         let file = write(&dir, &format!("{name}.toml"), &text);
+        let decisions = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let counted = decisions.clone();
+        let prefix = format!("{name}.");
+        let _watch = watcher
+            .declare_subscriber(keys::all_runs(Topic::Decision))
+            .callback(move |s| {
+                if keys::parse_run_key(s.key_expr().as_str())
+                    .is_some_and(|(r, _)| r.starts_with(&prefix))
+                {
+                    counted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+            })
+            .await
+            .unwrap();
         let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
-        // Mid-experiment: some steps of it are in the database, and it is still running.
+        // Mid-experiment: the players have taken some of its decisions, far from all (the
+        // recorder may lag them; the decisions are counted on the bus).
         let t0 = Instant::now();
-        while steps_recorded(&db, &name).await < 300 {
+        while decisions.load(std::sync::atomic::Ordering::Relaxed) < 2_000 {
             assert!(
                 t0.elapsed() < Duration::from_secs(60),
-                "no steps recorded; {}\n{}",
+                "no decisions; {}\n{}",
                 exp.log(),
                 up.log()
             );
-            tokio::time::sleep(Duration::from_millis(20)).await;
+            tokio::time::sleep(Duration::from_millis(5)).await;
         }
         assert!(exp.is_running(), "over before the kill: {}", exp.log());
         let pid = pid_of(&up.log(), service);
@@ -81,9 +89,8 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
         let status = exp.wait_or_dump(Duration::from_secs(180), &up);
         let log = exp.log();
         assert!(status.success(), "{log}\n{}", up.log());
-        let counted = format!("{} sessions ended", 8);
         assert!(
-            log.contains(&counted) && log.contains("8 complete"),
+            log.contains("8 sessions ended") && log.contains("8 complete"),
             "{log}"
         );
         if service == "recorder" {

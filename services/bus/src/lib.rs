@@ -427,6 +427,17 @@ impl Bus {
         self.put_raw(key, codec::encode(msg))
     }
 
+    /// Publishes a message once, without declaring a publisher for its key (for a key used a
+    /// few times, whose publisher would outlive its run).
+    pub fn put_once<T: serde::Serialize>(&self, key: &str, msg: &T) -> Result<(), BusError> {
+        self.session
+            .put(key, codec::encode(msg))
+            .encoding(Encoding::APPLICATION_OCTET_STREAM)
+            .congestion_control(CongestionControl::Block)
+            .wait()?;
+        Ok(())
+    }
+
     /// Publishes bytes as they are (the benchmarks' payloads).
     pub fn put_raw(&self, key: &str, bytes: Vec<u8>) -> Result<(), BusError> {
         self.publisher(key)?.put(bytes).wait()?;

@@ -137,7 +137,14 @@ impl Runs {
     }
 }
 
-/// Tells the run's environment that this instance has subscribed to the run's keys.
+/// When a `Ready` is said again after the first (ms): an instance that has just joined (a
+/// restarted environment) may not be known to this one's session yet when the `Start` of a
+/// retried attempt comes, and a `Ready` sent before its subscription is known reaches nobody.
+/// The environment takes a `Ready` more than once as once.
+const READY_AGAIN_MS: [u64; 4] = [100, 300, 700, 1500];
+
+/// Tells the run's environment that this instance has subscribed to the run's keys (now, and
+/// again a few times: [`READY_AGAIN_MS`]).
 pub fn say_ready(bus: &Bus, run: &RunId, attempt: u32, service: Service) -> Result<(), BusError> {
     let ready = Ready {
         run: run.clone(),
@@ -145,7 +152,20 @@ pub fn say_ready(bus: &Bus, run: &RunId, attempt: u32, service: Service) -> Resu
         service,
         instance: bus.instance.clone(),
     };
-    bus.put(&keys::run(run, Topic::Ready), &ready)
+    let key = keys::run(run, Topic::Ready);
+    bus.put(&key, &ready)?;
+    let bus = bus.clone();
+    tokio::spawn(async move {
+        let mut waited = 0;
+        for at in READY_AGAIN_MS {
+            tokio::time::sleep(std::time::Duration::from_millis(at - waited)).await;
+            waited = at;
+            if bus.put_once(&key, &ready).is_err() {
+                return;
+            }
+        }
+    });
+    Ok(())
 }
 
 /// The end of a service's life, once its step callbacks are gone: its last log batches go
