@@ -38,7 +38,16 @@ pub enum Refused {
     DuplicateAnswer(u64),
     #[error("the session is over")]
     Finished,
+    #[error("a person's feedback {0} again (a replay)")]
+    DuplicateFeedback(u64),
+    #[error("{0} feedback messages already wait for one decision: more is a flood, not teaching")]
+    Flood(usize),
 }
+
+/// The most feedback messages that may wait for one decision: in lockstep one does; a person
+/// sends a few a second (the gateway allows 10); what comes beyond is refused, so that the
+/// decision's credits stay within what a message may carry.
+pub const MAX_PENDING_FEEDBACK: usize = 64;
 
 pub struct LearnerSession {
     learner: Learner,
@@ -48,6 +57,8 @@ pub struct LearnerSession {
     observations: Vec<Observation>,
     /// Feedback not yet consumed, with its arrival time.
     feedback: Vec<Inbound>,
+    /// The sequence numbers of a person's feedback taken so far: a replay is credited once.
+    human_seqs: std::collections::HashSet<u64>,
     /// The feedback handed to the next decision (kept to reuse its allocation).
     consumed: Vec<Inbound>,
     /// Real time: the earliest moment (µs) of the next decision.
@@ -63,6 +74,7 @@ impl LearnerSession {
             pacing: spec.protocol.pacing,
             observations: Vec::new(),
             feedback: Vec::new(),
+            human_seqs: Default::default(),
             consumed: Vec::new(),
             not_before: None,
             out: VecDeque::new(),
@@ -113,6 +125,12 @@ impl LearnerSession {
                     .any(|g| g.feedback.source == f.source && g.feedback.step == f.step))
         {
             return Err(Refused::DuplicateAnswer(f.step));
+        }
+        if f.source == FeedbackSource::Human && !self.human_seqs.insert(f.seq) {
+            return Err(Refused::DuplicateFeedback(f.seq));
+        }
+        if self.feedback.len() >= MAX_PENDING_FEEDBACK {
+            return Err(Refused::Flood(self.feedback.len()));
         }
         self.feedback.push(Inbound {
             feedback: f,
@@ -332,6 +350,36 @@ mod tests {
         };
         assert_eq!((d.step, d.decided_us), (1, 1_005_000));
         assert_eq!(s.poll_timeout(), Some(2_005_000));
+    }
+
+    /// A person's replayed message is credited once, and a flood between two decisions is
+    /// refused beyond [`MAX_PENDING_FEEDBACK`]: the next decision stays a valid message.
+    #[test]
+    fn a_replay_counts_once_and_a_flood_is_cut() {
+        let mut s = LearnerSession::new(&spec(Pacing::RealTime { wait_ms: 1000 })).unwrap();
+        s.handle_observation(obs(0), 0).unwrap();
+        let mut f = answer(0, FeedbackSource::Human);
+        f.reward = Some(0.5);
+        s.handle_feedback(f.clone(), 10).unwrap();
+        assert_eq!(s.handle_feedback(f, 11), Err(Refused::DuplicateFeedback(1)));
+        let refused = (2..1000)
+            .filter(|&q| {
+                let mut g = answer(0, FeedbackSource::Human);
+                g.seq = q;
+                g.reward = Some(0.1);
+                s.handle_feedback(g, 12).is_err()
+            })
+            .count();
+        assert_eq!(refused, 998 - (MAX_PENDING_FEEDBACK - 1));
+        s.handle_timeout(2_000_000);
+        let d = std::iter::from_fn(|| s.poll_output())
+            .find_map(|o| match o {
+                Output::Decision(d) => Some(d),
+                _ => None,
+            })
+            .expect("a decision");
+        use tutelage_schemas::validate::Validate;
+        d.validate().expect("the decision is a valid message");
     }
 
     #[test]
