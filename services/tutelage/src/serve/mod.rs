@@ -31,7 +31,14 @@ pub struct Runs {
     finished: HashSet<RunId>,
     /// The attempt of each run this instance plays or played.
     attempts: HashMap<RunId, u32>,
+    /// Every run heard of, oldest first: beyond [`MAX_RUNS_KNOWN`] the oldest is forgotten, so
+    /// that a flood of `Start`s (for instances that do not exist, say) costs bounded memory.
+    order: std::collections::VecDeque<RunId>,
 }
+
+/// How many runs an instance remembers having heard of (a few MiB): a forgotten run's late
+/// messages are refused as a run nobody started, counted and logged.
+pub const MAX_RUNS_KNOWN: usize = 100_000;
 
 /// What a `Start` means to an instance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,6 +75,7 @@ impl Runs {
             Service::Teacher => &assignment.teacher,
             Service::Recorder => &assignment.recorder,
         };
+        self.remember(run);
         let known = self.attempts.get(run).copied();
         if known.is_some_and(|a| a > assignment.attempt) {
             return Started::NotMine;
@@ -85,6 +93,23 @@ impl Runs {
             self.others.insert(run.clone());
             self.attempts.remove(run);
             Started::NotMine
+        }
+    }
+
+    /// Notes a run heard of; forgets the oldest beyond [`MAX_RUNS_KNOWN`].
+    fn remember(&mut self, run: &RunId) {
+        if self.attempts.contains_key(run)
+            || self.others.contains(run)
+            || self.finished.contains(run)
+        {
+            return;
+        }
+        self.order.push_back(run.clone());
+        while self.order.len() > MAX_RUNS_KNOWN {
+            let old = self.order.pop_front().expect("not empty");
+            self.others.remove(&old);
+            self.finished.remove(&old);
+            self.attempts.remove(&old);
         }
     }
 
@@ -225,4 +250,49 @@ impl Runs {
 /// The rejection for a message of a run nobody started.
 pub fn unknown(run: &RunId) -> Invalid {
     Invalid::UnknownRun(run.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn assignment(attempt: u32, learner: &str) -> Assignment {
+        Assignment {
+            attempt,
+            environment: "e".into(),
+            learner: learner.into(),
+            teacher: "t".into(),
+            recorder: "r".into(),
+        }
+    }
+
+    /// A `Start` again (a replay, or a hand-over to another recorder) changes nothing for an
+    /// instance that plays the attempt; a later attempt begins anew; an older one is ignored;
+    /// and a flood of `Start`s for other instances costs a bounded memory.
+    #[test]
+    fn starts_are_taken_by_attempt_and_remembered_within_a_bound() {
+        let mut runs = Runs::default();
+        let r = RunId::new("x.c.t000.r0").unwrap();
+        let me =
+            |runs: &mut Runs, a: u32| runs.start(&r, &assignment(a, "l1"), Service::Learner, "l1");
+        assert_eq!(me(&mut runs, 1), Started::Begin);
+        assert_eq!(
+            me(&mut runs, 1),
+            Started::Playing,
+            "a replayed Start re-ran the run"
+        );
+        assert!(runs.abort(&r, 1));
+        assert!(!runs.abort(&r, 1), "an attempt aborted twice");
+        assert_eq!(me(&mut runs, 2), Started::Begin);
+        assert_eq!(
+            me(&mut runs, 1),
+            Started::NotMine,
+            "an older attempt was taken"
+        );
+        for i in 0..MAX_RUNS_KNOWN + 10 {
+            let other = RunId::new(format!("flood.c.t{i}.r0")).unwrap();
+            runs.start(&other, &assignment(1, "nobody"), Service::Learner, "l1");
+        }
+        assert!(runs.others.len() <= MAX_RUNS_KNOWN && runs.order.len() <= MAX_RUNS_KNOWN);
+    }
 }
