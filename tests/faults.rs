@@ -32,15 +32,8 @@ fn long_experiment(name: &str) -> String {
 async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_as_in_memory() {
     let dir = scratch("faults");
     let db = dir.join("faults.db");
-    let hub = free_endpoint();
-    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
-    up.wait_for("the four services are up", 1, Duration::from_secs(60));
-    let watcher = tutelage_bus::open_session(&tutelage_bus::BusConfig {
-        connect: vec![hub.clone()],
-        ..Default::default()
-    })
-    .await
-    .unwrap();
+    let (mut up, hub) = start_up(&db);
+    let watcher = session_at(&hub).await;
     for (n, service) in ["environment", "learner", "teacher", "recorder"]
         .into_iter()
         .enumerate()

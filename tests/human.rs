@@ -48,11 +48,6 @@ async fn wait_complete(db: &Path, limit: Duration) -> Vec<(String, String)> {
     }
 }
 
-fn free_port() -> u16 {
-    let endpoint = tutelage_bus::free_loopback_endpoint().unwrap();
-    endpoint.rsplit(':').next().unwrap().parse().unwrap()
-}
-
 /// A person's session through the page: consent, a positive and a negative reward dragged on
 /// the kitchen, a click on an object, "Test Sophie"; then the rows are in SQLite with the right
 /// signs, the guidance, the credited steps and the score, and a screenshot shows the page.
@@ -66,18 +61,7 @@ async fn a_person_teaches_sophie_in_a_real_browser() {
     let dir = scratch("browser");
     let file = write(&dir, "study.toml", STUDY);
     let db = dir.join("study.db");
-    let port = free_port();
-    let study = Proc::start(&[
-        "study",
-        file.to_str().unwrap(),
-        "--listen",
-        &format!("127.0.0.1:{port}"),
-        "--connect",
-        &free_endpoint(),
-        "--db",
-        db.to_str().unwrap(),
-    ]);
-    study.wait_for("open at http://", 1, Duration::from_secs(60));
+    let (study, port) = start_study(&file, &db, &[]);
 
     let shot = dir.join("teaching-page.png");
     let out = Command::new("node")
@@ -177,9 +161,7 @@ async fn a_python_teacher_in_real_time() {
         .replace("max_test_actions = 30", "max_test_actions = 2");
     let file = write(&dir, "py.toml", &text);
     let db = dir.join("py.db");
-    let hub = free_endpoint();
-    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
-    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let (mut up, hub) = start_up(&db);
     let run = "py.undo.t000.r0";
     let mut teacher = Command::new("python3")
         .arg(&script)
@@ -304,20 +286,7 @@ async fn a_participant_who_leaves_is_abandoned_and_a_restarted_study_keeps_every
     let mut first_run = String::new();
     let mut first_rows = None;
     for opening in 0..2 {
-        let port = free_port();
-        let mut study = Proc::start(&[
-            "study",
-            file.to_str().unwrap(),
-            "--listen",
-            &format!("127.0.0.1:{port}"),
-            "--connect",
-            &free_endpoint(),
-            "--db",
-            db.to_str().unwrap(),
-            "--abandon-after",
-            "2",
-        ]);
-        study.wait_for("open at http://", 1, Duration::from_secs(60));
+        let (mut study, port) = start_study(&file, &db, &["--abandon-after", "2"]);
         let (code, to) = http(port, "POST", "/join", "");
         assert_eq!(code, 303, "{to}\n{}", study.log());
         let token = to.rsplit_once("token=").unwrap().1.to_owned();

@@ -68,17 +68,10 @@ async fn bad_messages_are_counted_and_change_nothing() {
     let text = small_experiment("noisy", 2, "");
     let file = write(&dir, "noisy.toml", &text);
     let db = dir.join("noisy.db");
-    let hub = free_endpoint();
-    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
-    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let (mut up, hub) = start_up(&db);
 
     let (_, runs) = plan::load(&text).unwrap();
-    let session = tutelage_bus::open_session(&tutelage_bus::BusConfig {
-        connect: vec![hub.clone()],
-        ..Default::default()
-    })
-    .await
-    .unwrap();
+    let session = session_at(&hub).await;
 
     let mut exp = Proc::start(&["experiment", file.to_str().unwrap(), "--connect", &hub]);
     let bad = |run: &RunId, reward: f64| Feedback {
@@ -207,9 +200,7 @@ strategy = "symmetric"
 "#;
     let file = write(&dir, "swap.toml", text);
     let db = dir.join("swap.db");
-    let hub = free_endpoint();
-    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
-    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let (mut up, hub) = start_up(&db);
     let mut exp = Proc::start(&[
         "experiment",
         file.to_str().unwrap(),
@@ -303,9 +294,7 @@ async fn a_second_learner_instance_takes_a_share_of_the_runs() {
     let text = small_experiment("share", 3, "");
     let file = write(&dir, "share.toml", &text);
     let db = dir.join("share.db");
-    let hub = free_endpoint();
-    let up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
-    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    let (up, hub) = start_up(&db);
     let second = Proc::start(&["learner", "--connect", &hub]);
     second.wait_for("ready", 1, Duration::from_secs(30));
     tokio::time::sleep(Duration::from_secs(1)).await;
@@ -518,15 +507,8 @@ async fn up_starts_a_killed_service_again_and_the_next_experiment_is_recorded() 
     use tutelage_schemas::Service;
     let dir = scratch("supervise");
     let db = dir.join("sup.db");
-    let hub = free_endpoint();
-    let mut up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
-    up.wait_for("the four services are up", 1, Duration::from_secs(60));
-    let watcher = tutelage_bus::open_session(&tutelage_bus::BusConfig {
-        connect: vec![hub.clone()],
-        ..Default::default()
-    })
-    .await
-    .unwrap();
+    let (mut up, hub) = start_up(&db);
+    let watcher = session_at(&hub).await;
     // Waits until exactly one instance of `service` is on the bus, and not `old`.
     let one_new = |service: Service, old: Option<String>| {
         let watcher = &watcher;
@@ -638,16 +620,7 @@ async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() 
     );
     assert_eq!(snapshot(db.clone()).await, before, "the database changed");
     // With --replace, the changed file runs under the name, and nothing of the old one stays.
-    let file = write(&dir, "same.toml", &changed);
-    let mut third = Proc::start(&[
-        "experiment",
-        file.to_str().unwrap(),
-        "--db",
-        db.to_str().unwrap(),
-        "--connect",
-        &free_endpoint(),
-        "--replace",
-    ]);
+    let (mut third, _) = experiment_alone_with(&dir, "same", &changed, &["--replace"]);
     assert!(
         third.wait(Duration::from_secs(120)).success(),
         "{}",

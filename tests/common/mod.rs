@@ -33,6 +33,25 @@ pub fn pid_of(log: &str, service: &str) -> i32 {
         .unwrap()
 }
 
+/// `tutelage up` on a free loopback endpoint with the database `db`, once the four services
+/// are up; and that endpoint (the hub).
+pub fn start_up(db: &Path) -> (Proc, String) {
+    let hub = free_endpoint();
+    let up = Proc::start(&["up", "--listen", &hub, "--db", db.to_str().unwrap()]);
+    up.wait_for("the four services are up", 1, Duration::from_secs(60));
+    (up, hub)
+}
+
+/// A Zenoh session of the test's own, a peer connected to `hub`.
+pub async fn session_at(hub: &str) -> zenoh::Session {
+    tutelage_bus::open_session(&tutelage_bus::BusConfig {
+        connect: vec![hub.to_owned()],
+        ..Default::default()
+    })
+    .await
+    .unwrap()
+}
+
 /// A fresh directory for one test.
 pub fn scratch(name: &str) -> PathBuf {
     tutelage::process::scratch_dir(&format!("test-{name}")).unwrap()
@@ -275,17 +294,56 @@ pub fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
 /// services found at its endpoint (so it starts four of its own) and the database
 /// `{name}.db` in `dir`.
 pub fn experiment_alone(dir: &Path, name: &str, text: &str) -> (Proc, PathBuf) {
+    experiment_alone_with(dir, name, text, &[])
+}
+
+/// [`experiment_alone`] with more arguments for `tutelage experiment`.
+pub fn experiment_alone_with(
+    dir: &Path,
+    name: &str,
+    text: &str,
+    extra: &[&str],
+) -> (Proc, PathBuf) {
     let file = write(dir, &format!("{name}.toml"), text);
     let db = dir.join(format!("{name}.db"));
-    let p = Proc::start(&[
+    let endpoint = free_endpoint();
+    let mut args = vec![
         "experiment",
         file.to_str().unwrap(),
         "--db",
         db.to_str().unwrap(),
         "--connect",
-        &free_endpoint(),
-    ]);
-    (p, db)
+        &endpoint,
+    ];
+    args.extend_from_slice(extra);
+    (Proc::start(&args), db)
+}
+
+/// A free TCP port on loopback.
+pub fn free_port() -> u16 {
+    let endpoint = free_endpoint();
+    endpoint.rsplit(':').next().unwrap().parse().unwrap()
+}
+
+/// `tutelage study FILE` on a free loopback port, with its own services on the database `db`
+/// and `extra` arguments, once its page is open; and the port.
+pub fn start_study(file: &Path, db: &Path, extra: &[&str]) -> (Proc, u16) {
+    let port = free_port();
+    let (listen, endpoint) = (format!("127.0.0.1:{port}"), free_endpoint());
+    let mut args = vec![
+        "study",
+        file.to_str().unwrap(),
+        "--listen",
+        &listen,
+        "--connect",
+        &endpoint,
+        "--db",
+        db.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let study = Proc::start(&args);
+    study.wait_for("open at http://", 1, Duration::from_secs(60));
+    (study, port)
 }
 
 /// A small experiment: both conditions, `teachers` teachers, short sessions.

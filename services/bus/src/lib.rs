@@ -152,6 +152,35 @@ struct RunLog {
     ended: bool,
 }
 
+/// `entries` of one attempt's log as batches of at most [`LOG_CHUNK`] (one, empty, if there are
+/// none), the last marked `last` if the log has ended.
+fn log_batches(
+    run: &RunId,
+    attempt: u32,
+    service: Service,
+    instance: &str,
+    mut entries: LogEntries,
+    last: bool,
+) -> Vec<LogBatch> {
+    let mut out = Vec::new();
+    loop {
+        let rest = entries.split_off(entries.len().min(LOG_CHUNK));
+        let done = rest.is_empty();
+        out.push(LogBatch {
+            run: run.clone(),
+            attempt,
+            service,
+            instance: instance.to_owned(),
+            entries,
+            last: last && done,
+        });
+        if done {
+            return out;
+        }
+        entries = rest;
+    }
+}
+
 /// A run's messages not yet sent to the recorder: (µs when published, the message).
 type LogEntries = Vec<(u64, Logged)>;
 
@@ -293,11 +322,6 @@ impl Bus {
         self.drop_routes(run);
     }
 
-    /// The runs whose logs this instance still keeps for the recorder.
-    pub fn kept_logs(&self) -> usize {
-        self.logs.lock().unwrap().len()
-    }
-
     fn drop_routes(&self, run: &RunId) {
         let prefix = keys::run_prefix(run);
         self.publishers
@@ -332,25 +356,11 @@ impl Bus {
         };
         let key = keys::run(run, Topic::Log);
         let mut sent = Vec::with_capacity(entries.len());
-        let mut entries = entries;
-        loop {
-            let rest = entries.split_off(entries.len().min(LOG_CHUNK));
-            let done = rest.is_empty();
-            let batch = LogBatch {
-                run: run.clone(),
-                attempt,
-                service,
-                instance: self.instance.clone(),
-                entries,
-                last: last && done,
-            };
+        for batch in log_batches(run, attempt, service, &self.instance, entries, last) {
             self.put(&key, &batch)?;
             sent.extend(batch.entries);
-            if done {
-                return Ok(sent);
-            }
-            entries = rest;
         }
+        Ok(sent)
     }
 
     /// What a service that keeps logs declares: a subscription to the runs' statuses (a final
@@ -382,35 +392,13 @@ impl Bus {
                     return;
                 };
                 let Some(service) = service else { return };
-                let batches: Vec<LogBatch> = {
+                let batches = {
                     let logs = logs.lock().unwrap();
                     let Some(l) = logs.get(&run) else { return };
-                    let all: Vec<&(u64, Logged)> = l.sent.iter().chain(&l.unsent).collect();
-                    let n = all.chunks(LOG_CHUNK).count().max(1);
-                    let mut out: Vec<LogBatch> = all
-                        .chunks(LOG_CHUNK)
-                        .map(|c| LogBatch {
-                            run: run.clone(),
-                            attempt: l.attempt,
-                            service,
-                            instance: instance.clone(),
-                            entries: c.iter().map(|e| (*e).clone()).collect(),
-                            last: false,
-                        })
-                        .collect();
-                    if out.is_empty() {
-                        out.push(LogBatch {
-                            run: run.clone(),
-                            attempt: l.attempt,
-                            service,
-                            instance: instance.clone(),
-                            entries: Vec::new(),
-                            last: false,
-                        });
-                    }
-                    // Only what was sent counts as the end: unsent entries are in these batches.
-                    out[n - 1].last = l.ended && l.unsent.is_empty();
-                    out
+                    let all = l.sent.iter().chain(&l.unsent).cloned().collect();
+                    // The end only once nothing is left unsent: those entries are in here.
+                    let last = l.ended && l.unsent.is_empty();
+                    log_batches(&run, l.attempt, service, &instance, all, last)
                 };
                 for b in &batches {
                     if let Err(e) = q.reply(key.clone(), codec::encode(b)).wait() {

@@ -170,11 +170,6 @@ impl SeqTracker {
         Seen::New
     }
 
-    /// The next number expected.
-    pub fn next(&self) -> u64 {
-        self.next.max(1)
-    }
-
     /// The sequence numbers missing below the highest one seen (they start at 1), as
     /// inclusive ranges: as many as the numbers seen out of order at most, however large the
     /// numbers (a forged 2^40 is one range, not a list of a trillion).

@@ -454,6 +454,24 @@ const ATTEMPT_TABLES: [&str; 6] = [
     "sessions",
 ];
 
+/// Binds the instance of each of the four services (NULL in memory), in the column order
+/// environment, learner, teacher, recorder.
+trait BindInstances<'q> {
+    fn bind_instances(self, assignment: &'q Option<tutelage_schemas::Assignment>) -> Self;
+}
+
+impl<'q> BindInstances<'q> for sqlx::query::Query<'q, Sqlite, sqlx::sqlite::SqliteArguments<'q>> {
+    fn bind_instances(self, assignment: &'q Option<tutelage_schemas::Assignment>) -> Self {
+        let of = |f: fn(&tutelage_schemas::Assignment) -> &String| {
+            assignment.as_ref().map(|a| f(a).clone())
+        };
+        self.bind(of(|a| &a.environment))
+            .bind(of(|a| &a.learner))
+            .bind(of(|a| &a.teacher))
+            .bind(of(|a| &a.recorder))
+    }
+}
+
 /// Writes a run's `Run` row: a new run; the next attempt of a known run (the earlier attempt's
 /// rows go, in this transaction); the same attempt again (a recorder taking over a run in
 /// flight, or the same plan run again: the run is kept as it is, the recorder noted). A row
@@ -549,10 +567,7 @@ async fn write_run(
             )
             .bind(attempt)
             .bind(*started_us as i64)
-            .bind(instance(|a| &a.environment))
-            .bind(instance(|a| &a.learner))
-            .bind(instance(|a| &a.teacher))
-            .bind(instance(|a| &a.recorder))
+            .bind_instances(assignment)
             .bind(&run)
             .execute(&mut *c)
             .await?;
@@ -588,10 +603,7 @@ async fn write_run(
             .bind(i64::from(s.protocol.max_training_actions))
             .bind(i64::from(s.protocol.max_test_actions))
             .bind(*started_us as i64)
-            .bind(instance(|a| &a.environment))
-            .bind(instance(|a| &a.learner))
-            .bind(instance(|a| &a.teacher))
-            .bind(instance(|a| &a.recorder))
+            .bind_instances(assignment)
             .bind(goal.clone())
             .bind(attempt)
             .execute(&mut *c)
@@ -605,10 +617,7 @@ async fn write_run(
     .bind(&run)
     .bind(attempt)
     .bind(*started_us as i64)
-    .bind(instance(|a| &a.environment))
-    .bind(instance(|a| &a.learner))
-    .bind(instance(|a| &a.teacher))
-    .bind(instance(|a| &a.recorder))
+    .bind_instances(assignment)
     .execute(&mut *c)
     .await?;
     Ok(())
@@ -1156,8 +1165,7 @@ mod tests {
             attempts,
             [(1, "complete".to_owned()), (2, "complete".to_owned())]
         );
-        let mut fresh_path = dir.join("fresh.db");
-        fresh_path.set_extension("db");
+        let fresh_path = dir.join("fresh.db");
         let _ = std::fs::remove_file(&fresh_path);
         let mut fresh = SqliteStore::open(&fresh_path).await.unwrap();
         fresh.write(retry).await.unwrap();

@@ -29,16 +29,16 @@ pub async fn faults(runs: u32, actions: u32, rounds: u32) -> Result<()> {
         "{:<12} {:>10} {:>14} {:>14} {:>12} {:>10}",
         "killed", "runs (s)", "detected (ms)", "retry (ms)", "extra (s)", "retried"
     );
+    // A fresh experiment (name) for each play: a plan is bound to its name in the database.
     let mut round = 0;
     let mut play = || {
         round += 1;
-        let name = format!("faults{round}");
-        let (_, specs) = plan::load(&bench_experiment(&name, runs, actions)).expect("a valid plan");
-        (name, specs)
+        let text = bench_experiment(&format!("faults{round}"), runs, actions);
+        plan::load(&text).expect("a valid plan").1
     };
     for _ in 0..rounds {
         // Without a fault: the time the runs take when nothing happens.
-        let (_, specs) = play();
+        let specs = play();
         let t0 = Instant::now();
         let clean =
             submit::run_all(&bus, &specs, specs.len(), false, Duration::from_secs(60)).await?;
@@ -49,7 +49,7 @@ pub async fn faults(runs: u32, actions: u32, rounds: u32) -> Result<()> {
             "none", "-", "-", "-", "-"
         );
         for service in Service::ALL {
-            let (_, specs) = play();
+            let specs = play();
             let t0 = Instant::now();
             let submitting = {
                 let (bus, specs) = (bus.clone(), specs.clone());
