@@ -41,11 +41,17 @@ ip -n "$ns_a" link set "veth-a-$$" up; ip -n "$ns_b" link set "veth-b-$$" up
 
 # The deployment's own files, with passwords of this run's own.
 pw() { head -c 18 /dev/urandom | base64 | tr -d '/+='; }
-p_router=$(pw) p_services=$(pw) p_teacher=$(pw)
-cp deploy/zenoh/services.json5 "$dir/"
-printf 'services:%s\nteacher-p000:%s\nrouter:%s\n' "$p_services" "$p_teacher" "$p_router" > "$dir/credentials.txt"
-chmod 600 "$dir/credentials.txt"
-sed -i "s/change-me-services/$p_services/" "$dir/services.json5"
+# Every user a password of its own (deploy/zenoh/credentials.txt lists them); the recorders, the
+# workers and the submitter join with their roles' files.
+p_router=$(pw)
+: > "$dir/credentials.txt"; chmod 600 "$dir/credentials.txt"
+while IFS=: read -r user _; do
+  p=$(pw); [ "$user" = router ] && p=$p_router
+  echo "$user:$p" >> "$dir/credentials.txt"
+  if [ -f "deploy/zenoh/roles/$user.json5" ]; then
+    sed "s/change-me-$user/$p/" "deploy/zenoh/roles/$user.json5" > "$dir/$user.json5"
+  fi
+done < deploy/zenoh/credentials.txt
 # Each router has a fixed Zenoh id, and each lets the other's traffic through: the connecting
 # router authenticates with its user, but the router it connects to does not, so the link is
 # known on the connecting side by the other's id (deploy/README.md, "A mesh of routers").
@@ -55,7 +61,7 @@ for name in a b; do
   sed -e "s/change-me-router/$p_router/" -e "s#deploy/zenoh/credentials.txt#$dir/credentials.txt#" \
       -e "s/^  mode: \"router\",/  mode: \"router\",\n  id: \"${!zid}\",/" \
       -e "s/^      { id: \"routers\", usernames: \[\"router\"\] },/&\n      { id: \"router-links\", zids: [\"$zid_a\", \"$zid_b\"] },/" \
-      -e "s/^      { rules: \[\"services-all\"\], subjects: \[\"routers\"\] },/&\n      { rules: [\"services-all\"], subjects: [\"router-links\"] },/" \
+      -e "s/^      { rules: \[\"relay\"\], subjects: \[\"routers\"\] },/&\n      { rules: [\"relay\"], subjects: [\"router-links\"] },/" \
       deploy/zenoh/router.json5 > "$dir/router-$name.json5"
   grep -q router-links "$dir/router-$name.json5" || { echo "could not adapt deploy/zenoh/router.json5" >&2; exit 1; }
 done
@@ -65,10 +71,10 @@ site() { # NS IP NAME: the router, the recorder and the workers of one site
   ip netns exec "$ns" "$bin" router --config "$dir/router-$name.json5" --listen "tcp/$ip:7447" "$@" \
     > "$dir/router-$name.log" 2>&1 & pids+=($!)
   sleep 1
-  local join=(--client --connect "tcp/$ip:7447" --zenoh-config "$dir/services.json5")
-  ip netns exec "$ns" "$bin" recorder "${join[@]}" --db "$dir/$name.db" > "$dir/recorder-$name.log" 2>&1 & pids+=($!)
+  local join=(--client --connect "tcp/$ip:7447" --zenoh-config)
+  ip netns exec "$ns" "$bin" recorder "${join[@]}" "$dir/recorder.json5" --db "$dir/$name.db" > "$dir/recorder-$name.log" 2>&1 & pids+=($!)
   for i in $(seq "$workers"); do
-    ip netns exec "$ns" "$bin" worker "${join[@]}" > "$dir/worker-$name-$i.log" 2>&1 & pids+=($!)
+    ip netns exec "$ns" "$bin" worker "${join[@]}" "$dir/worker.json5" > "$dir/worker-$name-$i.log" 2>&1 & pids+=($!)
   done
 }
 site "$ns_a" "$ip_a" a
@@ -78,7 +84,7 @@ sleep 3
 echo "mesh: 2 sites ($ns_a $ip_a, $ns_b $ip_b), each a router, a recorder and $workers worker(s); $dir"
 t0=$(date +%s.%N)
 ip netns exec "$ns_a" "$bin" experiment "$file" --client --connect "tcp/$ip_a:7447" \
-  --zenoh-config "$dir/services.json5" --window 64 > "$dir/experiment.out" 2> "$dir/experiment.log"
+  --zenoh-config "$dir/lab.json5" --window 64 > "$dir/experiment.out" 2> "$dir/experiment.log"
 t1=$(date +%s.%N)
 grep -E "played by|sessions ended in" "$dir/experiment.log"
 sessions=$(grep -oE '[0-9]+ sessions ended in' "$dir/experiment.log" | grep -oE '^[0-9]+')

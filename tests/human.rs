@@ -531,13 +531,22 @@ async fn a_participant_who_leaves_is_abandoned_and_a_restarted_study_keeps_every
         };
         assert_eq!(status, "abandoned", "{}", study.log());
         assert!(reason.unwrap().contains("no heartbeat for 2 s"));
+        // The participant's ending is a record of its own, committed after the run's.
+        let t0 = Instant::now();
+        let (pid, ended) = loop {
+            let mut conn = open_db(&db).await;
+            let row: (Option<String>, Option<String>) =
+                sqlx::query_as("SELECT participant, ended FROM participants WHERE run_id = ?")
+                    .bind(&run)
+                    .fetch_one(&mut conn)
+                    .await
+                    .unwrap();
+            if row.1.is_some() || t0.elapsed() > Duration::from_secs(10) {
+                break row;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        };
         let mut conn = open_db(&db).await;
-        let (pid, ended): (Option<String>, Option<String>) =
-            sqlx::query_as("SELECT participant, ended FROM participants WHERE run_id = ?")
-                .bind(&run)
-                .fetch_one(&mut conn)
-                .await
-                .unwrap();
         assert_eq!(pid, Some(format!("P-{opening}")));
         assert_eq!(ended.as_deref(), Some("abandoned"));
         let others: i64 = sqlx::query_scalar(
@@ -649,12 +658,13 @@ async fn the_studys_time_limit_ends_training_and_is_recorded() {
     drop(study);
 }
 
-/// A participant's learner killed (SIGKILL) mid-session: the run is aborted with the reason
-/// rather than left running, the page says so, and the participant still gets to the end.
-/// Then the study's gateway killed (SIGKILL) mid-session and opened again on the same services and
+/// The study's gateway killed (SIGKILL) mid-session and opened again on the same services and
 /// database: the other participant's link gets their seat back — the same run, which played on
 /// meanwhile — their feedback is numbered on from the last recorded, and the run ends complete
-/// with every reward in order and one consent.
+/// with every reward in order and one consent. Then a participant's learner killed (SIGKILL)
+/// mid-session, then its environment: each time the page says it is reconnecting, fresh instances
+/// rebuild the session from what the learner's decisions took, the session goes on, and its
+/// record is the same up to the crash; in the end gap-free and complete.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
     let dir = scratch("resume");
@@ -694,6 +704,17 @@ async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
             &format!(r#"{{"token":"{token}","reward":{r},"step":{step}}}"#),
         );
         assert_eq!(code, 204, "{body}");
+    };
+    // "Test Sophie", then every run is complete.
+    let test_sophie = |token: &str| {
+        let (code, body) = http(
+            port,
+            "POST",
+            "/api/test",
+            &format!(r#"{{"token":"{token}"}}"#),
+        );
+        assert_eq!(code, 204, "{body}");
+        wait_complete(&db, Duration::from_secs(60))
     };
     let mut study = open();
     let (code, to) = http(port, "POST", "/join", "agree=yes&participant=P-resume");
@@ -750,43 +771,99 @@ async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
     assert_eq!(s["run"], run.as_str(), "{s}");
     reward(&token, 0.7, step_of(&s));
     tokio::time::sleep(Duration::from_millis(600)).await;
-    let (code, body) = http(
-        port,
-        "POST",
-        "/api/test",
-        &format!(r#"{{"token":"{token}"}}"#),
-    );
-    assert_eq!(code, 204, "{body}");
-    wait_complete(&db, Duration::from_secs(60)).await;
-    // A second participant, whose learner dies under them (killed; `up` starts another).
+    test_sophie(&token).await;
+    // A second participant, whose learner dies under them (killed; `up` starts another): the
+    // page says it is reconnecting, a fresh learner rebuilds the session from what the first
+    // one's decisions took, and it goes on where the participant is.
     let (_, to) = http(port, "POST", "/join", "agree=yes&participant=P-fault");
     let doomed = to.rsplit_once("token=").unwrap().1.to_owned();
     http(port, "POST", "/begin", &format!("token={doomed}"));
-    wait_step(&doomed, 1);
-    // Their learner dies: the run is aborted with the reason,
-    // the page says so, and the participant goes on to the questionnaire and the code.
-    let learner = pid_of(&up.log(), "learner");
-    unsafe { libc::kill(learner, libc::SIGKILL) };
-    let t0 = Instant::now();
-    let stopped = loop {
-        let s = state(&doomed);
-        if !s["ended"].is_null() {
-            break s;
+    let s = wait_step(&doomed, 1);
+    let fault_run = s["run"].as_str().unwrap().to_owned();
+    reward(&doomed, 0.6, step_of(&s));
+    let s = wait_step(&doomed, step_of(&s));
+    reward(&doomed, -0.4, step_of(&s));
+    let mut s = wait_step(&doomed, step_of(&s) + 1);
+    // The learner dies, then (once the session went on) the environment.
+    for service in ["learner", "environment"] {
+        let before = step_of(&s);
+        // The steps recorded so far, as they were before the crash.
+        let steps_of = |upto: u64| {
+            let (db, run) = (db.clone(), fault_run.clone());
+            async move {
+                let mut conn = open_db(&db).await;
+                sqlx::query_as::<_, (i64, Option<i64>, Option<String>, i64, Option<f64>)>(
+                "SELECT step, action, chosen_by, decided_us, credited FROM steps WHERE run_id = ? AND step < ? ORDER BY step",
+            )
+            .bind(run)
+            .bind(upto as i64)
+            .fetch_all(&mut conn)
+            .await
+            .unwrap()
+            }
+        };
+        let t0 = Instant::now();
+        let recorded = loop {
+            let rows = steps_of(before).await;
+            if rows.len() as u64 == before {
+                break rows;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "steps not recorded: {rows:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        };
+        let pid = pid_of(&up.log(), service);
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+        let killed = Instant::now();
+        let (mut reconnecting, mut back) = (None, None);
+        while back.is_none() {
+            let s = state(&doomed);
+            assert!(
+                s["ended"].is_null(),
+                "the session was stopped: {s}\n{}",
+                study.log()
+            );
+            if s["reconnecting"] == true && reconnecting.is_none() {
+                reconnecting = Some(killed.elapsed());
+            }
+            if reconnecting.is_some() && s["reconnecting"] == false && step_of(&s) > before {
+                back = Some((killed.elapsed(), s));
+                break;
+            }
+            assert!(
+                killed.elapsed() < Duration::from_secs(30),
+                "the session did not go on: {s}\n{}\n{}",
+                study.log(),
+                up.log()
+            );
+            std::thread::sleep(Duration::from_millis(50));
         }
-        assert!(
-            t0.elapsed() < Duration::from_secs(10),
-            "the page is not told: {s}"
+        let (back_after, now) = back.unwrap();
+        eprintln!(
+            "{service} killed: the page said reconnecting after {:?}, went on after {back_after:?}",
+            reconnecting.unwrap()
         );
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    assert!(
-        stopped["ended"].as_str().unwrap().contains("learner"),
-        "{stopped}"
-    );
-    assert_eq!(stopped["next"], "/questions", "{stopped}");
+        let carried = format!("carried on by a fresh {service}");
+        assert!(study.log().contains(&carried), "{}", study.log());
+        assert_eq!(
+            steps_of(before).await,
+            recorded,
+            "the steps before the {service}'s crash, rebuilt"
+        );
+        s = wait_step(&doomed, step_of(&now) + 1);
+        up.wait_for(
+            &format!("the {service} is running again"),
+            1,
+            Duration::from_secs(30),
+        );
+    }
+    reward(&doomed, 0.8, step_of(&s));
+    wait_step(&doomed, step_of(&s) + 1);
+    test_sophie(&doomed).await;
     let (code, _) = http(port, "GET", &format!("/end?token={doomed}"), "");
     assert_eq!(code, 200);
-    up.wait_for("is running again", 1, Duration::from_secs(30));
     drop(study);
     drop(up);
     let mut conn = open_db(&db).await;
@@ -815,13 +892,49 @@ async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
     .await
     .unwrap();
     assert_eq!((status.as_str(), n), ("complete", 1));
-    let (status, reason, ended): (String, Option<String>, Option<String>) = sqlx::query_as(
-        "SELECT r.status, r.reason, p.ended FROM runs r JOIN participants p ON p.run_id = r.run_id WHERE p.participant = 'P-fault'",
+    let (status, attempt, ended): (String, i64, Option<String>) = sqlx::query_as(
+        "SELECT r.status, r.attempt, p.ended FROM runs r JOIN participants p ON p.run_id = r.run_id WHERE p.participant = 'P-fault'",
     )
     .fetch_one(&mut conn)
     .await
     .unwrap();
-    assert_eq!(status, "aborted", "{reason:?}");
-    assert!(reason.unwrap().contains("learner"));
-    assert_eq!(ended.as_deref(), Some("completed"));
+    assert_eq!(
+        (status.as_str(), attempt, ended.as_deref()),
+        ("complete", 3, Some("completed")),
+        "the session carried on twice is complete (gap-free), as its third attempt"
+    );
+    let fb: Vec<(i64, Option<f64>)> = sqlx::query_as(
+        "SELECT seq, reward FROM feedback WHERE run_id = ? AND source = 'human' AND reward IS NOT NULL ORDER BY seq",
+    )
+    .bind(&fault_run)
+    .fetch_all(&mut conn)
+    .await
+    .unwrap();
+    assert_eq!(
+        fb,
+        [(1, Some(0.6)), (2, Some(-0.4)), (3, Some(0.8))],
+        "every reward, those before the crash and after"
+    );
+    let credited: Vec<i64> = sqlx::query_scalar(
+        "SELECT DISTINCT feedback_seq FROM credits WHERE run_id = ? AND source = 'human' ORDER BY feedback_seq",
+    )
+    .bind(&fault_run)
+    .fetch_all(&mut conn)
+    .await
+    .unwrap();
+    assert_eq!(
+        credited,
+        [1, 2, 3],
+        "each reward credited in the rebuilt record"
+    );
+    let steps: Vec<i64> =
+        sqlx::query_scalar("SELECT step FROM steps WHERE run_id = ? ORDER BY step")
+            .bind(&fault_run)
+            .fetch_all(&mut conn)
+            .await
+            .unwrap();
+    assert!(
+        steps.iter().copied().eq(0..steps.len() as i64),
+        "the steps are gap-free: {steps:?}"
+    );
 }

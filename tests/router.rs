@@ -40,6 +40,61 @@ async fn client(
     .await
 }
 
+/// `acl.toml` submitted through the router as the lab.
+fn lab_experiment(dir: &Path, router: &str) -> Proc {
+    Proc::start_in(
+        dir,
+        &[
+            "experiment",
+            "acl.toml",
+            "--client",
+            "--zenoh-config",
+            "roles/lab.json5",
+            "--connect",
+            router,
+        ],
+    )
+}
+
+/// What the shipped files hold in place of passwords, replaced as a lab must (the router
+/// refuses the placeholders).
+fn own(text: String) -> String {
+    text.replace("change-me", "t3st-secret")
+}
+
+/// The service roles, each with its client configuration in `deploy/zenoh/roles/`.
+const ROLES: [&str; 6] = [
+    "environment",
+    "learner",
+    "teacher",
+    "worker",
+    "recorder",
+    "lab",
+];
+
+/// The deployment's files in `dir`: the router's configuration (with this test's run in place
+/// of the example participant's, then `edit`), the credentials with `more` lines (mode 600),
+/// each role's client configuration and the remote teacher's, all with passwords of their own.
+fn deployment(dir: &Path, edit: impl Fn(String) -> String, more: &str) {
+    let conf = own(deploy("router.json5"))
+        .replace("deploy/zenoh/credentials.txt", "credentials.txt")
+        .replace("study.undo.p000.r0", RUN);
+    write(dir, "router.json5", &edit(conf));
+    let credentials = write(
+        dir,
+        "credentials.txt",
+        &format!("{}{more}", own(deploy("credentials.txt"))),
+    );
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
+    std::fs::create_dir_all(dir.join("roles")).unwrap();
+    for role in ROLES {
+        let name = format!("roles/{role}.json5");
+        write(dir, &name, &own(deploy(&name)));
+    }
+    write(dir, "teacher.json5", &own(deploy("teacher.json5")));
+}
+
 /// Two runs a person teaches in real time (`wait_ms`, `max_training_actions` each).
 fn acl_experiment(wait_ms: u32, actions: u32) -> String {
     format!(
@@ -50,7 +105,7 @@ fn acl_experiment(wait_ms: u32, actions: u32) -> String {
 }
 
 /// The router of `dir`'s `router.json5` on a free endpoint, and the four services joined
-/// through it with `services.json5` (the recorder writing `acl.db`).
+/// through it, each with its role's user (the recorder writing `acl.db`).
 fn router_and_services(dir: &Path) -> (Proc, String, Vec<Proc>) {
     let router = free_endpoint();
     let r = Proc::start_in(
@@ -60,13 +115,14 @@ fn router_and_services(dir: &Path) -> (Proc, String, Vec<Proc>) {
     r.wait_for("zenoh router", 1, Duration::from_secs(30));
     let mut procs = Vec::new();
     for s in ["recorder", "environment", "learner", "teacher"] {
+        let config = format!("roles/{s}.json5");
         let mut args = vec![
             s,
             "--client",
             "--connect",
             &router,
             "--zenoh-config",
-            "services.json5",
+            &config,
         ];
         if s == "recorder" {
             args.extend(["--db", "acl.db"]);
@@ -81,16 +137,8 @@ fn router_and_services(dir: &Path) -> (Proc, String, Vec<Proc>) {
 #[tokio::test(flavor = "multi_thread")]
 async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     let dir = scratch("router");
-    // The deployment's files, with this test's run in place of the example participant's.
-    // Passwords of its own, as a lab must choose (the router refuses the placeholders).
-    let own = |text: String| text.replace("change-me", "t3st-secret");
-    let router_conf = own(deploy("router.json5"))
-        .replace("deploy/zenoh/credentials.txt", "credentials.txt")
-        .replace("study.undo.p000.r0", RUN);
-    write(&dir, "router.json5", &router_conf);
-    let credentials = write(&dir, "credentials.txt", &own(deploy("credentials.txt")));
-    write(&dir, "services.json5", &own(deploy("services.json5")));
-    write(&dir, "teacher.json5", &own(deploy("teacher.json5")));
+    deployment(&dir, |conf| conf, "");
+    let credentials = dir.join("credentials.txt");
     // The shipped placeholders, and a credentials file others can read, are refused at start.
     write(&dir, "placeholder.json5", &deploy("router.json5"));
     let refused = std::process::Command::new(bin())
@@ -112,18 +160,7 @@ async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
     write(&dir, "acl.toml", &acl_experiment(200, 30));
     let (r, router, procs) = router_and_services(&dir);
-    let mut exp = Proc::start_in(
-        &dir,
-        &[
-            "experiment",
-            "acl.toml",
-            "--client",
-            "--zenoh-config",
-            "services.json5",
-            "--connect",
-            &router,
-        ],
-    );
+    let mut exp = lab_experiment(&dir, &router);
 
     // A client without credentials is turned away.
     let intruder = client(&dir, None, &router).await;
@@ -306,24 +343,12 @@ fn with_second_teacher(conf: &str, run_b: &str) -> String {
 async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs_only() {
     browser_dir();
     let dir = scratch("router-remote");
-    let own = |text: String| text.replace("change-me", "t3st-secret");
-    let conf = own(deploy("router.json5"))
-        .replace("deploy/zenoh/credentials.txt", "credentials.txt")
-        .replace("study.undo.p000.r0", RUN);
-    write(&dir, "router.json5", &with_second_teacher(&conf, OTHER));
-    let credentials = write(
+    deployment(
         &dir,
-        "credentials.txt",
-        &format!(
-            "{}teacher-p001:t3st-secret-teacher-p001\n",
-            own(deploy("credentials.txt"))
-        ),
+        |conf| with_second_teacher(&conf, OTHER),
+        "teacher-p001:t3st-secret-teacher-p001\n",
     );
-    use std::os::unix::fs::PermissionsExt;
-    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
-    write(&dir, "services.json5", &own(deploy("services.json5")));
     let teacher = own(deploy("teacher.json5"));
-    write(&dir, "teacher.json5", &teacher);
     write(
         &dir,
         "teacher-p001.json5",
@@ -358,18 +383,7 @@ async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs
         .find(|w| w.starts_with("http://") && w.contains("token="))
         .unwrap()
         .to_owned();
-    let mut exp = Proc::start_in(
-        &dir,
-        &[
-            "experiment",
-            "acl.toml",
-            "--client",
-            "--zenoh-config",
-            "services.json5",
-            "--connect",
-            &router,
-        ],
-    );
+    let mut exp = lab_experiment(&dir, &router);
     let python = |run: &str, config: &str| {
         Command::new("python3")
             .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/python/teacher.py"))
@@ -422,5 +436,242 @@ async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs
         b,
         (1..=4).map(|s| (s, 0.9)).collect::<Vec<_>>(),
         "the Python teacher's rewards"
+    );
+}
+
+/// Who may say what, through the router from the deployment's own files: while an experiment
+/// plays, a client with the simulated teacher service's user (a teacher written elsewhere, or
+/// its password leaked) sends everything that is not a teacher's to say. The router keeps every
+/// message on another service's key from everyone (a lab client hearing all of `tutelage/**`
+/// gets none of them); what it may put on its own keys but passes for another service, or for a
+/// person, is refused by the service that receives it; the record equals a clean run's.
+#[tokio::test(flavor = "multi_thread")]
+async fn through_the_router_each_service_says_only_what_is_its_own() {
+    use tutelage_schemas::{
+        Decision, LogBatch, Logged, Observation, Ready, RunState, RunStatus, Service, SessionStatus,
+    };
+    let dir = scratch("router-roles");
+    deployment(&dir, |conf| conf, "");
+    let text = small_experiment("roles", 4, "")
+        .replace("max_training_actions = 400", "max_training_actions = 3000");
+    write(&dir, "acl.toml", &text);
+    let (_, runs) = tutelage_sim::plan::load(&text).unwrap();
+    let (r, router, procs) = router_and_services(&dir);
+    let witness = client(&dir, Some("roles/lab.json5"), &router)
+        .await
+        .unwrap();
+    let heard = witness
+        .declare_subscriber(format!("{}/**", keys::ROOT))
+        .await
+        .unwrap();
+    let forger = client(&dir, Some("roles/teacher.json5"), &router)
+        .await
+        .expect("the teacher's user is let in");
+    let fake = forger
+        .liveliness()
+        .declare_token(keys::alive(Service::Environment, "forged"))
+        .await;
+
+    // What the router must keep from everyone, and what it lets through to be refused.
+    let mut denied: Vec<(String, Vec<u8>)> = Vec::new();
+    let mut passed: Vec<(String, Vec<u8>, zenoh::bytes::Encoding)> = Vec::new();
+    let octets = zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM;
+    for spec in &runs {
+        let run = &spec.run;
+        let obs = Observation {
+            run: run.clone(),
+            seq: 2,
+            step: 1,
+            phase: tutelage_schemas::Phase::Test,
+            episode: 0,
+            state: tutelage_schemas::StateIndex(0),
+            actions: vec![],
+            undo: None,
+            transition: None,
+            status: SessionStatus::Finished {
+                test_success: true,
+                test_actions: 1,
+            },
+            asking: false,
+        };
+        let decision = Decision {
+            run: run.clone(),
+            seq: 1,
+            step: 0,
+            command: tutelage_schemas::Command::EndTraining,
+            strategy: "symmetric".into(),
+            credited: None,
+            credits: vec![],
+            decided_us: 0,
+            belief: None,
+            took: vec![],
+        };
+        let mut other = spec.clone();
+        other.seed ^= 1;
+        other.strategy = PluginSpec::named("symmetric");
+        let start = tutelage::submit::start(&other, 1, 1, |_| "forged".to_owned());
+        let status = RunStatus {
+            run: run.clone(),
+            attempt: 1,
+            state: RunState::Aborted {
+                reason: "forged".into(),
+            },
+            steps: 0,
+        };
+        let ready = |service| Ready {
+            run: run.clone(),
+            attempt: 1,
+            service,
+            instance: "forged".into(),
+        };
+        let log = LogBatch {
+            run: run.clone(),
+            attempt: 1,
+            service: Service::Learner,
+            instance: "forged".into(),
+            entries: vec![(0, Logged::Decision(decision.clone()))],
+            last: true,
+        };
+        let learner_key = keys::run_from(run, Topic::Log, Service::Learner);
+        let teacher_log = keys::run_from(run, Topic::Log, Service::Teacher);
+        denied.extend([
+            (keys::run(run, Topic::Obs), codec::encode(&obs)),
+            (keys::run(run, Topic::Decision), codec::encode(&decision)),
+            (keys::run(run, Topic::Control), codec::encode(&start)),
+            (keys::run(run, Topic::Status), codec::encode(&status)),
+            (
+                keys::run_from(run, Topic::Ready, Service::Recorder),
+                codec::encode(&ready(Service::Recorder)),
+            ),
+            (learner_key, codec::encode(&log)),
+        ]);
+        passed.extend([
+            // A learner's log on the teacher's key: the recorder refuses it.
+            (teacher_log, codec::encode(&log), octets.clone()),
+            // A recorder's `Ready` on the teacher's key: the environment refuses it.
+            (
+                keys::run_from(run, Topic::Ready, Service::Teacher),
+                codec::encode(&ready(Service::Recorder)),
+                octets.clone(),
+            ),
+            // A person's reward in a run a simulated teacher teaches: the learner refuses it.
+            (
+                keys::run(run, Topic::Feedback),
+                format!(r#"{{"run":"{run}","seq":1,"reward":-1.0}}"#).into_bytes(),
+                zenoh::bytes::Encoding::APPLICATION_JSON,
+            ),
+        ]);
+    }
+    let swap = ControlMsg {
+        run: runs[0].run.clone(),
+        seq: 1,
+        control: Control::SetStrategy {
+            strategy: PluginSpec::named("symmetric"),
+        },
+    };
+    denied.push((
+        keys::condition_control("roles", "undo"),
+        codec::encode(&swap),
+    ));
+
+    let mut exp = lab_experiment(&dir, &router);
+    let mut rounds = 0;
+    while exp.is_running() && rounds < 3000 {
+        for (key, bytes) in &denied {
+            let _ = forger
+                .put(key, bytes.clone())
+                .encoding(octets.clone())
+                .await;
+        }
+        for (key, bytes, encoding) in &passed {
+            let _ = forger
+                .put(key, bytes.clone())
+                .encoding(encoding.clone())
+                .await;
+        }
+        // A participant's record, asked of every recorder.
+        let _ = forger
+            .get(keys::participant_query("*", &runs[0].run))
+            .payload(b"forged".to_vec())
+            .timeout(Duration::from_millis(50))
+            .await;
+        rounds += 1;
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let ok = exp.wait(Duration::from_secs(120)).success();
+    let logs: Vec<String> = procs.iter().map(|p| p.log()).collect();
+    assert!(ok, "{}\n{}", exp.log(), logs.join("\n"));
+    assert!(
+        exp.log().contains(&format!("{} complete", runs.len())),
+        "{}",
+        exp.log()
+    );
+    drop(fake);
+
+    // Nothing on another service's key reached anyone; what it may put did.
+    let (mut got_denied, mut got_passed) = (0, 0);
+    while let Ok(Some(s)) = heard.try_recv() {
+        let (key, bytes) = (s.key_expr().as_str(), s.payload().to_bytes());
+        if denied.iter().any(|(k, b)| k == key && b[..] == bytes[..]) {
+            got_denied += 1;
+        }
+        if passed
+            .iter()
+            .any(|(k, b, _)| k == key && b[..] == bytes[..])
+        {
+            got_passed += 1;
+        }
+    }
+    assert_eq!(
+        got_denied, 0,
+        "the router let another service's message through"
+    );
+    assert!(
+        got_passed > 0,
+        "the forger was never heard: the test tried nothing"
+    );
+    let [recorder, environment, learner, _] = &logs[..] else {
+        unreachable!()
+    };
+    assert!(
+        environment.contains("says it is the recorder's on the teacher's key"),
+        "{environment}"
+    );
+    assert!(
+        learner.contains("feedback from a Human teacher in a run taught by a Simulated one"),
+        "{learner}"
+    );
+    assert!(!recorder.contains("forged\""), "{recorder}");
+    for mut p in procs {
+        p.terminate();
+    }
+    drop(r);
+
+    let mut conn = open_db(&dir.join("acl.db")).await;
+    for spec in &runs {
+        assert_recorded_as_in_memory(&mut conn, spec).await;
+    }
+    let refused: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM rejected WHERE reason LIKE '%says it is the learner''s on the teacher''s key%'",
+    )
+    .fetch_one(&mut conn)
+    .await
+    .unwrap();
+    assert!(
+        refused > 0,
+        "the recorder did not record refusing a learner's log on the teacher's key"
+    );
+    let (forged_players, changes, people): (i64, i64, i64) = sqlx::query_as(
+        "SELECT (SELECT COUNT(*) FROM attempts WHERE 'forged' IN (environment_instance, \
+         learner_instance, teacher_instance, recorder_instance)), (SELECT COUNT(*) FROM strategy_changes), \
+         (SELECT COUNT(*) FROM participants)",
+    )
+    .fetch_one(&mut conn)
+    .await
+    .unwrap();
+    assert_eq!(
+        (forged_players, changes, people),
+        (0, 0, 0),
+        "a forged instance, strategy change or participant record got in"
     );
 }

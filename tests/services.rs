@@ -98,7 +98,10 @@ async fn bad_messages_are_counted_and_change_nothing() {
                     vec![codec::WIRE_VERSION, 2, 3],
                 ),
                 (keys::run(r, Topic::Control), b"not a message".to_vec()),
-                (keys::run(r, Topic::Log), vec![codec::WIRE_VERSION, 9, 9, 9]),
+                (
+                    keys::run_from(r, Topic::Log, tutelage_schemas::Service::Learner),
+                    vec![codec::WIRE_VERSION, 9, 9, 9],
+                ),
                 (keys::run(r, Topic::Feedback), wrong_version),
                 (
                     keys::run(r, Topic::Feedback),
@@ -165,10 +168,11 @@ async fn bad_messages_are_counted_and_change_nothing() {
         rejected > 0,
         "the recorder kept no record of what it refused"
     );
-    let bad_logs: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected WHERE key LIKE '%/log'")
-        .fetch_one(&mut conn)
-        .await
-        .unwrap();
+    let bad_logs: i64 =
+        sqlx::query_scalar("SELECT COUNT(*) FROM rejected WHERE key LIKE '%/log/%'")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
     assert!(bad_logs > 0, "a malformed log batch was not refused");
     // Each run says it received refused messages, and `compare` says so too.
     for spec in &runs {
@@ -844,10 +848,12 @@ async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() 
         for t in [
             "experiments",
             "runs",
+            "attempts",
             "steps",
             "feedback",
             "credits",
             "episodes",
+            "rejected",
         ] {
             let n: i64 = sqlx::query_scalar(&format!("SELECT COUNT(*) FROM {t}"))
                 .fetch_one(&mut conn)
@@ -868,6 +874,31 @@ async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() 
         16,
         "the plan's fingerprint is recorded"
     );
+    // The same file again, on fresh services (as after a restart, or a `Start` replayed): every
+    // run is answered with its recorded state, none is played or written again, and the
+    // comparison printed is the same.
+    let (mut again, _) = experiment_alone(&dir, "same", &text);
+    assert!(
+        again.wait(Duration::from_secs(120)).success(),
+        "{}",
+        again.log()
+    );
+    let log = again.log();
+    assert_eq!(
+        log.matches("already recorded: not recorded again").count(),
+        2,
+        "{log}"
+    );
+    assert!(log.contains("2 complete"), "{log}");
+    let table = |log: &str| {
+        log.lines()
+            .filter(|l| l.starts_with("# ") || l.starts_with("test: "))
+            .map(str::to_owned)
+            .collect::<Vec<_>>()
+    };
+    assert!(!table(&log).is_empty(), "{log}");
+    assert_eq!(table(&log), table(&first.log()), "the comparison changed");
+    assert_eq!(snapshot(db.clone()).await, before, "the database changed");
     // The same name, another seed: refused.
     let changed = text.replace("seed = 11", "seed = 12");
     let (mut second, _) = experiment_alone(&dir, "same", &changed);

@@ -32,10 +32,14 @@ def varint(buf, i):
 TRAINING, TEST = 0, 1
 
 
+# The wire format's version byte (schemas/src/codec.rs, WIRE_VERSION; docs/protocol.md).
+WIRE_VERSION = 4
+
+
 def observation_head(payload):
     """(run, seq, step, phase) of a binary Observation (phase: TRAINING or TEST)."""
-    if not payload or payload[0] != 3:
-        raise ValueError("not wire version 3")
+    if not payload or payload[0] != WIRE_VERSION:
+        raise ValueError(f"not wire version {WIRE_VERSION}")
     n, i = varint(payload, 1)
     run = payload[i:i + n].decode()
     seq, i = varint(payload, i + n)

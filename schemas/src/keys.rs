@@ -2,7 +2,11 @@
 //!
 //! Per-run traffic lives under `tutelage/run/{run}/…`, one key per kind of message, so a
 //! router's access-control rules can allow a remote teacher to publish `feedback` and read
-//! `obs` of its own run and nothing else. `docs/protocol.md` lists them all.
+//! `obs` of its own run and nothing else, and each service's user to publish only what its
+//! service says. The two kinds that several services publish (`ready`, `log`) carry the
+//! publishing service as a last chunk (`…/log/learner`), so that a rule can keep each service
+//! to its own key and the receiver can check that a message is the key's service's.
+//! `docs/protocol.md` lists them all.
 
 use crate::ids::RunId;
 use crate::message::Service;
@@ -44,6 +48,11 @@ impl Topic {
         Topic::Log,
     ];
 
+    /// Whether the topic's keys end in the publishing service (`…/{topic}/{service}`).
+    pub fn by_service(self) -> bool {
+        matches!(self, Topic::Ready | Topic::Log)
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             Topic::Obs => "obs",
@@ -70,10 +79,26 @@ impl crate::Logged {
     }
 }
 
-/// The key of one run's topic: `tutelage/run/{run}/{topic}`.
+/// The key of one run's topic: `tutelage/run/{run}/{topic}`; for a topic keyed by service,
+/// every service's: `tutelage/run/{run}/{topic}/*` (to subscribe or query; a service
+/// publishes on [`run_from`]).
 pub fn run(run: &RunId, topic: Topic) -> String {
     let mut key = run_prefix(run);
     key.push_str(topic.as_str());
+    if topic.by_service() {
+        key.push_str("/*");
+    }
+    key
+}
+
+/// The key on which `service` publishes a topic keyed by service:
+/// `tutelage/run/{run}/{topic}/{service}`.
+pub fn run_from(run: &RunId, topic: Topic, service: Service) -> String {
+    debug_assert!(topic.by_service(), "{topic:?} is not keyed by service");
+    let mut key = run_prefix(run);
+    key.push_str(topic.as_str());
+    key.push('/');
+    key.push_str(service.as_str());
     key
 }
 
@@ -82,9 +107,16 @@ pub fn run_prefix(run: &RunId) -> String {
     format!("{ROOT}/run/{run}/")
 }
 
-/// The topic across all runs: `tutelage/run/*/{topic}`.
+/// The topic across all runs: `tutelage/run/*/{topic}` (and `/*` for a topic keyed by
+/// service).
 pub fn all_runs(topic: Topic) -> String {
-    format!("{ROOT}/run/*/{}", topic.as_str())
+    let all = if topic.by_service() { "/*" } else { "" };
+    format!("{ROOT}/run/*/{}{all}", topic.as_str())
+}
+
+/// A topic keyed by service, across all runs, as `service` publishes it.
+pub fn all_runs_from(topic: Topic, service: Service) -> String {
+    format!("{ROOT}/run/*/{}/{}", topic.as_str(), service.as_str())
 }
 
 /// Control for every run of a condition: `tutelage/condition/{experiment}/{condition}/control`.
@@ -132,12 +164,29 @@ pub fn bench(name: &str) -> String {
     format!("{ROOT}/bench/{name}")
 }
 
-/// The parts of a per-run key, or `None` for a key that is not one.
+/// The parts of a per-run key, or `None` for a key that is not one (a topic keyed by service
+/// without its service, or with one that does not exist, is not one).
 pub fn parse_run_key(key: &str) -> Option<(&str, Topic)> {
+    parse_run_key_from(key).map(|(run, topic, _)| (run, topic))
+}
+
+/// The parts of a per-run key, with the publishing service of a topic keyed by service.
+pub fn parse_run_key_from(key: &str) -> Option<(&str, Topic, Option<Service>)> {
     let rest = key.strip_prefix(ROOT)?.strip_prefix("/run/")?;
-    let (run, topic) = rest.split_once('/')?;
+    let (run, rest) = rest.split_once('/')?;
+    let (topic, service) = match rest.split_once('/') {
+        Some((topic, service)) => (topic, Some(Service::parse(service)?)),
+        None => (rest, None),
+    };
     let topic = Topic::ALL.into_iter().find(|t| t.as_str() == topic)?;
-    Some((run, topic))
+    (topic.by_service() == service.is_some()).then_some((run, topic, service))
+}
+
+/// The run of a query of a run's logs (`tutelage/run/{run}/log/*`, as [`run`] makes it).
+pub fn parse_log_query(key: &str) -> Option<&str> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix("/run/")?;
+    let (run, tail) = rest.split_once('/')?;
+    (tail == "log/*").then_some(run)
 }
 
 /// The experiment and condition of a condition-control key.
@@ -170,10 +219,30 @@ mod tests {
     fn keys_round_trip() {
         let r = RunId::new("t1.undo.t001.r0").unwrap();
         for t in Topic::ALL {
-            let k = run(&r, t);
-            assert_eq!(parse_run_key(&k), Some((r.as_str(), t)));
+            if t.by_service() {
+                let k = run_from(&r, t, Service::Learner);
+                assert_eq!(
+                    parse_run_key_from(&k),
+                    Some((r.as_str(), t, Some(Service::Learner)))
+                );
+                assert_eq!(
+                    parse_run_key(&run(&r, t)),
+                    None,
+                    "a wildcard is no one's key"
+                );
+            } else {
+                assert_eq!(parse_run_key(&run(&r, t)), Some((r.as_str(), t)));
+            }
         }
+        assert_eq!(parse_log_query(&run(&r, Topic::Log)), Some(r.as_str()));
         assert_eq!(parse_run_key("tutelage/run/x/nope"), None);
+        assert_eq!(
+            parse_run_key("tutelage/run/x/log"),
+            None,
+            "a log names its service"
+        );
+        assert_eq!(parse_run_key("tutelage/run/x/log/nobody"), None);
+        assert_eq!(parse_run_key("tutelage/run/x/obs/learner"), None);
         assert_eq!(
             parse_condition_control(&condition_control("table1", "undo")),
             Some(("table1", "undo"))

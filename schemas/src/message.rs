@@ -206,6 +206,32 @@ pub struct Decision {
     pub decided_us: u64,
     /// A task learner's best goal hypothesis after this decision, and its likelihood.
     pub belief: Option<(String, f64)>,
+    /// A person's feedback messages this decision took, with when each reached the learner
+    /// (empty for a simulated teacher's): what a fresh learner needs to decide the same again
+    /// ([`Resume`]).
+    pub took: Vec<Took>,
+}
+
+/// A person's feedback message, as a decision took it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Took {
+    pub seq: u64,
+    /// When it reached the learner, µs on the learner's clock.
+    pub received_us: u64,
+}
+
+/// A person's session carried on by fresh instances after its environment or learner died: what
+/// the earlier attempt's learner decided and took, so that the new attempt's learner, from the
+/// same seed, decides the same up to where the person is (and its rows are the same), then goes on
+/// with them in real time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Resume {
+    /// When each decision of the earlier attempt was taken (µs on its learner's clock), from step
+    /// 0: decision `k` of the new attempt is taken with that time.
+    pub decided_us: Vec<u64>,
+    /// Every message the person sent, with when the learner received it and the decision that
+    /// took it (`None`: not taken yet; the first decision after the replayed ones takes it).
+    pub feedback: Vec<(Feedback, u64, Option<u64>)>,
 }
 
 /// One feedback event's reward, credited to one decision.
@@ -233,8 +259,8 @@ pub enum Command {
 }
 
 /// Which instance of each service plays an attempt at a run: the instance ids of their
-/// liveliness tokens.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+/// liveliness tokens; and, for a person's session carried on after a crash, where it resumes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Assignment {
     /// The attempt, from 1. A run whose player died is played again from its seed as the next
     /// attempt; a `Start` with the same attempt and another recorder hands the recording of a
@@ -244,6 +270,8 @@ pub struct Assignment {
     pub learner: String,
     pub teacher: String,
     pub recorder: String,
+    /// A person's session carried on from an earlier attempt (`None`: from the start).
+    pub resume: Option<Box<Resume>>,
 }
 
 /// A message on a run's control key.

@@ -28,6 +28,11 @@ pub enum Invalid {
     UnknownRun(String),
     #[error("message for run {msg} on the key of run {key}")]
     WrongKey { key: String, msg: String },
+    #[error("a message that says it is the {msg}'s on the {key}'s key")]
+    WrongPublisher {
+        key: &'static str,
+        msg: &'static str,
+    },
     #[error("unexpected encoding {0:?}")]
     Encoding(String),
     #[error("{0}")]
@@ -65,6 +70,11 @@ fn name(what: &'static str, s: &str) -> Result<(), Invalid> {
 pub trait Validate {
     fn run(&self) -> &crate::RunId;
     fn validate(&self) -> Result<(), Invalid>;
+    /// The service that the message says published it, for the kinds that say so (they travel
+    /// on keys that name their publisher: [`crate::keys::Topic::by_service`]).
+    fn publisher(&self) -> Option<Service> {
+        None
+    }
 }
 
 impl Validate for Observation {
@@ -108,6 +118,13 @@ impl Validate for Decision {
         name("strategy name", &self.strategy)?;
         if let Some(c) = self.credited {
             reward(c)?;
+        }
+        if self.took.len() > MAX_ACTIONS {
+            return Err(Invalid::TooLarge {
+                what: "feedback taken",
+                len: self.took.len(),
+                max: MAX_ACTIONS,
+            });
         }
         if self.credits.len() > MAX_ACTIONS {
             return Err(Invalid::TooLarge {
@@ -176,6 +193,9 @@ impl Validate for ControlMsg {
                     name("instance id", i)?;
                 }
                 attempt(assignment.attempt)?;
+                if let Some(r) = &assignment.resume {
+                    resume(r, &self.run)?;
+                }
                 run_spec(s)
             }
             Control::SetStrategy { strategy } => spec(strategy),
@@ -204,6 +224,43 @@ impl Validate for StrategyChanged {
         name("strategy name", &self.from)?;
         spec(&self.to)
     }
+}
+
+/// The most decisions and messages a resumed session may replay (the payload limit bounds them
+/// first: a session of a few thousand steps).
+pub const MAX_RESUME: usize = 65_536;
+
+fn resume(r: &Resume, run: &crate::RunId) -> Result<(), Invalid> {
+    for (what, len) in [
+        ("resumed decisions", r.decided_us.len()),
+        ("resumed feedback", r.feedback.len()),
+    ] {
+        if len > MAX_RESUME {
+            return Err(Invalid::TooLarge {
+                what,
+                len,
+                max: MAX_RESUME,
+            });
+        }
+    }
+    for (f, _, at) in &r.feedback {
+        if &f.run != run {
+            return Err(Invalid::WrongKey {
+                key: run.to_string(),
+                msg: f.run.to_string(),
+            });
+        }
+        if at.is_some_and(|k| k as usize >= r.decided_us.len()) {
+            return Err(Invalid::Refused(format!(
+                "resumed feedback {} taken at decision {:?}, beyond the {} replayed",
+                f.seq,
+                at,
+                r.decided_us.len()
+            )));
+        }
+        f.validate()?;
+    }
+    Ok(())
 }
 
 /// The longest reason an `Abort` may give.
@@ -251,6 +308,17 @@ impl Validate for LogBatch {
                     msg: m.run().to_string(),
                 });
             }
+            let publisher = match m {
+                Logged::Observation(_) => crate::Service::Environment,
+                Logged::Feedback(_) => crate::Service::Teacher,
+                Logged::Decision(_) | Logged::StrategyChanged(_) => crate::Service::Learner,
+            };
+            if publisher != self.service {
+                return Err(Invalid::WrongPublisher {
+                    key: self.service.as_str(),
+                    msg: publisher.as_str(),
+                });
+            }
             match m {
                 Logged::Observation(m) => m.validate(),
                 Logged::Feedback(m) => m.validate(),
@@ -260,6 +328,9 @@ impl Validate for LogBatch {
         }
         Ok(())
     }
+    fn publisher(&self) -> Option<Service> {
+        Some(self.service)
+    }
 }
 
 impl Validate for Ready {
@@ -268,6 +339,9 @@ impl Validate for Ready {
     }
     fn validate(&self) -> Result<(), Invalid> {
         name("instance id", &self.instance)
+    }
+    fn publisher(&self) -> Option<Service> {
+        Some(self.service)
     }
 }
 
@@ -280,15 +354,26 @@ impl Validate for RunStatus {
     }
 }
 
-/// A message arrived on `key_run`'s key: it must be about that run.
-pub fn on_key<T: Validate>(key_run: &str, msg: T) -> Result<T, Invalid> {
-    if msg.run().as_str() == key_run {
-        Ok(msg)
-    } else {
-        Err(Invalid::WrongKey {
+/// A message arrived on `key_run`'s key (published, if the key says so, by `key_service`): it
+/// must be about that run, and a message that names its publisher must be that service's. A
+/// router's rules give each service's user its own keys, so a service cannot pass for another.
+pub fn on_key<T: Validate>(
+    key_run: &str,
+    key_service: Option<Service>,
+    msg: T,
+) -> Result<T, Invalid> {
+    if msg.run().as_str() != key_run {
+        return Err(Invalid::WrongKey {
             key: key_run.to_owned(),
             msg: msg.run().to_string(),
-        })
+        });
+    }
+    match (key_service, msg.publisher()) {
+        (Some(key), Some(says)) if key != says => Err(Invalid::WrongPublisher {
+            key: key.as_str(),
+            msg: says.as_str(),
+        }),
+        _ => Ok(msg),
     }
 }
 

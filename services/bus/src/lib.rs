@@ -137,6 +137,9 @@ pub struct Bus {
     logs: Arc<std::sync::Mutex<HashMap<(RunId, Service), RunLog>>>,
     /// Held while a batch is sent, so that batches of a run go out in order.
     sending: Arc<std::sync::Mutex<()>>,
+    /// Who wants to hear of every run's final status (the run is recorded, or will not be:
+    /// whatever an instance still holds of that attempt can go).
+    ends: Arc<std::sync::Mutex<Vec<tokio::sync::mpsc::UnboundedSender<(RunId, u32)>>>>,
     /// The status subscription and the log queryable of a service that keeps logs.
     _keeping: Option<Arc<(zenoh::pubsub::Subscriber<()>, zenoh::query::Queryable<()>)>>,
 }
@@ -210,6 +213,7 @@ impl Bus {
                 .filter(|s| !matches!(s, Service::Recorder | Service::Worker)),
             logs: Arc::default(),
             sending: Arc::default(),
+            ends: Arc::default(),
             _keeping: None,
         };
         let mut bus = bus;
@@ -384,7 +388,7 @@ impl Bus {
         last: bool,
     ) -> Result<LogEntries, BusError> {
         let service = *service;
-        let key = keys::run(run, Topic::Log);
+        let key = keys::run_from(run, Topic::Log, service);
         let mut sent = Vec::with_capacity(entries.len());
         for batch in log_batches(run, attempt, service, &self.instance, entries, last) {
             self.put(&key, &batch)?;
@@ -399,7 +403,7 @@ impl Bus {
     async fn keep_logs(
         &self,
     ) -> Result<(zenoh::pubsub::Subscriber<()>, zenoh::query::Queryable<()>), BusError> {
-        let (logs, bus) = (self.logs.clone(), self.clone());
+        let (logs, ends, bus) = (self.logs.clone(), self.ends.clone(), self.clone());
         let statuses = self
             .subscribe_with(&keys::all_runs(Topic::Status), move |raw| {
                 let Some(s) = bus.decode::<tutelage_schemas::RunStatus>(&raw) else {
@@ -409,6 +413,9 @@ impl Bus {
                     logs.lock()
                         .unwrap()
                         .retain(|(r, _), l| r != &s.run || l.attempt != s.attempt);
+                    ends.lock()
+                        .unwrap()
+                        .retain(|tx| tx.send((s.run.clone(), s.attempt)).is_ok());
                 }
             })
             .await?;
@@ -418,8 +425,7 @@ impl Bus {
             .declare_queryable(keys::all_runs(Topic::Log))
             .callback(move |q| {
                 let key = q.key_expr().as_str().to_owned();
-                let Some(run) = keys::parse_run_key(&key).and_then(|(r, _)| RunId::new(r).ok())
-                else {
+                let Some(run) = keys::parse_log_query(&key).and_then(|r| RunId::new(r).ok()) else {
                     return;
                 };
                 let batches: Vec<LogBatch> = {
@@ -435,13 +441,23 @@ impl Bus {
                         .collect()
                 };
                 for b in &batches {
-                    if let Err(e) = q.reply(key.clone(), codec::encode(b)).wait() {
+                    let from = keys::run_from(&run, Topic::Log, b.service);
+                    if let Err(e) = q.reply(from, codec::encode(b)).wait() {
                         tracing::warn!(error = %e, run = %run, "answering a recorder's log query");
                     }
                 }
             })
             .await?;
         Ok((statuses, queryable))
+    }
+
+    /// Every run's final status from now on, as (run, attempt): a service drops what it still
+    /// holds of that attempt (a `Start` the recorder answered "already recorded" leaves the
+    /// others waiting for a `Ready` that will not come). Only for a service that keeps logs.
+    pub fn ends(&self) -> tokio::sync::mpsc::UnboundedReceiver<(RunId, u32)> {
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+        self.ends.lock().unwrap().push(tx);
+        rx
     }
 
     /// Publishes a message in the binary wire format. `Block`: a full queue waits, never drops.
@@ -631,8 +647,8 @@ impl Bus {
     }
 
     fn check<T: Validate>(&self, raw: &Raw, result: Result<T, Invalid>) -> Result<T, Invalid> {
-        let result = result.and_then(|m| match keys::parse_run_key(&raw.key) {
-            Some((run, _)) => tutelage_schemas::validate::on_key(run, m),
+        let result = result.and_then(|m| match keys::parse_run_key_from(&raw.key) {
+            Some((run, _, service)) => tutelage_schemas::validate::on_key(run, service, m),
             None => Ok(m),
         });
         if let Err(e) = &result {

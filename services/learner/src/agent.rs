@@ -188,6 +188,14 @@ impl<A: Agent + ?Sized> Learner<A> {
             credits: learned.credits,
             decided_us: now_us,
             belief: self.agent.belief(),
+            took: feedback
+                .iter()
+                .filter(|f| f.feedback.source == tutelage_schemas::FeedbackSource::Human)
+                .map(|f| tutelage_schemas::Took {
+                    seq: f.feedback.seq,
+                    received_us: f.received_us,
+                })
+                .collect(),
         };
         Ok((Some(decision), changed))
     }

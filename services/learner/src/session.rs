@@ -15,7 +15,7 @@ use crate::agent::{Inbound, Learner, LearnerError};
 use std::collections::VecDeque;
 use tutelage_schemas::spec::PluginSpec;
 use tutelage_schemas::{
-    Decision, Feedback, FeedbackSource, Observation, Pacing, RunSpec, StrategyChanged,
+    Decision, Feedback, FeedbackSource, Observation, Pacing, Resume, RunSpec, StrategyChanged,
 };
 
 /// What the session asks its driver to publish, in order.
@@ -42,6 +42,11 @@ pub enum Refused {
     DuplicateFeedback(u64),
     #[error("{0} feedback messages already wait for one decision: more is a flood, not teaching")]
     Flood(usize),
+    #[error("feedback from a {got:?} teacher in a run taught by a {expected:?} one")]
+    WrongSource {
+        got: FeedbackSource,
+        expected: FeedbackSource,
+    },
 }
 
 /// The most feedback messages that may wait for one decision: in lockstep one does; a person
@@ -52,6 +57,8 @@ pub const MAX_PENDING_FEEDBACK: usize = 64;
 pub struct LearnerSession {
     learner: Learner,
     pacing: Pacing,
+    /// Who teaches the run: feedback from another kind of teacher is not its teacher's.
+    teacher: FeedbackSource,
     /// Observations not yet answered (at most a few: a plain vector, which keeps its
     /// allocation from step to step).
     observations: Vec<Observation>,
@@ -63,20 +70,62 @@ pub struct LearnerSession {
     consumed: Vec<Inbound>,
     /// Real time: the earliest moment (µs) of the next decision.
     not_before: Option<u64>,
+    /// A resumed session ([`Resume`]): when each replayed decision was first taken, from step 0;
+    /// decision `k` below its length is taken as soon as its observation is in, at that time.
+    replayed_us: Vec<u64>,
+    /// What each replayed decision took, by step.
+    replayed_took: std::collections::HashMap<u64, Vec<Inbound>>,
     out: VecDeque<Output>,
     finished: bool,
 }
 
 impl LearnerSession {
     pub fn new(spec: &RunSpec) -> Result<Self, LearnerError> {
+        Self::resume(spec, None)
+    }
+
+    /// A session that carries on a person's earlier attempt (`resume`): from the same seed, it
+    /// takes the decisions the earlier one took, each with the feedback that decision took and at
+    /// the time it was taken, as fast as the environment answers, so that it decides the same;
+    /// then it goes on in real time, first with what the person sent that no decision took yet.
+    pub fn resume(spec: &RunSpec, resume: Option<&Resume>) -> Result<Self, LearnerError> {
+        let mut s = Self::fresh(spec)?;
+        let Some(r) = resume else {
+            return Ok(s);
+        };
+        s.replayed_us = r.decided_us.clone();
+        for (f, received_us, at) in &r.feedback {
+            s.human_seqs.insert(f.seq);
+            let inbound = Inbound {
+                feedback: f.clone(),
+                received_us: *received_us,
+            };
+            match at {
+                Some(k) if (*k as usize) < s.replayed_us.len() => {
+                    s.replayed_took.entry(*k).or_default().push(inbound)
+                }
+                _ => s.feedback.push(inbound),
+            }
+        }
+        Ok(s)
+    }
+
+    fn fresh(spec: &RunSpec) -> Result<Self, LearnerError> {
         Ok(LearnerSession {
             learner: Learner::new(spec)?,
             pacing: spec.protocol.pacing,
+            teacher: if spec.taught_by_a_person() {
+                FeedbackSource::Human
+            } else {
+                FeedbackSource::Simulated
+            },
             observations: Vec::new(),
             feedback: Vec::new(),
             human_seqs: Default::default(),
             consumed: Vec::new(),
             not_before: None,
+            replayed_us: Vec::new(),
+            replayed_took: Default::default(),
             out: VecDeque::new(),
             finished: false,
         })
@@ -115,6 +164,12 @@ impl LearnerSession {
     pub fn handle_feedback(&mut self, f: Feedback, received_us: u64) -> Result<(), Refused> {
         if self.finished {
             return Err(Refused::Finished);
+        }
+        if f.source != self.teacher {
+            return Err(Refused::WrongSource {
+                got: f.source,
+                expected: self.teacher,
+            });
         }
         if self.pacing == Pacing::Lockstep
             && f.source == FeedbackSource::Simulated
@@ -164,7 +219,7 @@ impl LearnerSession {
         let Some(obs) = self.observations.iter().find(|o| o.step == k) else {
             return Ok(false);
         };
-        if !obs.expects_feedback() {
+        if !obs.expects_feedback() || (k as usize) < self.replayed_us.len() {
             return Ok(true);
         }
         match self.pacing {
@@ -198,18 +253,29 @@ impl LearnerSession {
                 .position(|o| o.step == k)
                 .expect("ready");
             let obs = self.observations.swap_remove(at);
-            // Lockstep: the answers to this observation and any earlier, unconsumed feedback;
-            // later answers wait for their own observation. Real time: all of it.
             self.consumed.clear();
-            let lockstep = self.pacing == Pacing::Lockstep;
-            let mut i = 0;
-            while i < self.feedback.len() {
-                if lockstep && self.feedback[i].feedback.step > k {
-                    i += 1;
-                } else {
-                    self.consumed.push(self.feedback.remove(i));
+            // A replayed decision: what it took the first time, at the time it was taken.
+            let now_us = match self.replayed_us.get(k as usize) {
+                Some(&then) => {
+                    self.consumed = self.replayed_took.remove(&k).unwrap_or_default();
+                    then
                 }
-            }
+                None => {
+                    // Lockstep: the answers to this observation and any earlier, unconsumed
+                    // feedback; later answers wait for their own observation. Real time: all
+                    // of it.
+                    let lockstep = self.pacing == Pacing::Lockstep;
+                    let mut i = 0;
+                    while i < self.feedback.len() {
+                        if lockstep && self.feedback[i].feedback.step > k {
+                            i += 1;
+                        } else {
+                            self.consumed.push(self.feedback.remove(i));
+                        }
+                    }
+                    now_us
+                }
+            };
             match self.learner.decide(&obs, &self.consumed, now_us) {
                 Ok((decision, changed)) => {
                     if let Some(c) = changed {
@@ -245,14 +311,19 @@ mod tests {
 
     use tutelage_schemas::{ActionId, AvailableAction, Phase, RunId, SessionStatus, StateIndex};
 
+    /// A lockstep run taught by a simulated teacher, a real-time one by a person.
     fn spec(pacing: Pacing) -> RunSpec {
         let named = PluginSpec::named;
+        let teacher = match pacing {
+            Pacing::Lockstep => "oracle",
+            Pacing::RealTime { .. } => tutelage_schemas::spec::HUMAN,
+        };
         let mut spec = RunSpec::lone(
             "r",
             named("kitchen"),
             named("q-learning"),
             named("symmetric"),
-            named("oracle"),
+            named(teacher),
         );
         spec.protocol.pacing = pacing;
         spec
@@ -321,11 +392,24 @@ mod tests {
             s.handle_feedback(answer(1, FeedbackSource::Simulated), 0),
             Err(Refused::DuplicateAnswer(1))
         );
-        // A person's feedback in a lockstep run is not an answer: it waits for the next one.
+        // A person's feedback in a run a simulated teacher teaches is not its teacher's: refused,
+        // and it changes nothing.
         s.handle_observation(obs(2), 0).unwrap();
-        s.handle_feedback(answer(2, FeedbackSource::Human), 0)
-            .unwrap();
+        assert_eq!(
+            s.handle_feedback(answer(2, FeedbackSource::Human), 0),
+            Err(Refused::WrongSource {
+                got: FeedbackSource::Human,
+                expected: FeedbackSource::Simulated
+            })
+        );
         assert_eq!(decisions(&mut s), Vec::<u64>::new());
+        s.handle_feedback(answer(2, FeedbackSource::Simulated), 0)
+            .unwrap();
+        let d: Vec<Output> = std::iter::from_fn(|| s.poll_output()).collect();
+        let [Output::Decision(d)] = &d[..] else {
+            panic!("{d:?}")
+        };
+        assert!(d.credits.is_empty(), "nothing of the refused feedback");
     }
 
     #[test]
@@ -380,6 +464,97 @@ mod tests {
             .expect("a decision");
         use tutelage_schemas::validate::Validate;
         d.validate().expect("the decision is a valid message");
+    }
+
+    /// A person's session resumed on a fresh learner from what its decisions took: the replayed
+    /// decisions are the first ones, message for message (the same choices from the same seed,
+    /// the same credits, the same times), and what no decision took yet goes to the next one.
+    #[test]
+    fn a_resumed_session_decides_again_exactly_what_the_first_decided() {
+        let spec = spec(Pacing::RealTime { wait_ms: 1000 });
+        let wide = |step: u64| Observation {
+            actions: (0..6)
+                .map(|a| AvailableAction {
+                    id: ActionId(a),
+                    objects: 0,
+                })
+                .collect(),
+            ..obs(step)
+        };
+        let reward = |seq: u64, step: u64, r: f64| Feedback {
+            reward: Some(r),
+            seq,
+            ..answer(step, FeedbackSource::Human)
+        };
+        let mut first = LearnerSession::new(&spec).unwrap();
+        let (mut decided, mut sent) = (Vec::new(), Vec::new());
+        for k in 0..12u64 {
+            let t = 5_000 + k * 1_000_000;
+            first.handle_observation(wide(k), t).unwrap();
+            if k % 3 == 1 {
+                let f = reward(
+                    sent.len() as u64 + 1,
+                    k,
+                    if k % 2 == 0 { 0.5 } else { -0.7 },
+                );
+                sent.push(f.clone());
+                first.handle_feedback(f, t + 300_000).unwrap();
+            }
+            first.handle_timeout(t + 1_000_000);
+            decided.extend(
+                std::iter::from_fn(|| first.poll_output()).filter_map(|o| match o {
+                    Output::Decision(d) => Some(d),
+                    _ => None,
+                }),
+            );
+        }
+        assert!(decided.len() >= 10, "{}", decided.len());
+        // The learner dies after decision 7: what the decisions up to it took, and when.
+        let kept = &decided[..8];
+        let mut feedback: Vec<(Feedback, u64, Option<u64>)> = sent
+            .iter()
+            .filter_map(|f| {
+                kept.iter().find_map(|d| {
+                    d.took
+                        .iter()
+                        .find(|t| t.seq == f.seq)
+                        .map(|t| (f.clone(), t.received_us, Some(d.step)))
+                })
+            })
+            .collect();
+        assert!(feedback.len() >= 2, "{feedback:?}");
+        // And a reward the person sent that no decision took.
+        let late = reward(99, 7, 0.9);
+        feedback.push((late.clone(), 7_900_000, None));
+        let resume = Resume {
+            decided_us: kept.iter().map(|d| d.decided_us).collect(),
+            feedback,
+        };
+        let mut second = LearnerSession::resume(&spec, Some(&resume)).unwrap();
+        let mut again = Vec::new();
+        for k in 0..9u64 {
+            second.handle_observation(wide(k), 50_000_000 + k).unwrap();
+            again.extend(
+                std::iter::from_fn(|| second.poll_output()).filter_map(|o| match o {
+                    Output::Decision(d) => Some(d),
+                    _ => None,
+                }),
+            );
+        }
+        assert_eq!(&again[..8], kept, "the replayed decisions");
+        // The next one is live: at once (its wait is long over), taking the reward no decision took.
+        assert_eq!(again.len(), 9);
+        assert_eq!(again[8].step, 8);
+        assert_eq!(again[8].decided_us, 50_000_008);
+        assert_eq!(
+            again[8].took.iter().map(|t| t.seq).collect::<Vec<_>>(),
+            vec![99]
+        );
+        // The page's copy of a message already taken is a replay.
+        assert_eq!(
+            second.handle_feedback(late, 50_000_009),
+            Err(Refused::DuplicateFeedback(99))
+        );
     }
 
     #[test]

@@ -441,6 +441,14 @@ impl RecorderCore {
         self.live.get(run).map(|l| l.attempt)
     }
 
+    /// A run found recorded for good in the file (by an earlier recorder): its state is what
+    /// whoever asks about it hears.
+    pub fn recorded(&mut self, status: RunStatus) {
+        if !self.live.contains_key(&status.run) {
+            self.done.insert(status.run.clone(), status);
+        }
+    }
+
     /// Ends attempt `attempt` of a run before its session finished, as the submitter asks: the
     /// row that says so (if any) and the status that answers the request, which the submitter
     /// waits for before it plays the run again. A live attempt ends `aborted` (the rows already

@@ -61,6 +61,7 @@ fn corpus(spec: &RunSpec) -> Vec<Vec<u8>> {
         learner: "l".into(),
         teacher: "t".into(),
         recorder: "r".into(),
+        resume: None,
     };
     out.push(codec::encode(&ControlMsg {
         run: spec.run.clone(),

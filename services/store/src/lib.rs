@@ -93,6 +93,102 @@ pub async fn open_read_only(path: &Path) -> Result<SqliteConnection, StoreError>
     Ok(conn)
 }
 
+/// What the file holds of a run that must not be recorded again: a complete run, or a person's
+/// run in any final state (a person's session cannot be played again from its seed; it may
+/// only be carried on, as a later attempt, by the study that holds their feedback).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recorded {
+    /// The plan of the experiment it was recorded under.
+    pub plan: String,
+    /// Its recorded state, as the recorder announced it (`attempt` the recorded attempt).
+    pub status: tutelage_schemas::RunStatus,
+}
+
+/// The run `run` if it is recorded for good (see [`Recorded`]); `None` for a run the file does not
+/// hold, one still running, or a simulated run's gap or abort (those may be played again).
+pub async fn recorded(
+    c: &mut SqliteConnection,
+    run: &tutelage_schemas::RunId,
+) -> Result<Option<Recorded>, StoreError> {
+    type Head = (
+        String,
+        i64,
+        String,
+        Option<String>,
+        Option<String>,
+        String,
+        i64,
+    );
+    let head: Option<Head> = sqlx::query_as(
+        "SELECT e.plan, r.attempt, r.status, r.reason, r.gap, r.teacher_model, \
+         (SELECT COUNT(*) FROM steps s WHERE s.run_id = r.run_id) \
+         FROM runs r JOIN experiments e ON e.name = r.experiment WHERE r.run_id = ?",
+    )
+    .bind(run.as_str())
+    .fetch_optional(&mut *c)
+    .await?;
+    let Some((plan, attempt, status, reason, gap, teacher, steps)) = head else {
+        return Ok(None);
+    };
+    let reason = reason.unwrap_or_default();
+    let state = match status.as_str() {
+        "complete" => {
+            type M = (
+                i64,
+                i64,
+                i64,
+                Option<i64>,
+                i64,
+                i64,
+                bool,
+                i64,
+                Option<f64>,
+                Option<f64>,
+            );
+            let m: Option<M> = sqlx::query_as(
+                "SELECT unique_states, failures, failures_before_goal, actions_to_goal, actions, \
+                 goals, test_success, test_actions, positive_share_q1, positive_share \
+                 FROM sessions WHERE run_id = ?",
+            )
+            .bind(run.as_str())
+            .fetch_optional(&mut *c)
+            .await?;
+            let Some(m) = m else { return Ok(None) };
+            let n = |v: i64| u32::try_from(v).unwrap_or(u32::MAX);
+            RunState::Complete {
+                measures: tutelage_schemas::Measures {
+                    unique_states: n(m.0),
+                    failures: n(m.1),
+                    failures_before_goal: n(m.2),
+                    actions_to_goal: m.3.map(n),
+                    actions: n(m.4),
+                    goals: n(m.5),
+                    test_success: m.6,
+                    test_actions: n(m.7),
+                    first_quarter_positive: m.8,
+                    positive_share: m.9,
+                },
+            }
+        }
+        _ if teacher != tutelage_schemas::spec::HUMAN => return Ok(None),
+        "gap" => RunState::Gap {
+            missing: gap.unwrap_or_default(),
+        },
+        "aborted" => RunState::Aborted { reason },
+        "abandoned" => RunState::Abandoned { reason },
+        _ => return Ok(None),
+    };
+    Ok(Some(Recorded {
+        plan,
+        status: tutelage_schemas::RunStatus {
+            run: run.clone(),
+            attempt: u32::try_from(attempt).unwrap_or(0),
+            state,
+            steps: u64::try_from(steps).unwrap_or(0),
+        },
+    }))
+}
+
 /// What a batch did beyond writing its rows: the rows it refused because a different row
 /// was already recorded under the same key (the recorded one is kept; each refusal is also
 /// written to `rejected`).
@@ -649,7 +745,13 @@ async fn write_run(
         Some((a, _)) => {
             // A later attempt starts clean: what was refused of an earlier one is gone with it.
             out.refused.remove(&run);
-            for t in ATTEMPT_TABLES {
+            // A person's feedback is the run's, not an attempt's: a person's session carried on
+            // after a crash keeps what they sent (the new attempt takes it again).
+            let person = s.taught_by_a_person();
+            for t in ATTEMPT_TABLES
+                .iter()
+                .filter(|t| !(person && **t == "feedback"))
+            {
                 sqlx::query(&format!("DELETE FROM {t} WHERE run_id = ?"))
                     .bind(&run)
                     .execute(&mut *c)
@@ -1144,6 +1246,7 @@ mod tests {
             learner: "l".into(),
             teacher: "t".into(),
             recorder: "r".into(),
+            resume: None,
         };
         let mut core = tutelage_recorder::RecorderCore::new();
         let mut rows = core.start(&spec, Some(&assignment), 1).unwrap();

@@ -59,6 +59,7 @@ pub fn start(
             instance_of(Service::Teacher)
         },
         recorder: instance_of(Service::Recorder),
+        resume: None,
     };
     ControlMsg {
         run: spec.run.clone(),
@@ -68,6 +69,22 @@ pub fn start(
             assignment,
         },
     }
+}
+
+/// The control message that starts attempt `attempt` of a person's session carried on from an
+/// earlier attempt by fresh instances (`resume`: what its learner took, `docs/protocol.md`).
+pub fn resume(
+    spec: &RunSpec,
+    seq: u64,
+    attempt: u32,
+    resume: tutelage_schemas::Resume,
+    instance_of: impl Fn(Service) -> String,
+) -> ControlMsg {
+    let mut msg = start(spec, seq, attempt, instance_of);
+    if let Control::Start { assignment, .. } = &mut msg.control {
+        assignment.resume = Some(Box::new(resume));
+    }
+    msg
 }
 
 /// The control message that ends attempt `attempt` of `run`.

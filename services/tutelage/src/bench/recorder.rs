@@ -15,8 +15,8 @@ const BENCH_BATCH: usize = 32;
 fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
     use tutelage_schemas::{codec::encode, LogBatch, Logged};
     use tutelage_sim::runner::{play, Hooks};
-    let key = keys::run(&spec.run, Topic::Log);
     let batch = |service: Service, entries: Vec<(u64, Logged)>, last: bool| {
+        let key = keys::run_from(&spec.run, Topic::Log, service);
         let n = entries.len();
         let b = LogBatch {
             attempt: 1,
@@ -26,7 +26,7 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
             entries,
             last,
         };
-        (key.clone(), encode(&b), n)
+        (key, encode(&b), n)
     };
     let mut out = Vec::new();
     let mut pending: Vec<(Service, Vec<(u64, Logged)>)> =

@@ -128,6 +128,8 @@ pub struct Seat {
     assignment: HashMap<Service, String>,
     pub stage: Stage,
     pub began: Option<Instant>,
+    /// The attempt playing (a session carried on after a crash is the next attempt).
+    attempt: u32,
 }
 
 impl Seat {
@@ -161,6 +163,10 @@ pub struct Gateway {
 pub const JOIN_RATE: f64 = 1.0;
 pub const JOIN_BURST: f64 = 5.0;
 
+/// How long a person's session waits for a fresh environment or learner after its own died
+/// (`tutelage up` starts one again within a second).
+const RESUME_WAIT: Duration = Duration::from_secs(20);
+
 /// How long the gateway waits for the recorder to commit a participant's record.
 const RECORD_WAIT: Duration = Duration::from_secs(5);
 
@@ -186,7 +192,8 @@ fn refused(code: StatusCode, title: &str, why: impl Into<String>) -> Refusal {
 
 /// What the heartbeat watch decided for one seat, done once its lock is released.
 enum Due {
-    Abandon(RunId, bool, String),
+    /// The run, the attempt that plays (if one does), why.
+    Abandon(RunId, Option<u32>, String),
     TimeUp(RunId, u64),
 }
 
@@ -243,7 +250,7 @@ impl Gateway {
                     continue;
                 }
                 if let Some(limit) = self.abandon_after.filter(|l| seen >= *l) {
-                    let playing = seat.stage == Stage::Teaching && !over;
+                    let playing = (seat.stage == Stage::Teaching && !over).then_some(seat.attempt);
                     seat.stage = Stage::Done;
                     let reason = format!(
                         "the participant's page sent no heartbeat for {} s (at step {step})",
@@ -268,8 +275,8 @@ impl Gateway {
                 match d {
                     Due::Abandon(run, playing, reason) => {
                         tracing::warn!(run = %run, reason = %reason, "participant left");
-                        if playing {
-                            let msg = crate::submit::abort(&run, 2, 1, reason.clone(), true);
+                        if let Some(attempt) = playing {
+                            let msg = crate::submit::abort(&run, 2, attempt, reason.clone(), true);
                             self.bus.put(&keys::run(&run, Topic::Control), &msg)?;
                         }
                         let ended = ParticipantEvent::Ended {
@@ -297,10 +304,11 @@ impl Gateway {
     }
 
     /// Watches the liveliness of the instances that play the study's runs, until the bus
-    /// closes: when a participant's environment, learner or recorder dies, their run is aborted
-    /// with the reason (so that it does not stay `running`), the page says so, and the
-    /// participant goes on to the questionnaire and their completion code. (The run is not
-    /// rebuilt on a fresh instance: the README says so.)
+    /// closes. When a participant's environment or learner dies, their attempt is aborted and
+    /// the session carried on by fresh instances ([`Gateway::carry_on`]); the page says it is
+    /// reconnecting meanwhile. When their recorder dies, or no fresh instance comes, the run is
+    /// aborted with the reason, the page says so, and the participant goes on to the
+    /// questionnaire and their completion code.
     pub async fn watch_players(self: Arc<Self>) -> Result<(), BusError> {
         if self.study.is_none() {
             return Ok(());
@@ -336,20 +344,97 @@ impl Gateway {
                 {
                     continue;
                 }
-                seat.stage = Stage::After;
                 let run = seat.spec.run.clone();
                 let reason = format!("its {} ({instance}) stopped", service.as_str());
                 tracing::error!(run = %run, reason = %reason, "a participant's run lost a player");
-                let msg = crate::submit::abort(&run, 3, 1, reason.clone(), false);
+                let msg = crate::submit::abort(&run, 3, seat.attempt, reason.clone(), false);
                 self.bus.put(&keys::run(&run, Topic::Control), &msg)?;
-                v.ended = Some(format!(
-                    "Sophie's program stopped ({reason}), so this session cannot go on. Thank you: please continue."
-                ));
-                v.stopped_by_fault = true;
-                v.changed();
+                if service == Service::Recorder {
+                    drop(v);
+                    self.stop_for_fault(&view, &reason);
+                } else {
+                    v.reconnecting = true;
+                    v.changed();
+                    drop(v);
+                    tokio::spawn(
+                        self.clone()
+                            .carry_on(view, service, instance.clone(), reason),
+                    );
+                }
             }
         }
         Ok(())
+    }
+
+    /// Carries a person's session on after its `service` instance `dead` died: once a fresh
+    /// instance is live (within [`RESUME_WAIT`]), the next attempt starts on it from the same
+    /// seed with what the learner's decisions took ([`RunView::resume`]), and replays the
+    /// session up to where the person is: the same decisions at the same times, so the same
+    /// rows. Then the session goes on with the person. Without a fresh instance, or without
+    /// every decision heard, the run stays aborted ([`Gateway::stop_for_fault`]).
+    async fn carry_on(
+        self: Arc<Self>,
+        view: Arc<Mutex<RunView>>,
+        service: Service,
+        dead: String,
+        reason: String,
+    ) {
+        let deadline = Instant::now() + RESUME_WAIT;
+        let fresh = loop {
+            let found = tutelage_bus::discover(&self.bus.session, Duration::from_millis(500))
+                .await
+                .unwrap_or_default();
+            if let Some(i) = found
+                .get(&service)
+                .and_then(|all| all.iter().find(|i| **i != dead))
+            {
+                break Some(i.clone());
+            }
+            if Instant::now() >= deadline {
+                break None;
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        };
+        let mut v = view.lock().unwrap();
+        let resume = v.resume();
+        let Some(seat) = v.seat.as_mut() else {
+            return;
+        };
+        let (Some(instance), Some(resume)) = (fresh, resume) else {
+            drop(v);
+            let why = format!("{reason}, and no fresh {} came", service.as_str());
+            tracing::error!(run = %view.lock().unwrap().run, "a participant's session not carried on: {why}");
+            self.stop_for_fault(&view, &why);
+            return;
+        };
+        seat.assignment.insert(service, instance.clone());
+        seat.attempt += 1;
+        let replayed = resume.decided_us.len();
+        let msg = crate::submit::resume(&seat.spec, 4, seat.attempt, resume, |s| {
+            seat.assignment.get(&s).cloned().unwrap_or_default()
+        });
+        let (run, attempt) = (seat.spec.run.clone(), seat.attempt);
+        if let Err(e) = self.bus.put(&keys::run(&run, Topic::Control), &msg) {
+            drop(v);
+            self.stop_for_fault(&view, &format!("{reason}, and the new start failed: {e}"));
+            return;
+        }
+        tracing::info!(run = %run, attempt, replayed, fresh = %instance, "a participant's session carried on by a fresh {}", service.as_str());
+    }
+
+    /// Ends a participant's session for a fault: the page says so, and they go on to the
+    /// questionnaire and the code.
+    fn stop_for_fault(&self, view: &Mutex<RunView>, reason: &str) {
+        let mut v = view.lock().unwrap();
+        if let Some(seat) = v.seat.as_mut() {
+            seat.stage = Stage::After;
+        }
+        v.ended = Some(format!(
+            "Sophie's program stopped ({reason}), so this session cannot go on. Thank you: please continue."
+        ));
+        v.stopped_by_fault = true;
+        v.reconnecting = false;
+        v.changed();
     }
 
     /// Serves `run` (started elsewhere) behind a new token, which is returned.
@@ -528,6 +613,7 @@ impl Gateway {
             assignment,
             stage: Stage::Instructions,
             began: None,
+            attempt: 1,
         };
         let t = self
             .serve_run(run.clone(), &environment, wait_ms, Some(seat))
@@ -582,9 +668,10 @@ impl Gateway {
             Option<String>,
             Option<String>,
             Option<i64>,
+            Option<i64>,
         );
         let open: Vec<Open> = sqlx::query_as(
-            "SELECT p.run_id, p.token_sha256, r.status, r.environment_instance, r.learner_instance, r.recorder_instance, \
+            "SELECT p.run_id, p.token_sha256, r.status, r.environment_instance, r.learner_instance, r.recorder_instance, r.attempt, \
              (SELECT MAX(f.seq) FROM feedback f WHERE f.run_id = p.run_id AND f.source = 'human') \
              FROM participants p LEFT JOIN runs r ON r.run_id = p.run_id WHERE p.study = ? AND p.ended IS NULL",
         )
@@ -603,7 +690,7 @@ impl Gateway {
             }
         }
         let mut restored = 0;
-        for (run, token_sha256, status, environment, learner, recorder, last_seq) in open {
+        for (run, token_sha256, status, environment, learner, recorder, attempt, last_seq) in open {
             let spec = {
                 let s = study.lock().unwrap();
                 let e = &s.experiment;
@@ -661,6 +748,7 @@ impl Gateway {
                 assignment,
                 stage,
                 began: (stage == Stage::Teaching).then(Instant::now),
+                attempt: attempt.map_or(1, |a| a as u32),
             });
             self.seat_view(&token_sha256, v);
             restored += 1;
@@ -680,7 +768,7 @@ impl Gateway {
         if seat.stage != Stage::Instructions {
             return Ok(());
         }
-        let msg = crate::submit::start(&seat.spec, 1, 1, |s| {
+        let msg = crate::submit::start(&seat.spec, 1, seat.attempt, |s| {
             seat.assignment.get(&s).cloned().unwrap_or_default()
         });
         self.bus
@@ -782,7 +870,7 @@ impl Gateway {
         self.bus
             .put(&keys::run(&f.run, Topic::Feedback), &f)
             .map_err(|e| (StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
-        view.lock().unwrap().count_sent();
+        view.lock().unwrap().count_sent(f);
         Ok(())
     }
 
@@ -793,15 +881,31 @@ impl Gateway {
             (None, Some(run)) => keys::run(run, Topic::Obs),
             _ => keys::all_runs(Topic::Obs),
         };
-        let (_sub, mut rx) = self.bus.subscribe(&key).await?;
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let _sub = self.bus.subscribe_into(&key, tx.clone()).await?;
+        // A study also hears its runs' decisions: what a fresh learner would need.
+        let _decisions = match &self.study {
+            Some(_) => Some(
+                self.bus
+                    .subscribe_into(&keys::all_runs(Topic::Decision), tx)
+                    .await?,
+            ),
+            None => None,
+        };
         while let Some(raw) = rx.recv().await {
-            let Some((run, _)) = keys::parse_run_key(&raw.key) else {
+            let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
                 continue;
             };
             let Ok(run) = RunId::new(run) else { continue };
             let Some(view) = self.view_of(&run) else {
                 continue;
             };
+            if topic == Topic::Decision {
+                if let Some(d) = self.bus.decode::<tutelage_schemas::Decision>(&raw) {
+                    view.lock().unwrap().decided(&d);
+                }
+                continue;
+            }
             if let Some(o) = self.bus.decode::<Observation>(&raw) {
                 let mut v = view.lock().unwrap();
                 v.observe(&o);

@@ -10,7 +10,9 @@ use tutelage_environment::kitchen::{
 };
 use tutelage_environment::{make_model, Model};
 use tutelage_schemas::spec::{ParamError, PluginSpec};
-use tutelage_schemas::{Observation, Outcome, RunId, SessionStatus};
+use tutelage_schemas::{
+    Decision, Feedback, Observation, Outcome, Resume, RunId, SessionStatus, Took,
+};
 
 pub struct RunView {
     pub run: RunId,
@@ -38,6 +40,15 @@ pub struct RunView {
     pub ended: Option<String>,
     /// It was ended by a fault, not by the participant: they go on to the questionnaire.
     pub stopped_by_fault: bool,
+    /// Its environment or learner died and fresh ones are rebuilding it: the page says so until
+    /// the session goes past the step it showed.
+    pub reconnecting: bool,
+    /// The learner's decisions heard (study runs): when each was taken and the person's
+    /// messages it took, by step — with [`RunView::sent_feedback`], what a fresh learner needs
+    /// to take the same decisions again ([`RunView::resume`]).
+    decided: std::collections::BTreeMap<u64, (u64, Vec<Took>)>,
+    /// Every feedback message this gateway sent for the run.
+    sent_feedback: Vec<Feedback>,
     /// The participant's messages: at most [`FEEDBACK_RATE`] a second, in bursts of
     /// [`FEEDBACK_BURST`]; what is over is refused and counted.
     pub bucket: Bucket,
@@ -111,6 +122,9 @@ impl RunView {
             last_feedback: None,
             ended: None,
             stopped_by_fault: false,
+            reconnecting: false,
+            decided: Default::default(),
+            sent_feedback: Vec::new(),
             bucket: Bucket::new(FEEDBACK_RATE, FEEDBACK_BURST),
             refused: 0,
         })
@@ -178,11 +192,46 @@ impl RunView {
         }
         self.latest = Some(o.clone());
         self.updated_us = tutelage_bus::now_us();
+        self.reconnecting = false;
         self.changed();
     }
 
+    /// A decision of the run's learner (a replayed one is the same again; a later one of a new
+    /// attempt replaces what an earlier attempt said of its step).
+    pub fn decided(&mut self, d: &Decision) {
+        self.decided.insert(d.step, (d.decided_us, d.took.clone()));
+    }
+
+    /// What a fresh learner needs to carry the session on from where the person is: every
+    /// decision heard, from step 0, none missing (else `None`: it cannot be rebuilt exactly),
+    /// and every message the person sent, with the decision that took it.
+    pub fn resume(&self) -> Option<Resume> {
+        let n = self.decided.len() as u64;
+        if !self.decided.keys().copied().eq(0..n) {
+            return None;
+        }
+        let mut took = std::collections::HashMap::new();
+        for (step, (_, t)) in &self.decided {
+            for t in t {
+                took.insert(t.seq, (t.received_us, *step));
+            }
+        }
+        Some(Resume {
+            decided_us: self.decided.values().map(|(t, _)| *t).collect(),
+            feedback: self
+                .sent_feedback
+                .iter()
+                .map(|f| match took.get(&f.seq) {
+                    Some((received, step)) => (f.clone(), *received, Some(*step)),
+                    None => (f.clone(), f.sent_at_us, None),
+                })
+                .collect(),
+        })
+    }
+
     /// Counts a feedback message this gateway sent for the run.
-    pub fn count_sent(&mut self) {
+    pub fn count_sent(&mut self, f: Feedback) {
+        self.sent_feedback.push(f);
         self.sent += 1;
         self.last_feedback = Some(std::time::Instant::now());
         self.changed();
@@ -229,6 +278,7 @@ impl RunView {
             "score": score,
             "sent": self.sent,
             "ended": self.ended,
+            "reconnecting": self.reconnecting,
             "refused": self.refused,
             "updated_us": self.updated_us,
             "wait_ms": self.wait_ms,
@@ -266,6 +316,7 @@ impl RunView {
             "seen_s": seen,
             "connected": seen < 3.0,
             "ended": self.ended,
+            "reconnecting": self.reconnecting,
             "time_up": self.time_up,
         })
     }

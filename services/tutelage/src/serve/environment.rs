@@ -51,12 +51,20 @@ pub async fn run(
             })
             .await?;
         let _token = bus.announce(Service::Environment).await?;
+        let mut ends = bus.ends();
         info!("ready");
         let stop = shutdown;
         tokio::pin!(stop);
         loop {
             tokio::select! {
                 _ = &mut stop => break,
+                Some((run, attempt)) = ends.recv() => {
+                    let mut st = state.lock().unwrap();
+                    if st.runs.ended(&run, attempt) {
+                        st.live.remove(&run);
+                        st.early.remove(&run);
+                    }
+                }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
                     let (spec, attempt) = match st.runs.take_control(&bus, &raw, Service::Environment) {

@@ -60,6 +60,7 @@ pub async fn run(
             );
         }
         let _token = bus.announce(Service::Learner).await?;
+        let mut ends = bus.ends();
         info!("ready");
         let stop = shutdown;
         tokio::pin!(stop);
@@ -76,11 +77,17 @@ pub async fn run(
                 _ = &mut stop => break,
                 _ = tokio::time::sleep_until(wake) => {}
                 _ = timers.notified() => {}
+                Some((run, attempt)) = ends.recv() => {
+                    let mut st = state.lock().unwrap();
+                    if st.runs.ended(&run, attempt) {
+                        st.live.remove(&run);
+                    }
+                }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
                     let State { live, runs } = &mut *st;
                     match runs.take_control(&bus, &raw, Service::Learner) {
-                        ControlEvent::Begin(spec, assignment) => match LearnerSession::new(&spec) {
+                        ControlEvent::Begin(spec, assignment) => match LearnerSession::resume(&spec, assignment.resume.as_deref()) {
                             Ok(session) => {
                                 bus.follow(&spec.run, &[Topic::Obs, Topic::Feedback])?;
                                 live.insert(spec.run.clone(), Live {

@@ -148,6 +148,12 @@ impl Runs {
         self.finished.insert(run.clone());
     }
 
+    /// The recorder's final status of `attempt` of `run`: whether this instance was playing that
+    /// attempt and had not finished it (it then drops its part, as for an `Abort`).
+    pub fn ended(&mut self, run: &RunId, attempt: u32) -> bool {
+        self.abort(run, attempt)
+    }
+
     /// Whether a message about `run` is for this instance (it is among `live`, the runs it
     /// plays); a message for a run nobody started is rejected (counted and logged) on the way.
     pub fn admit<V>(&self, bus: &Bus, key: &str, run: &RunId, live: &HashMap<RunId, V>) -> bool {
@@ -187,7 +193,7 @@ pub fn say_ready(bus: &Bus, run: &RunId, attempt: u32, service: Service) -> Resu
         service,
         instance: bus.instance.clone(),
     };
-    let key = keys::run(run, Topic::Ready);
+    let key = keys::run_from(run, Topic::Ready, service);
     bus.put(&key, &ready)?;
     let bus = bus.clone();
     tokio::spawn(async move {
@@ -273,6 +279,7 @@ mod tests {
             learner: learner.into(),
             teacher: "t".into(),
             recorder: "r".into(),
+            resume: None,
         }
     }
 

@@ -183,6 +183,8 @@ struct Recorder {
     /// The feedback subscription of each live run whose teacher is a person: what a person
     /// sends reaches the recorder directly, as no service logs it.
     people: HashMap<RunId, zenoh::pubsub::Subscriber<()>>,
+    /// A reading connection to the file: is a started run already recorded there?
+    reader: sqlx::SqliteConnection,
     /// Statuses of attempts ended by an `Abort`, to announce once their rows are committed.
     ended: Vec<RunStatus>,
 }
@@ -259,12 +261,16 @@ pub async fn run(
             .map_err(BusError::from)?;
         let _token = bus.announce(Service::Recorder).await?;
         info!("ready");
+        let reader = sqlx::ConnectOptions::connect(&tutelage_store::options(&db).read_only(true))
+            .await
+            .map_err(tutelage_store::StoreError::from)?;
         let mut r = Recorder {
             bus: bus.clone(),
             core: RecorderCore::new(),
             runs: Runs::default(),
             inbound: tx,
             people: HashMap::new(),
+            reader,
             ended: Vec::new(),
         };
         // An experiment in the database stays bound to the plan it was run from.
@@ -303,7 +309,7 @@ pub async fn run(
                         .and_then(|rec| {
                             let key = q.key_expr().as_str();
                             let run = key.rsplit('/').next().unwrap_or_default();
-                            tutelage_schemas::validate::on_key(run, rec)
+                            tutelage_schemas::validate::on_key(run, None, rec)
                         });
                     match decoded {
                         Ok(record) => {
@@ -459,6 +465,35 @@ impl Recorder {
         key: &str,
         rows: &mut Vec<Row>,
     ) -> Result<(), BusError> {
+        // A run recorded for good is not recorded again (a `Start` replayed, a finished
+        // experiment submitted again): its recorded state is the answer, and nothing is written.
+        // (A person's run ended otherwise than complete may go on only as a later attempt.)
+        if self.core.attempt(&spec.run).is_none() {
+            let found = tutelage_store::recorded(&mut self.reader, &spec.run)
+                .await
+                .unwrap_or_else(|e| {
+                    tracing::warn!(run = %spec.run, error = %e, "reading whether the run is recorded");
+                    None
+                });
+            if let Some(rec) = found {
+                // A person's session ended by a fault may be carried on, as a later attempt.
+                let again = matches!(rec.status.state, RunState::Complete { .. })
+                    || assignment.attempt <= rec.status.attempt;
+                if again && (rec.plan == spec.plan || rec.plan.is_empty()) {
+                    let recorded_attempt = rec.status.attempt;
+                    let status = RunStatus {
+                        attempt: assignment.attempt,
+                        ..rec.status
+                    };
+                    info!(run = %spec.run, recorded_attempt, state = status.state.as_str(), "already recorded: not recorded again");
+                    self.runs.finish(&spec.run);
+                    self.core.recorded(status.clone());
+                    self.bus
+                        .put(&keys::run(&spec.run, Topic::Status), &status)?;
+                    return Ok(());
+                }
+            }
+        }
         let bus = &self.bus;
         match self.core.start(&spec, Some(&assignment), now) {
             Ok(started) => {

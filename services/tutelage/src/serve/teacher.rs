@@ -44,12 +44,19 @@ pub async fn run(
             })
             .await?;
         let _token = bus.announce(Service::Teacher).await?;
+        let mut ends = bus.ends();
         info!("ready");
         let stop = shutdown;
         tokio::pin!(stop);
         loop {
             tokio::select! {
                 _ = &mut stop => break,
+                Some((run, attempt)) = ends.recv() => {
+                    let mut st = state.lock().unwrap();
+                    if st.runs.ended(&run, attempt) {
+                        st.live.remove(&run);
+                    }
+                }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
                     let (spec, assignment) = match st.runs.take_control(&bus, &raw, Service::Teacher) {
