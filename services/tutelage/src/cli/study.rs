@@ -115,7 +115,19 @@ impl Execute for Study {
                 lab.key,
                 self.db.display()
             );
-            let served = serve(gateway, listener, Some(lab), shutdown_signal()).await;
+            let serving = serve(gateway, listener, Some(lab), shutdown_signal());
+            // The study's own services: one that dies is started again (a participant's session
+            // then goes on with it), as under `tutelage up`.
+            let mut services = services;
+            let served = match services.as_mut() {
+                Some(s) => {
+                    tokio::select! {
+                        served = serving => served,
+                        () = s.supervise(std::future::pending()) => unreachable!("supervises until stopped"),
+                    }
+                }
+                None => serving.await,
+            };
             if let Some(s) = services {
                 s.stop().await;
             }
