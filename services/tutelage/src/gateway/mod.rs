@@ -883,15 +883,18 @@ impl Gateway {
         };
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
         let _sub = self.bus.subscribe_into(&key, tx.clone()).await?;
-        // A study also hears its runs' decisions: what a fresh learner would need.
-        let _decisions = match &self.study {
-            Some(_) => Some(
-                self.bus
-                    .subscribe_into(&keys::all_runs(Topic::Decision), tx)
-                    .await?,
-            ),
-            None => None,
-        };
+        // A study also hears its runs' decisions (what a fresh learner would need) and their
+        // strategy changes (after which it could not decide the same).
+        let mut _steps = Vec::new();
+        if self.study.is_some() {
+            for topic in [Topic::Decision, Topic::Event] {
+                _steps.push(
+                    self.bus
+                        .subscribe_into(&keys::all_runs(topic), tx.clone())
+                        .await?,
+                );
+            }
+        }
         while let Some(raw) = rx.recv().await {
             let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
                 continue;
@@ -903,6 +906,16 @@ impl Gateway {
             if topic == Topic::Decision {
                 if let Some(d) = self.bus.decode::<tutelage_schemas::Decision>(&raw) {
                     view.lock().unwrap().decided(&d);
+                }
+                continue;
+            }
+            if topic == Topic::Event {
+                if self
+                    .bus
+                    .decode::<tutelage_schemas::StrategyChanged>(&raw)
+                    .is_some()
+                {
+                    view.lock().unwrap().strategy_changed = true;
                 }
                 continue;
             }

@@ -49,6 +49,9 @@ pub struct RunView {
     decided: std::collections::BTreeMap<u64, (u64, Vec<Took>)>,
     /// Every feedback message this gateway sent for the run.
     sent_feedback: Vec<Feedback>,
+    /// Its strategy was changed while it played (`strategy set`): a replay from the decisions
+    /// alone would not decide the same, so the session cannot be rebuilt.
+    pub strategy_changed: bool,
     /// The participant's messages: at most [`FEEDBACK_RATE`] a second, in bursts of
     /// [`FEEDBACK_BURST`]; what is over is refused and counted.
     pub bucket: Bucket,
@@ -125,6 +128,7 @@ impl RunView {
             reconnecting: false,
             decided: Default::default(),
             sent_feedback: Vec::new(),
+            strategy_changed: false,
             bucket: Bucket::new(FEEDBACK_RATE, FEEDBACK_BURST),
             refused: 0,
         })
@@ -203,11 +207,12 @@ impl RunView {
     }
 
     /// What a fresh learner needs to carry the session on from where the person is: every
-    /// decision heard, from step 0, none missing (else `None`: it cannot be rebuilt exactly),
-    /// and every message the person sent, with the decision that took it.
+    /// decision heard, from step 0, none missing, and every message the person sent, with the
+    /// decision that took it. `None` when it cannot be rebuilt exactly: a decision not heard,
+    /// or a strategy changed while it played.
     pub fn resume(&self) -> Option<Resume> {
         let n = self.decided.len() as u64;
-        if !self.decided.keys().copied().eq(0..n) {
+        if self.strategy_changed || !self.decided.keys().copied().eq(0..n) {
             return None;
         }
         let mut took = std::collections::HashMap::new();
