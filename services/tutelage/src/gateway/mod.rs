@@ -395,31 +395,54 @@ impl Gateway {
             }
             tokio::time::sleep(Duration::from_millis(200)).await;
         };
-        let mut v = view.lock().unwrap();
-        let resume = v.resume();
-        let Some(seat) = v.seat.as_mut() else {
-            return;
+        let (run, attempt) = {
+            let mut v = view.lock().unwrap();
+            let resume = v.resume();
+            let Some(seat) = v.seat.as_mut() else {
+                return;
+            };
+            let (Some(instance), Some(resume)) = (fresh, resume) else {
+                drop(v);
+                let why = format!("{reason}, and no fresh {} came", service.as_str());
+                tracing::error!(run = %view.lock().unwrap().run, "a participant's session not carried on: {why}");
+                self.stop_for_fault(&view, &why);
+                return;
+            };
+            seat.assignment.insert(service, instance.clone());
+            seat.attempt += 1;
+            let replayed = resume.decided_us.len();
+            let msg = crate::submit::resume(&seat.spec, 4, seat.attempt, resume, |s| {
+                seat.assignment.get(&s).cloned().unwrap_or_default()
+            });
+            let (run, attempt) = (seat.spec.run.clone(), seat.attempt);
+            if let Err(e) = self.bus.put(&keys::run(&run, Topic::Control), &msg) {
+                drop(v);
+                self.stop_for_fault(&view, &format!("{reason}, and the new start failed: {e}"));
+                return;
+            }
+            tracing::info!(run = %run, attempt, replayed, fresh = %instance, "a participant's session carried on by a fresh {}", service.as_str());
+            (run, attempt)
         };
-        let (Some(instance), Some(resume)) = (fresh, resume) else {
-            drop(v);
-            let why = format!("{reason}, and no fresh {} came", service.as_str());
-            tracing::error!(run = %view.lock().unwrap().run, "a participant's session not carried on: {why}");
-            self.stop_for_fault(&view, &why);
-            return;
-        };
-        seat.assignment.insert(service, instance.clone());
-        seat.attempt += 1;
-        let replayed = resume.decided_us.len();
-        let msg = crate::submit::resume(&seat.spec, 4, seat.attempt, resume, |s| {
-            seat.assignment.get(&s).cloned().unwrap_or_default()
-        });
-        let (run, attempt) = (seat.spec.run.clone(), seat.attempt);
-        if let Err(e) = self.bus.put(&keys::run(&run, Topic::Control), &msg) {
-            drop(v);
-            self.stop_for_fault(&view, &format!("{reason}, and the new start failed: {e}"));
-            return;
+        // The new attempt must reach where the person is; a session still reconnecting after
+        // [`RESUME_WAIT`] is ended, not left hanging.
+        let deadline = Instant::now() + RESUME_WAIT;
+        while Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let v = view.lock().unwrap();
+            // Back; over; or carried on again (another death): not this watch's to end.
+            let later = v.seat.as_ref().is_some_and(|s| s.attempt != attempt);
+            if !v.reconnecting || v.is_over() || later {
+                return;
+            }
         }
-        tracing::info!(run = %run, attempt, replayed, fresh = %instance, "a participant's session carried on by a fresh {}", service.as_str());
+        let why = format!(
+            "{reason}, and the session rebuilt on a fresh {} did not come back",
+            service.as_str()
+        );
+        tracing::error!(run = %run, attempt, "{why}");
+        let msg = crate::submit::abort(&run, 5, attempt, why.clone(), false);
+        let _ = self.bus.put(&keys::run(&run, Topic::Control), &msg);
+        self.stop_for_fault(&view, &why);
     }
 
     /// Ends a participant's session for a fault: the page says so, and they go on to the

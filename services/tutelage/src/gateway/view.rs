@@ -359,6 +359,70 @@ mod tests {
     use super::Bucket;
     use std::time::{Duration, Instant};
 
+    /// What a fresh learner is given: every decision's time from step 0, each message the
+    /// person sent with the decision that took it (or none yet); nothing when a decision was not
+    /// heard or the strategy changed.
+    #[test]
+    fn a_resume_is_every_decision_heard_and_every_message_sent_or_nothing() {
+        use tutelage_schemas::{
+            Command, Decision, Feedback, FeedbackSource, PluginSpec, RunId, Took,
+        };
+        let run = RunId::new("s.undo.p000.s1").unwrap();
+        let mut v = super::RunView::new(run.clone(), &PluginSpec::named("kitchen"), 500).unwrap();
+        let decision = |step: u64, took: Vec<Took>| Decision {
+            run: run.clone(),
+            seq: step + 1,
+            step,
+            command: Command::EndTraining,
+            strategy: "undo".into(),
+            credited: None,
+            credits: vec![],
+            decided_us: 1_000 + step,
+            belief: None,
+            took,
+        };
+        let sent = |seq: u64| Feedback {
+            run: run.clone(),
+            seq,
+            step: 0,
+            reward: Some(0.5),
+            guidance: None,
+            end_training: false,
+            source: FeedbackSource::Human,
+            sent_at_us: 90 + seq,
+        };
+        v.count_sent(sent(1));
+        v.count_sent(sent(2));
+        v.decided(&decision(0, vec![]));
+        v.decided(&decision(
+            1,
+            vec![Took {
+                seq: 1,
+                received_us: 7,
+            }],
+        ));
+        let r = v.resume().expect("every decision heard");
+        assert_eq!(r.decided_us, [1_000, 1_001]);
+        assert_eq!(r.feedback.len(), 2);
+        assert_eq!(
+            (r.feedback[0].1, r.feedback[0].2),
+            (7, Some(1)),
+            "taken at decision 1"
+        );
+        assert_eq!(
+            (r.feedback[1].1, r.feedback[1].2),
+            (92, None),
+            "not taken yet"
+        );
+        // A decision not heard: it cannot be rebuilt exactly.
+        v.decided(&decision(3, vec![]));
+        assert!(v.resume().is_none());
+        v.decided(&decision(2, vec![]));
+        assert!(v.resume().is_some());
+        v.strategy_changed = true;
+        assert!(v.resume().is_none(), "a strategy changed under the person");
+    }
+
     #[test]
     fn the_bucket_lets_a_burst_through_then_the_rate() {
         let t0 = Instant::now();
