@@ -220,7 +220,7 @@ async fn a_participant_goes_through_the_study_in_a_real_browser_on_a_desktop_and
         );
         assert!(
             rewards[0].0 > 0.0 && rewards[1].0 < 0.0 && rewards[2].0 > 0.0,
-            "{rewards:?}"
+            "{device}: {rewards:?}\n{seen}"
         );
         assert_eq!(
             (rewards[0].2, rewards[0].1),

@@ -14,7 +14,11 @@ const context = await browser.newContext(phone
   ? { viewport: { width: 375, height: 740 }, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
   : { viewport: { width: 1050, height: 760 } });
 const page = await context.newPage();
-const shot = name => page.screenshot({ path: `${outdir}/${device}-${name}.png`, fullPage: true });
+// The whole page; or, during a drag, what is on screen: a full-page shot lays the page out again at
+// its full height, which moves the bar under a held finger (a reward held on a phone then read
+// as -1).
+const shot = (name, fullPage = true) =>
+  page.screenshot({ path: `${outdir}/${device}-${name}.png`, fullPage });
 const seen = { device };
 const cdp = phone ? await context.newCDPSession(page) : null;
 
@@ -64,19 +68,23 @@ try {
   // The page fits the screen: nothing wider than the viewport.
   seen.scroll_width = await page.evaluate(() => document.documentElement.scrollWidth);
   seen.kitchen_width = (await page.locator('#kitchen').boundingBox()).width;
+  // The reward bar where it is once the page has settled (Sophie's first actions re-render it):
+  // on screen, its box read just before the drag.
+  await page.waitForTimeout(300);
+  await page.locator('#reward').scrollIntoViewIfNeeded();
   const bar = await page.locator('#reward').boundingBox();
   const x = bar.x + bar.width / 2, y = bar.y + bar.height / 2;
+  seen.bar_box = bar;
 
   // A positive reward held for 1.6 s: Sophie acts during the drag; the reward must go to the
   // action on screen when the finger went down.
-  await page.waitForTimeout(300);
   let pressed = null;
   await drag(x, y, -bar.height * 0.35, 1600, async () => {
     pressed = await page.evaluate(() => press && press.step);
     seen.credit_while_dragging = await page.textContent('#credit-to');
     seen.bar_positive = await page.locator('#bar').getAttribute('fill');
     seen.sign_positive = await page.textContent('#bar-sign');
-    await shot('3-teaching-drag');
+    await shot('3-teaching-drag', false);
   });
   seen.pressed_step = pressed;
   seen.step_at_release = await step();
