@@ -827,6 +827,13 @@ async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
             );
             if s["reconnecting"] == true && reconnecting.is_none() {
                 reconnecting = Some(killed.elapsed());
+                // A reward while the page says it is reconnecting: no learner takes it, and no
+                // recorder may be listening; the rebuilt session must take it and record it.
+                reward(
+                    &doomed,
+                    if service == "learner" { 0.2 } else { 0.1 },
+                    step_of(&s),
+                );
             }
             if reconnecting.is_some() && s["reconnecting"] == false && step_of(&s) > before {
                 back = Some((killed.elapsed(), s));
@@ -912,8 +919,14 @@ async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
     .unwrap();
     assert_eq!(
         fb,
-        [(1, Some(0.6)), (2, Some(-0.4)), (3, Some(0.8))],
-        "every reward, those before the crash and after"
+        [
+            (1, Some(0.6)),
+            (2, Some(-0.4)),
+            (3, Some(0.2)),
+            (4, Some(0.1)),
+            (5, Some(0.8))
+        ],
+        "every reward: before each crash, while reconnecting, after"
     );
     let credited: Vec<i64> = sqlx::query_scalar(
         "SELECT DISTINCT feedback_seq FROM credits WHERE run_id = ? AND source = 'human' ORDER BY feedback_seq",
@@ -924,7 +937,7 @@ async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
     .unwrap();
     assert_eq!(
         credited,
-        [1, 2, 3],
+        [1, 2, 3, 4, 5],
         "each reward credited in the rebuilt record"
     );
     let steps: Vec<i64> =

@@ -504,6 +504,12 @@ impl Recorder {
                     let key = keys::run(&spec.run, Topic::Feedback);
                     let sub = bus.subscribe_into(&key, self.inbound.clone()).await?;
                     self.people.insert(spec.run.clone(), sub);
+                    // A session carried on: every message the person sent is in its resume,
+                    // including those sent while no recorder listened (between the attempts).
+                    // Those already recorded are no-ops.
+                    for (f, received_us, _) in assignment.resume.iter().flat_map(|r| &r.feedback) {
+                        rows.extend(self.core.feedback(f, *received_us));
+                    }
                 }
                 let logs: Vec<Service> = spec
                     .participants()
