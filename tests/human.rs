@@ -582,18 +582,17 @@ async fn a_participant_who_leaves_is_abandoned_and_a_restarted_study_keeps_every
             );
         }
     }
-    let out = std::process::Command::new(bin())
-        .args([
+    let (_, out, err) = tutelage_in(
+        None,
+        &[
             "compare",
             "--db",
             db.to_str().unwrap(),
             "--experiment",
             "left",
-        ])
-        .output()
-        .unwrap();
-    let text =
-        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+        ],
+    );
+    let text = out + &err;
     assert!(text.contains("2 abandoned"), "{text}");
 }
 

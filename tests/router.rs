@@ -141,22 +141,15 @@ async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     let credentials = dir.join("credentials.txt");
     // The shipped placeholders, and a credentials file others can read, are refused at start.
     write(&dir, "placeholder.json5", &deploy("router.json5"));
-    let refused = std::process::Command::new(bin())
-        .current_dir(&dir)
-        .args(["router", "--config", "placeholder.json5"])
-        .output()
-        .unwrap();
-    assert!(!refused.status.success());
-    assert!(String::from_utf8_lossy(&refused.stderr).contains("placeholder password"));
+    let (code, _, err) = tutelage_in(Some(&dir), &["router", "--config", "placeholder.json5"]);
+    assert!(
+        code != Some(0) && err.contains("placeholder password"),
+        "{err}"
+    );
     use std::os::unix::fs::PermissionsExt;
     std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o644)).unwrap();
-    let refused = std::process::Command::new(bin())
-        .current_dir(&dir)
-        .args(["router", "--config", "router.json5"])
-        .output()
-        .unwrap();
-    assert!(!refused.status.success());
-    assert!(String::from_utf8_lossy(&refused.stderr).contains("chmod 600"));
+    let (code, _, err) = tutelage_in(Some(&dir), &["router", "--config", "router.json5"]);
+    assert!(code != Some(0) && err.contains("chmod 600"), "{err}");
     std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
     write(&dir, "acl.toml", &acl_experiment(200, 30));
     let (r, router, procs) = router_and_services(&dir);

@@ -188,17 +188,16 @@ async fn bad_messages_are_counted_and_change_nothing() {
             spec.run
         );
     }
-    let out = std::process::Command::new(bin())
-        .args([
+    let (_, text, _) = tutelage_in(
+        None,
+        &[
             "compare",
             "--db",
             db.to_str().unwrap(),
             "--experiment",
             "noisy",
-        ])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
+        ],
+    );
     assert!(
         text.contains(&format!(
             "{} of the experiment's runs received refused messages",
@@ -528,17 +527,7 @@ fn two_halves_of_a_sweep_merge_into_the_whole_and_a_conflicting_file_is_refused(
     let text = small_experiment("split", 6, "");
     let file = write(&dir, "split.toml", &text);
     let db = |n: &str| dir.join(n).to_str().unwrap().to_owned();
-    let run = |args: &[&str]| {
-        let out = std::process::Command::new(bin())
-            .args(args)
-            .output()
-            .unwrap();
-        (
-            out.status.code(),
-            String::from_utf8_lossy(&out.stdout).into_owned(),
-            String::from_utf8_lossy(&out.stderr).into_owned(),
-        )
-    };
+    let run = |args: &[&str]| tutelage_in(None, args);
     let (code, _, err) = run(&[
         "simulate",
         "--experiment",

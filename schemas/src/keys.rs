@@ -114,11 +114,6 @@ pub fn all_runs(topic: Topic) -> String {
     format!("{ROOT}/run/*/{}{all}", topic.as_str())
 }
 
-/// A topic keyed by service, across all runs, as `service` publishes it.
-pub fn all_runs_from(topic: Topic, service: Service) -> String {
-    format!("{ROOT}/run/*/{}/{}", topic.as_str(), service.as_str())
-}
-
 /// Control for every run of a condition: `tutelage/condition/{experiment}/{condition}/control`.
 pub fn condition_control(experiment: &str, condition: &str) -> String {
     format!("{ROOT}/condition/{experiment}/{condition}/control")

@@ -290,6 +290,21 @@ pub fn memory_feedback(
     v
 }
 
+/// A command of the binary run to its end (in `dir`, if given): its exit code, its standard
+/// output and its standard error.
+pub fn tutelage_in(dir: Option<&Path>, args: &[&str]) -> (Option<i32>, String, String) {
+    let mut c = Command::new(bin());
+    if let Some(d) = dir {
+        c.current_dir(d);
+    }
+    let out = c.args(args).output().unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
 pub fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     let p = dir.join(name);
     std::fs::write(&p, text).unwrap();

@@ -123,8 +123,9 @@ impl Runs {
         }
     }
 
-    /// An `Abort` of `attempt`: whether this instance was playing that attempt (it then drops
-    /// its part; the run's late messages are ignored quietly).
+    /// An `Abort` of `attempt`, or the recorder's final status of it: whether this instance
+    /// was playing that attempt (it then drops its part; the run's late messages are ignored
+    /// quietly).
     pub fn abort(&mut self, run: &RunId, attempt: u32) -> bool {
         if self.attempts.get(run) == Some(&attempt) && !self.finished.contains(run) {
             self.finished.insert(run.clone());
@@ -146,12 +147,6 @@ impl Runs {
 
     pub fn finish(&mut self, run: &RunId) {
         self.finished.insert(run.clone());
-    }
-
-    /// The recorder's final status of `attempt` of `run`: whether this instance was playing that
-    /// attempt and had not finished it (it then drops its part, as for an `Abort`).
-    pub fn ended(&mut self, run: &RunId, attempt: u32) -> bool {
-        self.abort(run, attempt)
     }
 
     /// Whether a message about `run` is for this instance (it is among `live`, the runs it

@@ -53,7 +53,7 @@ pub async fn run(
                 _ = &mut stop => break,
                 Some((run, attempt)) = ends.recv() => {
                     let mut st = state.lock().unwrap();
-                    if st.runs.ended(&run, attempt) {
+                    if st.runs.abort(&run, attempt) {
                         st.live.remove(&run);
                     }
                 }
