@@ -460,18 +460,18 @@ impl Bus {
         rx
     }
 
-    /// Publishes a message in the binary wire format. `Block`: a full queue waits, never drops.
+    /// Publishes a message in the binary wire format, without declaring its key: a run's
+    /// control messages, readiness, statuses and log batches, each sent a few times on its key.
+    /// A declared key is announced to every peer, whose routing then matches it against every
+    /// key it knows; for keys used a few times that cost more than the messages (in a sweep of
+    /// 2,000 runs, Zenoh's `get_matches` was the recorder's busiest function). The step path's
+    /// keys are declared ([`Bus::publish`]). `Block`: a full queue waits, never drops.
     pub fn put<T: serde::Serialize>(&self, key: &str, msg: &T) -> Result<(), BusError> {
-        self.put_raw(key, codec::encode(msg))
-    }
-
-    /// Publishes a message once, without declaring a publisher for its key (for a key used a
-    /// few times, whose publisher would outlive its run).
-    pub fn put_once<T: serde::Serialize>(&self, key: &str, msg: &T) -> Result<(), BusError> {
         self.session
             .put(key, codec::encode(msg))
             .encoding(Encoding::APPLICATION_OCTET_STREAM)
             .congestion_control(CongestionControl::Block)
+            .express(true)
             .wait()?;
         Ok(())
     }

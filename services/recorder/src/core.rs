@@ -378,7 +378,8 @@ impl RecorderCore {
             let graced = live
                 .finished_seen_us
                 .is_some_and(|t| now_us.saturating_sub(t) > GAP_GRACE_US);
-            if live.record.is_complete() && (live.logs_open.is_empty() || graced) {
+            // The cheap test first: a run is polled after every drain of the inbound messages.
+            if (live.logs_open.is_empty() || graced) && live.record.is_complete() {
                 if live.duplicates > 0 {
                     tracing::info!(run = %run, duplicates = live.duplicates, "messages delivered more than once were taken once");
                 }

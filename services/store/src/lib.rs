@@ -104,6 +104,27 @@ pub struct Recorded {
     pub status: tutelage_schemas::RunStatus,
 }
 
+/// Which of `runs` the file holds at all, in one query: the recorder asks this of the runs whose
+/// `Start`s came together, and [`recorded`] only of those (a query per `Start` was half the
+/// time its main task spent on `Start`s in a sweep).
+pub async fn known(
+    c: &mut SqliteConnection,
+    runs: &[&str],
+) -> Result<std::collections::HashSet<String>, StoreError> {
+    let mut found = std::collections::HashSet::new();
+    for chunk in runs.chunks(512) {
+        let mut q = QueryBuilder::<Sqlite>::new("SELECT run_id FROM runs WHERE run_id IN (");
+        let mut list = q.separated(", ");
+        for r in chunk {
+            list.push_bind(*r);
+        }
+        q.push(")");
+        let rows: Vec<(String,)> = q.build_query_as().fetch_all(&mut *c).await?;
+        found.extend(rows.into_iter().map(|(r,)| r));
+    }
+    Ok(found)
+}
+
 /// The run `run` if it is recorded for good (see [`Recorded`]); `None` for a run the file does not
 /// hold, one still running, or a simulated run's gap or abort (those may be played again).
 pub async fn recorded(
@@ -229,8 +250,10 @@ pub trait Store: Send {
 /// The row counts of the multi-row `INSERT`s: a batch is cut into statements of these sizes,
 /// largest first, so that a table has only these few statement texts and sqlx's statement cache
 /// keeps them prepared (with any row count, each statement was parsed and compiled anew: 12% of
-/// the recorder's CPU in `perf`). 256 rows stay well under SQLite's limit on bound parameters.
-const SHAPES: [usize; 5] = [256, 64, 16, 4, 1];
+/// the recorder's CPU in `perf`). 1,024 rows of the widest table (17 columns) are 17,408
+/// bound parameters, under SQLite's limit of 32,766; fewer, larger statements are fewer round
+/// trips to sqlx's worker thread.
+const SHAPES: [usize; 6] = [1024, 256, 64, 16, 4, 1];
 
 /// `rows` cut into chunks whose lengths are in [`SHAPES`].
 fn shaped<T>(mut rows: &[T]) -> impl Iterator<Item = &[T]> {
@@ -527,33 +550,72 @@ struct Segment<'a> {
     skipped: u64,
 }
 
-/// Inserts `rows` into `t` (but those of a refused run); a row whose key is taken is left out. If some were left out,
-/// those that differ from the recorded row are counted, per run, into `conflicts`: the same row
-/// twice is a no-op, a different row under the same key is refused and reported.
-async fn insert_idempotent<'r, R>(
+/// One table's rows for [`insert_idempotent`], with how a row binds to its columns.
+struct Bulk<'r> {
+    table: &'static Table,
+    rows: &'r [&'r Row],
+    bind: Binder<'r, Row>,
+}
+
+/// Inserts the rows of `tables` (but those of a refused run); a row whose key is taken is left
+/// out. If some were left out, those that differ from the recorded row are counted, per run,
+/// into `conflicts`: the same row twice is a no-op, a different row under the same key is
+/// refused and reported.
+///
+/// Pipelined: while SQLite executes one multi-row statement on sqlx's worker thread, this task
+/// binds the next one (the rows' values turned into the statement's arguments). The two took
+/// turns before: in `simulate --db` of 2,000 sessions, binding was 1.0 s beside the worker's
+/// 4.3 s, and the worker waited for it.
+async fn insert_idempotent<'r>(
     c: &mut SqliteConnection,
-    t: &Table,
-    rows: &'r [R],
-    run_of: fn(&R) -> &tutelage_schemas::RunId,
-    bind: Binder<'r, R>,
+    tables: &[Bulk<'r>],
     out: &mut Segment<'_>,
 ) -> Result<(), sqlx::Error> {
-    let kept: Vec<&'r R> = rows
+    type Job<'j, 'r> = (&'j Bulk<'r>, &'r [&'r Row]);
+    let jobs: Vec<Job<'_, 'r>> = tables
         .iter()
-        .filter(|r| !out.refused.contains(run_of(r).as_str()))
+        .flat_map(|t| shaped(t.rows).map(move |chunk| (t, chunk)))
         .collect();
-    out.skipped += (rows.len() - kept.len()) as u64;
-    let rows = kept;
-    for chunk in shaped(&rows) {
-        let mut q = QueryBuilder::<Sqlite>::new(format!("INSERT INTO {} ({}) ", t.name, t.columns));
-        q.push_values(chunk, |mut b, r| bind(&mut b, r));
-        q.push(" ON CONFLICT DO NOTHING");
-        let inserted = q.build().execute(&mut *c).await?.rows_affected();
-        if inserted == chunk.len() as u64 {
+    // A job's statement, of the rows of its chunk whose run is not refused (none: no statement).
+    let build = |(t, chunk): &Job<'_, 'r>, refused: &std::collections::HashSet<String>| {
+        let rows: Vec<&'r Row> = chunk
+            .iter()
+            .copied()
+            .filter(|r| !refused.contains(row_run(r).as_str()))
+            .collect();
+        let q = (!rows.is_empty()).then(|| {
+            let mut q = QueryBuilder::<Sqlite>::new(format!(
+                "INSERT INTO {} ({}) ",
+                t.table.name, t.table.columns
+            ));
+            q.push_values(rows.iter(), |mut b, r| (t.bind)(&mut b, r));
+            q.push(" ON CONFLICT DO NOTHING");
+            q
+        });
+        (q, rows)
+    };
+    let mut next = jobs.first().map(|j| build(j, out.refused));
+    for (i, job) in jobs.iter().enumerate() {
+        let (q, rows) = next.take().expect("built before its turn");
+        out.skipped += (job.1.len() - rows.len()) as u64;
+        let Some(mut q) = q else {
+            next = jobs.get(i + 1).map(|j| build(j, out.refused));
+            continue;
+        };
+        // `join` polls the statement first, which hands it to the worker thread, then binds
+        // the next while it runs.
+        let refused = &*out.refused;
+        let (done, built) = futures_util::future::join(q.build().execute(&mut *c), async {
+            jobs.get(i + 1).map(|j| build(j, refused))
+        })
+        .await;
+        next = built;
+        if done?.rows_affected() == rows.len() as u64 {
             continue;
         }
         // The slow path, only when a key was taken: which of these rows has no identical
         // recorded row (the ones just inserted have, trivially).
+        let t = job.0.table;
         let same = t
             .content
             .iter()
@@ -561,20 +623,24 @@ async fn insert_idempotent<'r, R>(
             .collect::<Vec<_>>()
             .join(" AND ");
         let mut q = QueryBuilder::<Sqlite>::new(format!("WITH v({}) AS (", t.columns));
-        q.push_values(chunk, |mut b, r| bind(&mut b, r));
+        q.push_values(rows.iter(), |mut b, r| (job.0.bind)(&mut b, r));
         q.push(format!(
             ") SELECT v.run_id, COUNT(*) FROM v WHERE NOT EXISTS (SELECT 1 FROM {} t WHERE {same}) GROUP BY v.run_id",
             t.name
         ));
         let differing: Vec<(String, i64)> = q.build_query_as().fetch_all(&mut *c).await?;
-        for (run, n) in differing {
+        for (run, n) in &differing {
             out.refused.insert(run.clone());
             out.conflicts.push(Conflict {
                 table: t.name,
-                run,
-                rows: n as u64,
+                run: run.clone(),
+                rows: *n as u64,
                 what: "another delivery or another session under this run id".into(),
             });
+        }
+        if !differing.is_empty() {
+            // The rest of what is delivered for a refused run is left out: bind the next again.
+            next = jobs.get(i + 1).map(|j| build(j, out.refused));
         }
     }
     Ok(())
@@ -917,13 +983,28 @@ impl Store for SqliteStore {
         sqlx::query("BEGIN IMMEDIATE").execute(&mut *c).await?;
         let result: Result<(), sqlx::Error> = async {
             // A `Run` row may start a run's next attempt, which removes the rows of the earlier
-            // one: the rows before it are written before it, those after it after.
-            let mut rows = rows.into_iter().peekable();
-            while rows.peek().is_some() {
-                let mut segment = vec![rows.next().expect("peeked")];
-                while let Some(r) = rows.next_if(|r| !matches!(r, Row::Run { .. })) {
-                    segment.push(r);
+            // one: the rows of its run before it are written before it, those after it after.
+            // So a segment ends before a `Run` row whose run it already has rows of; the other
+            // runs' rows are written together, in as few statements as their number allows
+            // (a segment per run cost 23 statements a run, each a round trip to sqlx's worker).
+            let mut from = 0;
+            while from < rows.len() {
+                let mut runs = std::collections::HashSet::new();
+                let mut to = from;
+                for r in &rows[from..] {
+                    match r {
+                        Row::Experiment { .. } | Row::Rejected { .. } => {}
+                        Row::Run { spec, .. } if runs.contains(spec.run.as_str()) => break,
+                        r => {
+                            if !runs.contains(row_run(r).as_str()) {
+                                runs.insert(row_run(r).as_str());
+                            }
+                        }
+                    }
+                    to += 1;
                 }
+                let segment = &rows[from..to];
+                from = to;
                 let mut out = Segment {
                     conflicts: &mut written.conflicts,
                     refused: &mut *refused,
@@ -950,7 +1031,7 @@ impl Store for SqliteStore {
                 refused: &mut Default::default(),
                 skipped: 0,
             };
-            write_segment(&mut *c, refusals, &mut out).await
+            write_segment(&mut *c, &refusals, &mut out).await
         }
         .await;
         end_transaction(c, result).await?;
@@ -961,7 +1042,7 @@ impl Store for SqliteStore {
 /// Writes rows in the open transaction, a multi-row statement per table and shape.
 async fn write_segment(
     c: &mut SqliteConnection,
-    rows: Vec<Row>,
+    rows: &[Row],
     out: &mut Segment<'_>,
 ) -> Result<(), sqlx::Error> {
     {
@@ -987,6 +1068,20 @@ async fn write_segment(
                 Row::Rejected { .. } => rejected.push(r),
             }
         }
+        // In the primary key's order (a stable sort: of two rows under one key, the first
+        // delivered is still the one inserted): the concurrent runs' steps arrive interleaved,
+        // and a B-tree takes a run's steps faster one after another than scattered.
+        steps.sort_by(|a, b| match (a, b) {
+            (
+                Row::Step {
+                    run: r, step: s, ..
+                },
+                Row::Step {
+                    run: q, step: t, ..
+                },
+            ) => (r.as_str(), s.step).cmp(&(q.as_str(), t.step)),
+            _ => unreachable!("only steps"),
+        });
         {
             for chunk in shaped(&experiments) {
                 let mut q = QueryBuilder::<Sqlite>::new(
@@ -1007,141 +1102,128 @@ async fn write_segment(
             }
             insert_idempotent(
                 &mut *c,
-                &STEPS,
-                &steps,
-                row_run,
-                &|b, r| {
-                    let Row::Step {
-                        run,
-                        step: s,
-                        action_name,
-                    } = r
-                    else {
-                        unreachable!()
-                    };
-                    b.push_bind(run.to_string())
-                        .push_bind(s.step as i64)
-                        .push_bind(s.phase.as_str())
-                        .push_bind(i64::from(s.episode))
-                        .push_bind(i64::from(s.state.0))
-                        .push_bind(s.action.map(|a| i64::from(a.0)))
-                        .push_bind(action_name.clone())
-                        .push_bind(s.chosen_by.map(|c| c.as_str()))
-                        .push_bind(s.strategy.to_string())
-                        .push_bind(s.next_state.map(|n| i64::from(n.0)))
-                        .push_bind(s.outcome.map(outcome))
-                        .push_bind(s.env_reward)
-                        .push_bind(s.credited)
-                        .push_bind(s.decided_us as i64)
-                        .push_bind(s.request)
-                        .push_bind(s.belief.as_ref().map(|b| b.0.clone()))
-                        .push_bind(s.belief.as_ref().map(|b| b.1));
-                },
-                out,
-            )
-            .await?;
-            insert_idempotent(
-                &mut *c,
-                &EPISODES,
-                &episodes,
-                row_run,
-                &|b, r| {
-                    let Row::Episode {
-                        run,
-                        episode,
-                        phase: p,
-                        outcome: o,
-                        first_step,
-                        last_step,
-                        actions,
-                    } = r
-                    else {
-                        unreachable!()
-                    };
-                    b.push_bind(run.to_string())
-                        .push_bind(i64::from(*episode))
-                        .push_bind(p.as_str())
-                        .push_bind(o.clone())
-                        .push_bind(*first_step as i64)
-                        .push_bind(*last_step as i64)
-                        .push_bind(*actions as i64);
-                },
-                out,
-            )
-            .await?;
-            insert_idempotent(
-                &mut *c,
-                &FEEDBACK,
-                &feedback,
-                row_run,
-                &|b, r| {
-                    let Row::Feedback {
-                        run,
-                        feedback: f,
-                        received_us,
-                    } = r
-                    else {
-                        unreachable!()
-                    };
-                    b.push_bind(run.to_string())
-                        .push_bind(source(f.source))
-                        .push_bind(f.seq as i64)
-                        .push_bind(f.step as i64)
-                        .push_bind(f.reward)
-                        .push_bind(f.guidance.map(|o| i64::from(o.0)))
-                        .push_bind(f.end_training)
-                        .push_bind(f.sent_at_us as i64)
-                        .push_bind(*received_us as i64);
-                },
-                out,
-            )
-            .await?;
-            insert_idempotent(
-                &mut *c,
-                &CREDITS,
-                &credits,
-                row_run,
-                &|b, r| {
-                    let Row::Credit {
-                        run,
-                        credit,
-                        credited_at,
-                    } = r
-                    else {
-                        unreachable!()
-                    };
-                    b.push_bind(run.to_string())
-                        .push_bind(source(credit.source))
-                        .push_bind(credit.feedback_seq as i64)
-                        .push_bind(credit.step as i64)
-                        .push_bind(credit.reward)
-                        .push_bind(*credited_at as i64);
-                },
-                out,
-            )
-            .await?;
-            insert_idempotent(
-                &mut *c,
-                &CHANGES,
-                &changes,
-                row_run,
-                &|b, r| {
-                    let Row::StrategyChange {
-                        run,
-                        change,
-                        received_us,
-                    } = r
-                    else {
-                        unreachable!()
-                    };
-                    b.push_bind(run.to_string())
-                        .push_bind(change.seq as i64)
-                        .push_bind(change.step as i64)
-                        .push_bind(change.from.clone())
-                        .push_bind(change.to.name.clone())
-                        .push_bind(json(&change.to.params))
-                        .push_bind(*received_us as i64);
-                },
+                &[
+                    Bulk {
+                        table: &STEPS,
+                        rows: &steps,
+                        bind: &|b, r| {
+                            let Row::Step {
+                                run,
+                                step: s,
+                                action_name,
+                            } = r
+                            else {
+                                unreachable!()
+                            };
+                            b.push_bind(run.to_string())
+                                .push_bind(s.step as i64)
+                                .push_bind(s.phase.as_str())
+                                .push_bind(i64::from(s.episode))
+                                .push_bind(i64::from(s.state.0))
+                                .push_bind(s.action.map(|a| i64::from(a.0)))
+                                .push_bind(action_name.clone())
+                                .push_bind(s.chosen_by.map(|c| c.as_str()))
+                                .push_bind(s.strategy.to_string())
+                                .push_bind(s.next_state.map(|n| i64::from(n.0)))
+                                .push_bind(s.outcome.map(outcome))
+                                .push_bind(s.env_reward)
+                                .push_bind(s.credited)
+                                .push_bind(s.decided_us as i64)
+                                .push_bind(s.request)
+                                .push_bind(s.belief.as_ref().map(|b| b.0.clone()))
+                                .push_bind(s.belief.as_ref().map(|b| b.1));
+                        },
+                    },
+                    Bulk {
+                        table: &EPISODES,
+                        rows: &episodes,
+                        bind: &|b, r| {
+                            let Row::Episode {
+                                run,
+                                episode,
+                                phase: p,
+                                outcome: o,
+                                first_step,
+                                last_step,
+                                actions,
+                            } = r
+                            else {
+                                unreachable!()
+                            };
+                            b.push_bind(run.to_string())
+                                .push_bind(i64::from(*episode))
+                                .push_bind(p.as_str())
+                                .push_bind(o.clone())
+                                .push_bind(*first_step as i64)
+                                .push_bind(*last_step as i64)
+                                .push_bind(*actions as i64);
+                        },
+                    },
+                    Bulk {
+                        table: &FEEDBACK,
+                        rows: &feedback,
+                        bind: &|b, r| {
+                            let Row::Feedback {
+                                run,
+                                feedback: f,
+                                received_us,
+                            } = r
+                            else {
+                                unreachable!()
+                            };
+                            b.push_bind(run.to_string())
+                                .push_bind(source(f.source))
+                                .push_bind(f.seq as i64)
+                                .push_bind(f.step as i64)
+                                .push_bind(f.reward)
+                                .push_bind(f.guidance.map(|o| i64::from(o.0)))
+                                .push_bind(f.end_training)
+                                .push_bind(f.sent_at_us as i64)
+                                .push_bind(*received_us as i64);
+                        },
+                    },
+                    Bulk {
+                        table: &CREDITS,
+                        rows: &credits,
+                        bind: &|b, r| {
+                            let Row::Credit {
+                                run,
+                                credit,
+                                credited_at,
+                            } = r
+                            else {
+                                unreachable!()
+                            };
+                            b.push_bind(run.to_string())
+                                .push_bind(source(credit.source))
+                                .push_bind(credit.feedback_seq as i64)
+                                .push_bind(credit.step as i64)
+                                .push_bind(credit.reward)
+                                .push_bind(*credited_at as i64);
+                        },
+                    },
+                    Bulk {
+                        table: &CHANGES,
+                        rows: &changes,
+                        bind: &|b, r| {
+                            let Row::StrategyChange {
+                                run,
+                                change,
+                                received_us,
+                            } = r
+                            else {
+                                unreachable!()
+                            };
+                            b.push_bind(run.to_string())
+                                .push_bind(change.seq as i64)
+                                .push_bind(change.step as i64)
+                                .push_bind(change.from.clone())
+                                .push_bind(change.to.name.clone())
+                                .push_bind(json(&change.to.params))
+                                .push_bind(*received_us as i64);
+                        },
+                    },
+                ],
                 out,
             )
             .await?;

@@ -16,13 +16,15 @@ pub async fn record(runs: &[RunSpec], db: &std::path::Path) -> Result<(), Record
     record_with(runs, db, |_, _| None).await
 }
 
-/// Runs written in one transaction: fewer commits, and the writer is fed while others play.
+/// The most runs written in one transaction: fewer commits (each writes every page it
+/// touched again), and a writer that takes what is there, so it is never idle while runs play.
 const RUNS_PER_WRITE: usize = 32;
 
 /// Like [`record`], with `swap(spec, observation)` as a hot-swap hook. The runs are played on
 /// every core, each thread folding its runs' messages into rows with a recorder core of its
-/// own; one writer (this task) writes them, [`RUNS_PER_WRITE`] runs a transaction. The rows are
-/// those the recorder service writes, whatever the order in which the runs end.
+/// own and handing each run's rows on as soon as it ends; one writer (this task) writes what
+/// has been handed on, up to [`RUNS_PER_WRITE`] runs a transaction. The rows are those the
+/// recorder service writes, whatever the order in which the runs end.
 pub async fn record_with(
     runs: &[RunSpec],
     db: &std::path::Path,
@@ -30,26 +32,21 @@ pub async fn record_with(
 ) -> Result<(), RecordError> {
     let mut store = SqliteStore::open(db).await?;
     let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let (tx, mut rx) = tokio::sync::mpsc::channel::<Result<Vec<Row>, RecordError>>(threads * 2);
+    let (tx, mut rx) =
+        tokio::sync::mpsc::channel::<Result<Vec<Row>, RecordError>>(RUNS_PER_WRITE * 2);
     let next = std::sync::atomic::AtomicUsize::new(0);
     let written = std::thread::scope(|scope| {
         for _ in 0..threads {
             let (tx, next, swap) = (tx.clone(), &next, &swap);
             scope.spawn(move || {
                 let mut core = RecorderCore::new();
-                loop {
-                    let from = next.fetch_add(RUNS_PER_WRITE, std::sync::atomic::Ordering::Relaxed);
-                    if from >= runs.len() {
-                        return;
-                    }
+                while let Some(spec) =
+                    runs.get(next.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
+                {
                     let mut rows = Vec::new();
-                    for spec in &runs[from..(from + RUNS_PER_WRITE).min(runs.len())] {
-                        if let Err(e) = play_into(&mut core, spec, swap, &mut rows) {
-                            let _ = tx.blocking_send(Err(e));
-                            return;
-                        }
-                    }
-                    if tx.blocking_send(Ok(rows)).is_err() {
+                    let played = play_into(&mut core, spec, swap, &mut rows).map(|()| rows);
+                    let failed = played.is_err();
+                    if tx.blocking_send(played).is_err() || failed {
                         return;
                     }
                 }
@@ -58,8 +55,15 @@ pub async fn record_with(
         drop(tx);
         tokio::task::block_in_place(|| {
             tokio::runtime::Handle::current().block_on(async {
-                while let Some(rows) = rx.recv().await {
-                    store.write(rows?).await?;
+                while let Some(first) = rx.recv().await {
+                    let mut rows = first?;
+                    for _ in 1..RUNS_PER_WRITE {
+                        match rx.try_recv() {
+                            Ok(more) => rows.extend(more?),
+                            Err(_) => break,
+                        }
+                    }
+                    store.write(rows).await?;
                 }
                 Ok::<(), RecordError>(())
             })

@@ -60,7 +60,7 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
 
 /// The rows of the run tables of `from`, inserted into a fresh database of the same schema at
 /// `to` with plain multi-row `INSERT`s (100 rows a statement, one transaction, no conflict
-/// handling): rows per second. `fk`: with the schema's foreign keys checked.
+/// handling), then closed: rows per second. `fk`: with the schema's foreign keys checked.
 async fn plain_copy(from: &Path, to: &Path, fk: bool) -> Result<f64> {
     use sqlx::sqlite::SqliteRow;
     use sqlx::{Column, QueryBuilder, Row, Sqlite, TypeInfo, ValueRef};
@@ -84,7 +84,7 @@ async fn plain_copy(from: &Path, to: &Path, fk: bool) -> Result<f64> {
                 .await?,
         ));
     }
-    use sqlx::ConnectOptions;
+    use sqlx::{ConnectOptions, Connection};
     let mut conn = tutelage_store::writable(to)
         .foreign_keys(fk)
         .connect()
@@ -120,6 +120,8 @@ async fn plain_copy(from: &Path, to: &Path, fk: bool) -> Result<f64> {
         }
     }
     sqlx::query("COMMIT").execute(&mut conn).await?;
+    // Closed, as the paths measured beside it close theirs: the rows are in the file.
+    conn.close().await?;
     Ok(n as f64 / t0.elapsed().as_secs_f64())
 }
 
@@ -284,8 +286,13 @@ async fn round(runs_n: u32, actions: u32) -> Result<(f64, f64)> {
     // Exactly the rows the recorder wrote, plainly inserted into an empty database of its schema.
     let exact = plain_copy(&db, &dir.join("exact.db"), true).await?;
     let exact_no_fk = plain_copy(&db, &dir.join("exact-nofk.db"), false).await?;
-    // The same sessions written by `simulate --db`'s path (in process, no bus).
+    // The same sessions written by `simulate --db`'s path (in process, no bus), into an empty
+    // database of the schema, as the plain insert's.
     let sim_db = dir.join("simulate.db");
+    tutelage_store::SqliteStore::open(&sim_db)
+        .await?
+        .close()
+        .await?;
     let t1 = Instant::now();
     crate::record::record(&runs, &sim_db).await?;
     let sim_secs = t1.elapsed().as_secs_f64();

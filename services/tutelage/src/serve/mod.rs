@@ -180,8 +180,13 @@ impl Runs {
 const READY_AGAIN_MS: [u64; 4] = [100, 300, 700, 1500];
 
 /// Tells the run's environment that this instance has subscribed to the run's keys (now, and
-/// again a few times: [`READY_AGAIN_MS`]).
-pub fn say_ready(bus: &Bus, run: &RunId, attempt: u32, service: Service) -> Result<(), BusError> {
+/// again a few times: [`READY_AGAIN_MS`], until [`ReadyAgain::stop`]).
+pub fn say_ready(
+    bus: &Bus,
+    run: &RunId,
+    attempt: u32,
+    service: Service,
+) -> Result<ReadyAgain, BusError> {
     let ready = Ready {
         run: run.clone(),
         attempt,
@@ -191,17 +196,28 @@ pub fn say_ready(bus: &Bus, run: &RunId, attempt: u32, service: Service) -> Resu
     let key = keys::run_from(run, Topic::Ready, service);
     bus.put(&key, &ready)?;
     let bus = bus.clone();
-    tokio::spawn(async move {
+    let again = tokio::spawn(async move {
         let mut waited = 0;
         for at in READY_AGAIN_MS {
             tokio::time::sleep(std::time::Duration::from_millis(at - waited)).await;
             waited = at;
-            if bus.put_once(&key, &ready).is_err() {
+            if bus.put(&key, &ready).is_err() {
                 return;
             }
         }
     });
-    Ok(())
+    Ok(ReadyAgain(again.abort_handle()))
+}
+
+/// The repetitions of a `Ready` still to come. Dropped, they still come; stopped, they do not:
+/// once the run has begun, whoever waited for the `Ready` has heard it (a sweep's recorder said
+/// each five times, to every peer: 9% of its CPU).
+pub struct ReadyAgain(tokio::task::AbortHandle);
+
+impl ReadyAgain {
+    pub fn stop(self) {
+        self.0.abort();
+    }
 }
 
 /// The end of a service's life, once its step callbacks are gone: its last log batches go

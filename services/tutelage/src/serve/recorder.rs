@@ -38,7 +38,7 @@ pub enum RecorderError {
 }
 
 /// The largest batch the writer takes at once.
-const BATCH: usize = 5_000;
+const BATCH: usize = 20_000;
 /// How long the writer gathers rows before a transaction: one transaction per message would
 /// cost more CPU than the messages themselves.
 const GATHER: Duration = Duration::from_millis(20);
@@ -68,8 +68,10 @@ impl ToWrite {
 }
 
 /// Writes rows as they come, in batches, until the channel closes; then closes the database.
-/// After the first rows of a batch it sleeps for [`GATHER`] and then takes whatever has
-/// arrived: a task that woke for every message would spend more on waking than on writing.
+/// A writer that waited for rows sleeps for [`GATHER`] after the first of them and then takes
+/// whatever has arrived: a task that woke for every message would spend more on waking than on
+/// writing. With a backlog it does not sleep (it did: a writer behind slept a third of the time,
+/// `bench recorder`).
 /// A run's final status is published on its status key after the transaction that holds its
 /// last rows has committed, and reported on `committed` for the recorder's queryable: a run
 /// is "complete" only once a query of the database would see all of it.
@@ -80,8 +82,20 @@ pub async fn writer(
     committed: mpsc::UnboundedSender<RunId>,
 ) -> Result<u64, RecorderError> {
     let mut written = 0u64;
-    while let Some(first) = rx.recv().await {
-        tokio::time::sleep(GATHER).await;
+    loop {
+        // With a backlog, the next transaction starts at once; only a writer that had to wait
+        // gathers for a while.
+        let first = match rx.try_recv() {
+            Ok(first) => first,
+            Err(mpsc::error::TryRecvError::Disconnected) => break,
+            Err(mpsc::error::TryRecvError::Empty) => match rx.recv().await {
+                Some(first) => {
+                    tokio::time::sleep(GATHER).await;
+                    first
+                }
+                None => break,
+            },
+        };
         let ToWrite {
             mut rows,
             mut statuses,
@@ -187,7 +201,22 @@ struct Recorder {
     reader: sqlx::SqliteConnection,
     /// Statuses of attempts ended by an `Abort`, to announce once their rows are committed.
     ended: Vec<RunStatus>,
+    /// The `Ready` still to be said again of each attempt begun here whose first log batch has
+    /// not come.
+    ready_again: HashMap<RunId, super::ReadyAgain>,
+    /// Of the runs whose `Start` is among the messages being taken, those the file holds: only
+    /// those can be recorded there for good already.
+    in_file: std::collections::HashSet<String>,
+    /// When to ask the services for what they kept of an attempt begun here (its run, attempt
+    /// and that time), in the order begun: [`RECOVER_AFTER`] after its start.
+    recover_at: std::collections::VecDeque<(u64, RunId, u32)>,
 }
+
+/// How long after its start a run's record is looked at: if it is not complete by then, the
+/// services are asked for what they kept of its log (all of it when this recorder took over
+/// from one that died). A run played and logged whole by then (a worker's) costs no query: a
+/// query per run reached every process of a sweep, each answering it.
+const RECOVER_AFTER_US: u64 = 250_000;
 
 /// How long a recorder waits for the services' answers about a run's kept log.
 const RECOVERY_WAIT: Duration = Duration::from_secs(5);
@@ -272,6 +301,9 @@ pub async fn run(
             people: HashMap::new(),
             reader,
             ended: Vec::new(),
+            ready_again: HashMap::new(),
+            in_file: Default::default(),
+            recover_at: Default::default(),
         };
         // An experiment in the database stays bound to the plan it was run from.
         for (name, plan) in &experiments {
@@ -286,11 +318,7 @@ pub async fn run(
             tokio::select! {
                 _ = &mut stop => break,
                 _ = tick.tick() => {
-                    let (rows, statuses) = r.core.poll(now_us());
-                    for s in &statuses {
-                        r.runs.finish(&s.run);
-                        r.people.remove(&s.run);
-                    }
+                    let (rows, statuses) = r.poll(now_us());
                     if !rows.is_empty() || !statuses.is_empty() {
                         let _ = rows_tx.send(ToWrite::rows(rows, statuses));
                     }
@@ -337,10 +365,14 @@ pub async fn run(
                 }
                 _ = drain.tick() => {
                     let mut rows = Vec::new();
-                    while let Ok(raw) = inbound.try_recv() {
-                        r.take(&raw, &mut rows).await?;
+                    let took = r.take_all(&mut inbound, &mut rows).await?;
+                    let mut statuses = std::mem::take(&mut r.ended);
+                    // A run whose last message just came is complete now, not at the next tick.
+                    if took {
+                        let (more, done) = r.poll(now_us());
+                        rows.extend(more);
+                        statuses.extend(done);
                     }
-                    let statuses = std::mem::take(&mut r.ended);
                     if !rows.is_empty() || !statuses.is_empty() {
                         let _ = rows_tx.send(ToWrite::rows(rows, statuses));
                     }
@@ -349,9 +381,7 @@ pub async fn run(
         }
         info!(live = r.core.live_runs(), "stopping: writing what has arrived");
         let mut rows = Vec::new();
-        while let Ok(raw) = inbound.try_recv() {
-            r.take(&raw, &mut rows).await?;
-        }
+        r.take_all(&mut inbound, &mut rows).await?;
         let (more, mut statuses) = r.core.poll(now_us());
         rows.extend(more);
         statuses.append(&mut r.ended);
@@ -369,6 +399,65 @@ pub async fn run(
 impl Recorder {
     /// Folds one inbound message into the core, appending the rows it yields to `rows` (a bad
     /// message becomes a `Rejected` row). A `Start` for this instance is answered with `Ready`.
+    /// Takes every message that has arrived; whether there was any.
+    async fn take_all(
+        &mut self,
+        inbound: &mut mpsc::UnboundedReceiver<Raw>,
+        rows: &mut Vec<Row>,
+    ) -> Result<bool, BusError> {
+        let mut taken = Vec::new();
+        while let Ok(raw) = inbound.try_recv() {
+            taken.push(raw);
+        }
+        self.look_up_starts(&taken).await;
+        for raw in &taken {
+            self.take(raw, rows).await?;
+        }
+        Ok(!taken.is_empty())
+    }
+
+    /// Finds which of the runs with a control message among `taken` the file holds, in one
+    /// query, for [`Recorder::begin`]. On a failed read every one is looked up on its own.
+    async fn look_up_starts(&mut self, taken: &[Raw]) {
+        let runs: Vec<&str> = taken
+            .iter()
+            .filter_map(|raw| keys::parse_run_key(&raw.key))
+            .filter(|(_, topic)| *topic == Topic::Control)
+            .map(|(run, _)| run)
+            .collect();
+        if runs.is_empty() {
+            return;
+        }
+        self.in_file = match tutelage_store::known(&mut self.reader, &runs).await {
+            Ok(found) => found,
+            Err(e) => {
+                tracing::warn!(error = %e, "reading which runs the file holds");
+                runs.iter().map(|r| r.to_string()).collect()
+            }
+        };
+    }
+
+    /// The runs that can be completed now, and the queries of kept logs that are due: the
+    /// rows to write and the statuses to announce once they are committed.
+    fn poll(&mut self, now: u64) -> (Vec<Row>, Vec<RunStatus>) {
+        let (rows, statuses) = self.core.poll(now);
+        for s in &statuses {
+            self.runs.finish(&s.run);
+            self.people.remove(&s.run);
+            if let Some(again) = self.ready_again.remove(&s.run) {
+                again.stop();
+            }
+        }
+        while self.recover_at.front().is_some_and(|(at, ..)| *at <= now) {
+            let (_, run, attempt) = self.recover_at.pop_front().expect("a front");
+            // Still being recorded, as that attempt, and not complete: ask.
+            if self.core.attempt(&run) == Some(attempt) {
+                tokio::spawn(recover(self.bus.clone(), run, self.inbound.clone()));
+            }
+        }
+        (rows, statuses)
+    }
+
     async fn take(&mut self, raw: &Raw, rows: &mut Vec<Row>) -> Result<(), BusError> {
         let bus = &self.bus;
         let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
@@ -407,6 +496,9 @@ impl Recorder {
                         info!(run = %run, attempt, reason = %reason, abandoned, "attempt ended");
                         self.runs.abort(&run, attempt);
                         self.people.remove(&run);
+                        if let Some(again) = self.ready_again.remove(&run) {
+                            again.stop();
+                        }
                         rows.push(row);
                     }
                     self.ended.extend(answer);
@@ -438,6 +530,10 @@ impl Recorder {
                     tracing::debug!(run = %run, attempt = batch.attempt, "a log batch of another attempt, ignored");
                     return Ok(());
                 }
+                // The run has begun: whoever waited for this recorder's `Ready` heard it.
+                if let Some(again) = self.ready_again.remove(&run) {
+                    again.stop();
+                }
                 for (at, m) in &batch.entries {
                     rows.extend(self.core.logged(m, *at));
                 }
@@ -468,7 +564,7 @@ impl Recorder {
         // A run recorded for good is not recorded again (a `Start` replayed, a finished
         // experiment submitted again): its recorded state is the answer, and nothing is written.
         // (A person's run ended otherwise than complete may go on only as a later attempt.)
-        if self.core.attempt(&spec.run).is_none() {
+        if self.core.attempt(&spec.run).is_none() && self.in_file.contains(spec.run.as_str()) {
             let found = tutelage_store::recorded(&mut self.reader, &spec.run)
                 .await
                 .unwrap_or_else(|e| {
@@ -498,7 +594,6 @@ impl Recorder {
         match self.core.start(&spec, Some(&assignment), now) {
             Ok(started) => {
                 rows.extend(started);
-                bus.follow(&spec.run, &[Topic::Log])?;
                 // A person's feedback comes straight from the page, not in a log.
                 if spec.taught_by_a_person() {
                     let key = keys::run(&spec.run, Topic::Feedback);
@@ -518,8 +613,16 @@ impl Recorder {
                     .filter(|s| *s != Service::Recorder)
                     .collect();
                 self.core.expect_logs(&spec.run, &logs);
-                super::say_ready(bus, &spec.run, assignment.attempt, Service::Recorder)?;
-                tokio::spawn(recover(bus.clone(), spec.run.clone(), self.inbound.clone()));
+                let again =
+                    super::say_ready(bus, &spec.run, assignment.attempt, Service::Recorder)?;
+                if let Some(earlier) = self.ready_again.insert(spec.run.clone(), again) {
+                    earlier.stop();
+                }
+                self.recover_at.push_back((
+                    now + RECOVER_AFTER_US,
+                    spec.run.clone(),
+                    assignment.attempt,
+                ));
             }
             Err(e) => {
                 bus.reject(key, &Invalid::Refused(e.to_string()));
