@@ -715,28 +715,6 @@ pub async fn discover(
     Ok(found)
 }
 
-/// Waits up to `limit` until every service has a live instance on the bus (a fresh session
-/// hears the liveliness tokens after a moment); the instances seen.
-pub async fn wait_for_services(
-    session: &Session,
-    limit: Duration,
-) -> Result<HashMap<Service, Vec<String>>, BusError> {
-    let t0 = std::time::Instant::now();
-    loop {
-        let found = discover(session, Duration::from_millis(500)).await?;
-        if Service::ALL
-            .iter()
-            .all(|s| found.get(s).is_some_and(|v| !v.is_empty()))
-        {
-            return Ok(found);
-        }
-        if t0.elapsed() > limit {
-            return Err(BusError::NotAllUp(limit, format!("{found:?}")));
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
-
 /// Microseconds since the Unix epoch.
 pub fn now_us() -> u64 {
     std::time::SystemTime::now()

@@ -1306,10 +1306,14 @@ mod tests {
     /// A short session's rows, as the recorder's core makes them from the in-memory runner's
     /// messages (attempt `attempt`).
     fn session_rows(seed: u64, attempt: u32) -> Vec<Row> {
+        session_rows_of("idem.undo.t000.r0", seed, attempt)
+    }
+
+    fn session_rows_of(run: &str, seed: u64, attempt: u32) -> Vec<Row> {
         use tutelage_schemas::spec::{PluginSpec, SessionProtocol};
         let named = PluginSpec::named;
         let mut spec = tutelage_schemas::RunSpec::lone(
-            "idem.undo.t000.r0",
+            run,
             named("kitchen"),
             named("q-learning"),
             named("undo"),
@@ -1534,6 +1538,69 @@ mod tests {
                 .unwrap();
         assert_eq!(retried, clean, "rows of attempt 1 mixed with attempt 2's");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// One transaction holding a run's first attempt, another run's rows in between, and the
+    /// first run's second attempt (a recorder behind, whose batch spans a retry): the first run
+    /// ends with exactly the second attempt's rows, the other with all of its own, as if each
+    /// had been written alone.
+    #[tokio::test]
+    async fn a_retry_inside_one_batch_replaces_only_its_own_runs_earlier_rows() {
+        let steps_of = |rows: &[Row], run: &str| -> Vec<(u64, u32)> {
+            rows.iter()
+                .filter_map(|r| match r {
+                    Row::Step { run: r, step, .. } if r.as_str() == run => {
+                        Some((step.step, step.state.0))
+                    }
+                    _ => None,
+                })
+                .collect()
+        };
+        let (x, y) = ("batch.undo.t000.r0", "batch.undo.t001.r0");
+        let first = session_rows_of(x, 3, 1);
+        let other = session_rows_of(y, 5, 1);
+        let mut retry = session_rows_of(x, 3, 2);
+        for r in retry.iter_mut() {
+            if let Row::Step { step, .. } = r {
+                if step.step == 7 {
+                    step.state = tutelage_schemas::StateIndex(step.state.0 + 1);
+                }
+            }
+        }
+        // The two runs' rows interleaved, as concurrent runs' rows arrive, then the retry.
+        let mut batch = Vec::new();
+        let (mut a, mut b) = (first.iter(), other.iter());
+        loop {
+            match (a.next(), b.next()) {
+                (None, None) => break,
+                (p, q) => batch.extend(p.into_iter().chain(q).cloned()),
+            }
+        }
+        batch.extend(retry.iter().cloned());
+        let (mut store, path) = fresh("batch").await;
+        let w = store.write(batch).await.unwrap();
+        assert!(w.conflicts.is_empty() && w.skipped == 0, "{w:?}");
+        for (run, expected) in [(x, steps_of(&retry, x)), (y, steps_of(&other, y))] {
+            let recorded: Vec<(i64, i64)> =
+                sqlx::query_as("SELECT step, state FROM steps WHERE run_id = ? ORDER BY step")
+                    .bind(run)
+                    .fetch_all(store.connection())
+                    .await
+                    .unwrap();
+            let expected: Vec<(i64, i64)> = expected
+                .iter()
+                .map(|&(k, s)| (k as i64, i64::from(s)))
+                .collect();
+            assert_eq!(recorded, expected, "the steps of {run}");
+        }
+        let attempts: Vec<(String, i64, String)> =
+            sqlx::query_as("SELECT run_id, attempt, status FROM attempts ORDER BY run_id, attempt")
+                .fetch_all(store.connection())
+                .await
+                .unwrap();
+        let a = |r: &str, n: i64| (r.to_owned(), n, "complete".to_owned());
+        assert_eq!(attempts, [a(x, 1), a(x, 2), a(y, 1)]);
+        let _ = std::fs::remove_dir_all(path.parent().unwrap());
     }
 
     #[test]

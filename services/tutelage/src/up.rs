@@ -53,6 +53,27 @@ impl Services {
     /// loopback port when `None`). `quiet`: the children log warnings only, unless `RUST_LOG`
     /// says otherwise (for commands whose own progress is what a user wants to read).
     pub async fn spawn(hub: Option<String>, db: &Path, quiet: bool) -> Result<Services, UpError> {
+        // The teacher starts before the learner: Zenoh sends a sample to its subscribers in the
+        // order they connected, and of the environment's observation the teacher's copy is on a
+        // lockstep step's path (its answer is what the learner waits for), the learner's is not
+        // (the README's performance section: 75 µs to the teacher before, 48 µs after).
+        let four = [
+            Service::Recorder,
+            Service::Environment,
+            Service::Teacher,
+            Service::Learner,
+        ];
+        Self::spawn_only(hub, db, quiet, &four).await
+    }
+
+    /// Starts `services` (the recorder first: it listens on `hub`), as [`Services::spawn`]; a
+    /// sweep played by workers needs only the recorder.
+    pub async fn spawn_only(
+        hub: Option<String>,
+        db: &Path,
+        quiet: bool,
+        services_to_start: &[Service],
+    ) -> Result<Services, UpError> {
         let hub = match hub {
             Some(h) => h,
             None => free_loopback_endpoint()?,
@@ -65,16 +86,7 @@ impl Services {
         };
         // Each connects to every one started before it: the mesh is complete from the start,
         // and no message waits for gossip or takes a detour through a third peer.
-        // The teacher starts before the learner: Zenoh sends a sample to its subscribers in the
-        // order they connected, and of the environment's observation the teacher's copy is on a
-        // lockstep step's path (its answer is what the learner waits for), the learner's is not
-        // (the README's performance section: 75 µs to the teacher before, 48 µs after).
-        for service in [
-            Service::Recorder,
-            Service::Environment,
-            Service::Teacher,
-            Service::Learner,
-        ] {
+        for &service in services_to_start {
             let listen = if service == Service::Recorder {
                 hub.clone()
             } else {
@@ -246,23 +258,23 @@ impl Services {
             .collect()
     }
 
-    /// Waits until each of the four has announced itself on the bus.
+    /// Waits until every process started has announced itself on the bus.
     pub async fn wait_ready(
         &self,
         session: &zenoh::Session,
         limit: Duration,
     ) -> Result<(), UpError> {
         let t0 = Instant::now();
-        tutelage_bus::wait_for_services(session, limit).await?;
-        // And every worker started: an experiment submitted next is played by them.
-        let workers = self
-            .children
-            .iter()
-            .filter(|c| c.service == Service::Worker)
-            .count();
-        while workers > 0 {
+        // Every child started, workers included: an experiment submitted next is played by
+        // them.
+        let count = |s: Service| self.children.iter().filter(|c| c.service == s).count();
+        loop {
             let found = tutelage_bus::discover(session, Duration::from_millis(300)).await?;
-            if found.get(&Service::Worker).map_or(0, Vec::len) >= workers {
+            if self
+                .children
+                .iter()
+                .all(|c| found.get(&c.service).map_or(0, Vec::len) >= count(c.service))
+            {
                 break;
             }
             if t0.elapsed() > limit {

@@ -88,10 +88,14 @@ async fn hub_bus(name: &'static str) -> Result<(Bus, String)> {
     Ok((bus, hub))
 }
 
-/// The four services (and `workers` workers) as processes on `db`, and a bus of this process
-/// connected to them, once all are up.
+/// The four services as processes on `db`, or with `workers` the recorder and that many
+/// workers (what a sweep needs), and a bus of this process connected to them, once all are up.
 async fn services_and_bus(db: &Path, workers: usize) -> Result<(Services, Bus)> {
-    let mut services = Services::spawn(None, db, true).await?;
+    let mut services = if workers > 0 {
+        Services::spawn_only(None, db, true, &[Service::Recorder]).await?
+    } else {
+        Services::spawn(None, db, true).await?
+    };
     services.add_workers(workers).await?;
     let bus = Bus::open(
         &BusConfig {

@@ -82,6 +82,8 @@ pub async fn writer(
     committed: mpsc::UnboundedSender<RunId>,
 ) -> Result<u64, RecorderError> {
     let mut written = 0u64;
+    let (announce, announced) = mpsc::unbounded_channel();
+    let announcing = tokio::spawn(self::announce(announced, bus, committed));
     loop {
         // With a backlog, the next transaction starts at once; only a writer that had to wait
         // gathers for a while.
@@ -137,7 +139,26 @@ pub async fn writer(
                 Err(why) => query.reply_err(why).await,
             };
         }
-        for s in statuses {
+        if !statuses.is_empty() {
+            let _ = announce.send(statuses);
+        }
+    }
+    drop(announce);
+    announcing.await.expect("the announcing task")?;
+    store.close().await?;
+    Ok(written)
+}
+
+/// Announces committed runs' statuses, in the order committed, and reports each on `committed`:
+/// a task of its own, so that the writer's next transaction does not wait for the publishing
+/// (a sweep's statuses took a seventh of the writer's time).
+async fn announce(
+    mut statuses: mpsc::UnboundedReceiver<Vec<RunStatus>>,
+    bus: Bus,
+    committed: mpsc::UnboundedSender<RunId>,
+) -> Result<(), RecorderError> {
+    while let Some(batch) = statuses.recv().await {
+        for s in batch {
             match &s.state {
                 RunState::Complete { .. } => info!(run = %s.run, steps = s.steps, "run complete"),
                 RunState::Gap { missing } => {
@@ -149,8 +170,7 @@ pub async fn writer(
             let _ = committed.send(s.run);
         }
     }
-    store.close().await?;
-    Ok(written)
+    Ok(())
 }
 
 /// How much of the CPU the recorder claims. It is on no step's path, so by default it takes
