@@ -228,7 +228,7 @@ struct Recorder {
     /// those can be recorded there for good already.
     in_file: std::collections::HashSet<String>,
     /// When to ask the services for what they kept of an attempt begun here (its run, attempt
-    /// and that time), in the order begun: [`RECOVER_AFTER`] after its start.
+    /// and that time), in the order begun: [`RECOVER_AFTER_US`] after its start.
     recover_at: std::collections::VecDeque<(u64, RunId, u32)>,
 }
 
@@ -417,8 +417,6 @@ pub async fn run(
 }
 
 impl Recorder {
-    /// Folds one inbound message into the core, appending the rows it yields to `rows` (a bad
-    /// message becomes a `Rejected` row). A `Start` for this instance is answered with `Ready`.
     /// Takes every message that has arrived; whether there was any.
     async fn take_all(
         &mut self,
@@ -478,6 +476,8 @@ impl Recorder {
         (rows, statuses)
     }
 
+    /// Folds one inbound message into the core, appending the rows it yields to `rows` (a bad
+    /// message becomes a `Rejected` row). A `Start` for this instance is answered with `Ready`.
     async fn take(&mut self, raw: &Raw, rows: &mut Vec<Row>) -> Result<(), BusError> {
         let bus = &self.bus;
         let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
