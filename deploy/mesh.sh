@@ -72,7 +72,7 @@ site() { # NS IP NAME: the router, the recorder and the workers of one site
     > "$dir/router-$name.log" 2>&1 & pids+=($!)
   sleep 1
   local join=(--client --connect "tcp/$ip:7447" --zenoh-config)
-  ip netns exec "$ns" "$bin" recorder "${join[@]}" "$dir/recorder.json5" --db "$dir/$name.db" > "$dir/recorder-$name.log" 2>&1 & pids+=($!)
+  ip netns exec "$ns" "$bin" recorder "${join[@]}" "$dir/recorder.json5" --db "$dir/$name.db" --priority normal > "$dir/recorder-$name.log" 2>&1 & pids+=($!)
   for i in $(seq "$workers"); do
     ip netns exec "$ns" "$bin" worker "${join[@]}" "$dir/worker.json5" > "$dir/worker-$name-$i.log" 2>&1 & pids+=($!)
   done

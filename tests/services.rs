@@ -473,6 +473,17 @@ async fn workers_play_whole_runs_and_a_killed_worker_costs_nothing_of_the_record
         "2",
     ]);
     up.wait_for("and 2 workers", 1, Duration::from_secs(60));
+    // Fed by workers, the recorder is the sweep's bottleneck: it runs at the system's default
+    // priority and the workers at nice 19 (the README's performance section: 0.66–0.84 of the
+    // in-memory write rate the other way round, 0.77–0.97 this way).
+    let (nice, policy) = scheduling(pid_of(&up.log(), "recorder"));
+    assert_eq!(
+        (nice, policy),
+        (0, libc::SCHED_OTHER),
+        "the recorder beside workers"
+    );
+    let (nice, policy) = scheduling(pid_of(&up.log(), "worker"));
+    assert_eq!((nice, policy), (19, libc::SCHED_OTHER), "a worker");
     let text = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../../deploy/experiments/table1.toml"
@@ -516,6 +527,14 @@ async fn workers_play_whole_runs_and_a_killed_worker_costs_nothing_of_the_record
     // The worker was killed while the window held runs on both: some of its attempts were
     // aborted and played again on the other (the record above is the clean one all the same).
     assert!(aborted >= 1, "no attempt of the killed worker was aborted");
+}
+
+/// A process's nice value and scheduling policy, from `/proc/PID/stat` (fields 19 and 41).
+fn scheduling(pid: i32) -> (i64, i32) {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // The fields after the command's name, which is in parentheses and may hold spaces.
+    let rest: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
+    (rest[16].parse().unwrap(), rest[38].parse().unwrap())
 }
 
 /// A sweep recorded in two files is analysed as one: the halves merged, or given together to

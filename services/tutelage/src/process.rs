@@ -1,6 +1,7 @@
 //! Child processes of the `tutelage` binary and the files they share: where the binary is,
 //! how a child is asked to stop, whether an endpoint is up, and a fresh scratch directory.
-//! `up`, the benchmarks and the cross-process tests use these instead of their own.
+//! `up`, the benchmarks and the cross-process tests use these instead of their own. Also the
+//! CPU priority a service process claims (the recorder's and the workers' `--priority`).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -43,5 +44,52 @@ pub async fn wait_listening(endpoint: &str, limit: Duration) {
     let t0 = Instant::now();
     while !is_listening(endpoint) && t0.elapsed() < limit {
         tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// How much of the CPU a process claims, set before it starts any thread. On a small machine
+/// the order is what matters: the services, on every step's path, before the recorder, which
+/// is on none; the recorder before the workers, which play runs far ahead of what it can write
+/// (the README's performance section).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Priority {
+    /// `SCHED_IDLE`: any other thread that wakes takes the core at once, and a core running
+    /// only this process counts as free when the kernel places a woken thread.
+    Idle,
+    /// nice 19: the lowest ordinary priority; a woken thread may wait for the end of this
+    /// process's time slice.
+    Low,
+    /// The default priority of the system.
+    Normal,
+}
+
+impl Priority {
+    /// The command-line spelling (`--priority normal`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Priority::Idle => "idle",
+            Priority::Low => "low",
+            Priority::Normal => "normal",
+        }
+    }
+
+    /// Sets this thread's CPU priority, and so that of every thread started after it (the
+    /// runtime's, Zenoh's, SQLite's). Call it before anything starts a thread.
+    pub fn set(self) -> std::io::Result<()> {
+        // SAFETY: both calls act on the calling thread (0) and read only `param`, which
+        // outlives them.
+        let r = match self {
+            Priority::Idle => {
+                let param = libc::sched_param { sched_priority: 0 };
+                unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) }
+            }
+            Priority::Low => unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) },
+            Priority::Normal => 0,
+        };
+        if r == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error())
+        }
     }
 }

@@ -6,7 +6,7 @@
 //! child's log lines are printed with its name in front. `Services::supervise` starts a
 //! service that exits again, on the same endpoint.
 
-use crate::process::{exe, wait_listening};
+use crate::process::{exe, wait_listening, Priority};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::{Duration, Instant};
@@ -41,6 +41,8 @@ pub struct Services {
     pub hub: String,
     pub db: PathBuf,
     quiet: bool,
+    /// The recorder's `--priority`, kept for its restarts.
+    recorder_priority: Priority,
 }
 
 /// The first wait before a service that died is started again, and the longest.
@@ -49,30 +51,37 @@ const BACKOFF: (Duration, Duration) = (Duration::from_millis(250), Duration::fro
 const STABLE: Duration = Duration::from_secs(30);
 
 impl Services {
+    /// The four services in the order they start. The teacher starts before the learner:
+    /// Zenoh sends a sample to its subscribers in the order they connected, and of the
+    /// environment's observation the teacher's copy is on a lockstep step's path (its answer
+    /// is what the learner waits for), the learner's is not (the README's performance section:
+    /// 75 µs to the teacher before, 48 µs after).
+    pub const FOUR: [Service; 4] = [
+        Service::Recorder,
+        Service::Environment,
+        Service::Teacher,
+        Service::Learner,
+    ];
+
     /// Starts the four services. `hub`: the endpoint for the recorder to listen on (a free
     /// loopback port when `None`). `quiet`: the children log warnings only, unless `RUST_LOG`
     /// says otherwise (for commands whose own progress is what a user wants to read).
     pub async fn spawn(hub: Option<String>, db: &Path, quiet: bool) -> Result<Services, UpError> {
-        // The teacher starts before the learner: Zenoh sends a sample to its subscribers in the
-        // order they connected, and of the environment's observation the teacher's copy is on a
-        // lockstep step's path (its answer is what the learner waits for), the learner's is not
-        // (the README's performance section: 75 µs to the teacher before, 48 µs after).
-        let four = [
-            Service::Recorder,
-            Service::Environment,
-            Service::Teacher,
-            Service::Learner,
-        ];
-        Self::spawn_only(hub, db, quiet, &four).await
+        Self::spawn_only(hub, db, quiet, &Self::FOUR, 0).await
     }
 
-    /// Starts `services` (the recorder first: it listens on `hub`), as [`Services::spawn`]; a
-    /// sweep played by workers needs only the recorder.
+    /// Starts `services` (the recorder first: it listens on `hub`), as [`Services::spawn`],
+    /// and then `workers` workers (`tutelage worker`). A sweep played by workers needs only
+    /// the recorder. With workers the recorder runs at the system's default priority and they
+    /// at nice 19: a recorder left only what workers leave wrote a 2,000-session sweep at
+    /// 0.72–0.82 of the in-memory write rate, against 0.86–0.97 ranked above them (the
+    /// README's performance section).
     pub async fn spawn_only(
         hub: Option<String>,
         db: &Path,
         quiet: bool,
         services_to_start: &[Service],
+        workers: usize,
     ) -> Result<Services, UpError> {
         let hub = match hub {
             Some(h) => h,
@@ -83,10 +92,16 @@ impl Services {
             hub: hub.clone(),
             db: db.to_owned(),
             quiet,
+            recorder_priority: if workers > 0 {
+                Priority::Normal
+            } else {
+                Priority::Idle
+            },
         };
         // Each connects to every one started before it: the mesh is complete from the start,
         // and no message waits for gossip or takes a detour through a third peer.
-        for &service in services_to_start {
+        let workers = std::iter::repeat_n(Service::Worker, workers);
+        for service in services_to_start.iter().copied().chain(workers) {
             let listen = if service == Service::Recorder {
                 hub.clone()
             } else {
@@ -103,24 +118,6 @@ impl Services {
             });
         }
         Ok(services)
-    }
-
-    /// Starts `n` workers (`tutelage worker`), each connected to every process started before
-    /// it, supervised as the services are.
-    pub async fn add_workers(&mut self, n: usize) -> Result<(), UpError> {
-        for _ in 0..n {
-            let listen = free_loopback_endpoint()?;
-            let earlier: Vec<String> = self.children.iter().map(|c| c.listen.clone()).collect();
-            let child = self.start(Service::Worker, &listen, &earlier).await?;
-            self.children.push(Supervised {
-                service: Service::Worker,
-                listen,
-                child,
-                started: Instant::now(),
-                backoff: BACKOFF.0,
-            });
-        }
-        Ok(())
     }
 
     /// Starts one service process listening on `listen` and connected to `connect`, its log
@@ -140,6 +137,7 @@ impl Services {
         }
         if service == Service::Recorder {
             cmd.arg("--db").arg(&self.db);
+            cmd.args(["--priority", self.recorder_priority.as_str()]);
         }
         if self.quiet && std::env::var_os("RUST_LOG").is_none() {
             cmd.env("RUST_LOG", "warn,zenoh=error");

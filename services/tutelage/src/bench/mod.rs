@@ -91,12 +91,11 @@ async fn hub_bus(name: &'static str) -> Result<(Bus, String)> {
 /// The four services as processes on `db`, or with `workers` the recorder and that many
 /// workers (what a sweep needs), and a bus of this process connected to them, once all are up.
 async fn services_and_bus(db: &Path, workers: usize) -> Result<(Services, Bus)> {
-    let mut services = if workers > 0 {
-        Services::spawn_only(None, db, true, &[Service::Recorder]).await?
+    let services = if workers > 0 {
+        Services::spawn_only(None, db, true, &[Service::Recorder], workers).await?
     } else {
         Services::spawn(None, db, true).await?
     };
-    services.add_workers(workers).await?;
     let bus = Bus::open(
         &BusConfig {
             connect: vec![services.hub.clone()],

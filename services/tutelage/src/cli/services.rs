@@ -2,6 +2,7 @@
 
 use super::bus_args::BusArgs;
 use super::{close, runtime, Execute};
+use crate::process::Priority;
 use crate::serve;
 use anyhow::Result;
 use std::path::PathBuf;
@@ -37,6 +38,11 @@ pub struct Worker {
     /// Runs played at once (default: the machine's cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// How much of the CPU the worker claims (as the recorder's `--priority`). By default
+    /// nice 19: it plays runs far faster than a recorder writes them, and a recorder it
+    /// starves of the CPU makes the whole sweep slower.
+    #[arg(long, value_enum, default_value_t = Priority::Low)]
+    priority: Priority,
 }
 
 /// Run the recorder service, writing every run to a SQLite file.
@@ -46,22 +52,13 @@ pub struct Recorder {
     bus: BusArgs,
     #[arg(long, default_value = "tutelage.db")]
     db: PathBuf,
-    /// How much of the CPU the recorder claims. It is on no step's path: by default it
-    /// takes only what the services leave (see the README's performance section), and
-    /// confirms a run complete once it is written, however far behind it is.
-    #[arg(long, value_enum, default_value_t = PriorityArg::Idle)]
-    priority: PriorityArg,
-}
-
-/// [`serve::recorder::Priority`] on the command line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum PriorityArg {
-    /// `SCHED_IDLE`: it runs only when a core has nothing else to do.
-    Idle,
-    /// nice 19.
-    Low,
-    /// The system's default.
-    Normal,
+    /// How much of the CPU the recorder claims: `idle` (`SCHED_IDLE`), `low` (nice 19) or
+    /// `normal`. It is on no step's path: by default it takes only what the services leave
+    /// (see the README's performance section), and confirms a run complete once it is
+    /// written, however far behind it is. Fed by workers, it is the sweep's bottleneck:
+    /// `tutelage up --workers N` starts it at `normal`.
+    #[arg(long, value_enum, default_value_t = Priority::Idle)]
+    priority: Priority,
 }
 
 /// Runs one service until it is asked to stop, then closes its session.
@@ -105,6 +102,7 @@ impl Execute for Teacher {
 
 impl Execute for Worker {
     fn execute(self) -> Result<()> {
+        self.priority.set()?;
         let threads = self
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
@@ -116,12 +114,7 @@ impl Execute for Worker {
 
 impl Execute for Recorder {
     fn execute(self) -> Result<()> {
-        use serve::recorder::Priority;
-        serve::recorder::set_priority(match self.priority {
-            PriorityArg::Idle => Priority::Idle,
-            PriorityArg::Low => Priority::Low,
-            PriorityArg::Normal => Priority::Normal,
-        })?;
+        self.priority.set()?;
         let db = self.db;
         service(self.bus, "recorder", |b| async move {
             Ok(serve::recorder::run(b, db, shutdown_signal()).await?)

@@ -39,8 +39,9 @@ impl Up {
             !is_listening(&listen),
             "something already listens on {listen}: are the services up already?"
         );
-        let mut services = Services::spawn(Some(listen.clone()), &db, false).await?;
-        services.add_workers(workers).await?;
+        let mut services =
+            Services::spawn_only(Some(listen.clone()), &db, false, &Services::FOUR, workers)
+                .await?;
         let bus = Bus::open(
             &BusConfig {
                 connect: vec![listen.clone()],

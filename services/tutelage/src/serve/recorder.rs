@@ -173,40 +173,6 @@ async fn announce(
     Ok(())
 }
 
-/// How much of the CPU the recorder claims. It is on no step's path, so by default it takes
-/// only what the services leave.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Priority {
-    /// `SCHED_IDLE`: any other thread that wakes takes the core at once, and a core running
-    /// only the recorder counts as free when the kernel places a woken thread.
-    Idle,
-    /// nice 19: the lowest ordinary priority; a woken thread may wait for the end of the
-    /// recorder's time slice.
-    Low,
-    /// The default priority of the system.
-    Normal,
-}
-
-/// Sets this thread's CPU priority, and so that of every thread started after it (the
-/// runtime's, Zenoh's, SQLite's). Call it before anything starts a thread.
-pub fn set_priority(priority: Priority) -> std::io::Result<()> {
-    // SAFETY: both calls act on the calling thread (0) and read only `param`, which outlives
-    // them.
-    let r = match priority {
-        Priority::Idle => {
-            let param = libc::sched_param { sched_priority: 0 };
-            unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) }
-        }
-        Priority::Low => unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) },
-        Priority::Normal => 0,
-    };
-    if r == 0 {
-        Ok(())
-    } else {
-        Err(std::io::Error::last_os_error())
-    }
-}
-
 /// The recorder's state between messages.
 struct Recorder {
     bus: Bus,
