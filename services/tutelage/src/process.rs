@@ -51,7 +51,7 @@ pub async fn wait_listening(endpoint: &str, limit: Duration) {
 /// the order is what matters: the services, on every step's path, before the recorder, which
 /// is on none; the recorder before the workers, which play runs far ahead of what it can write
 /// (the README's performance section).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Priority {
     /// `SCHED_IDLE`: any other thread that wakes takes the core at once, and a core running
     /// only this process counts as free when the kernel places a woken thread.
@@ -61,6 +61,22 @@ pub enum Priority {
     Low,
     /// The default priority of the system.
     Normal,
+}
+
+/// A `--priority` that is none of `idle`, `low`, `normal`.
+#[derive(Debug, thiserror::Error)]
+#[error("no priority {0:?}: idle, low or normal")]
+pub struct UnknownPriority(String);
+
+impl std::str::FromStr for Priority {
+    type Err = UnknownPriority;
+
+    fn from_str(s: &str) -> Result<Priority, UnknownPriority> {
+        [Priority::Idle, Priority::Low, Priority::Normal]
+            .into_iter()
+            .find(|p| p.as_str() == s)
+            .ok_or_else(|| UnknownPriority(s.to_owned()))
+    }
 }
 
 impl Priority {

@@ -41,7 +41,7 @@ pub struct Worker {
     /// How much of the CPU the worker claims (as the recorder's `--priority`). By default
     /// nice 19: it plays runs far faster than a recorder writes them, and a recorder it
     /// starves of the CPU makes the whole sweep slower.
-    #[arg(long, value_enum, default_value_t = Priority::Low)]
+    #[arg(long, default_value = "low")]
     priority: Priority,
 }
 
@@ -57,7 +57,7 @@ pub struct Recorder {
     /// (see the README's performance section), and confirms a run complete once it is
     /// written, however far behind it is. Fed by workers, it is the sweep's bottleneck:
     /// `tutelage up --workers N` starts it at `normal`.
-    #[arg(long, value_enum, default_value_t = Priority::Idle)]
+    #[arg(long, default_value = "idle")]
     priority: Priority,
 }
 
