@@ -73,9 +73,8 @@ impl Services {
     /// Starts `services` (the recorder first: it listens on `hub`), as [`Services::spawn`],
     /// and then `workers` workers (`tutelage worker`). A sweep played by workers needs only
     /// the recorder. With workers the recorder runs at the system's default priority and they
-    /// at nice 19: a recorder left only what workers leave wrote a 2,000-session sweep at
-    /// 0.72–0.82 of the in-memory write rate, against 0.86–0.97 ranked above them (the
-    /// README's performance section).
+    /// at nice 19 (their default): fed by workers, the recorder is the sweep's bottleneck, and
+    /// one left only what they leave slowed it (the README's performance section measures it).
     pub async fn spawn_only(
         hub: Option<String>,
         db: &Path,
