@@ -523,7 +523,7 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
             service: Service::Learner,
             instance: "forged".into(),
             entries: vec![(0, Logged::Decision(decision.clone()))],
-            last: true,
+            last: Some(1),
         };
         let learner_key = keys::run_from(run, Topic::Log, Service::Learner);
         let teacher_log = keys::run_from(run, Topic::Log, Service::Teacher);

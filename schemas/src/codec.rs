@@ -12,7 +12,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The version of the binary wire format. A message with another version is refused.
-pub const WIRE_VERSION: u8 = 4;
+pub const WIRE_VERSION: u8 = 5;
 
 /// The largest payload any service accepts.
 pub const MAX_PAYLOAD: usize = 256 * 1024;
@@ -222,7 +222,7 @@ mod tests {
             service: crate::message::Service::Teacher,
             instance: "i".into(),
             entries: Vec::new(),
-            last: false,
+            last: None,
         };
         let good = encode(&batch);
         assert!(decode::<crate::message::LogBatch>(&good).is_ok());

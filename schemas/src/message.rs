@@ -356,6 +356,16 @@ impl Logged {
         }
     }
 
+    /// Its sequence number, in its publisher's numbering.
+    pub fn seq(&self) -> u64 {
+        match self {
+            Logged::Observation(m) => m.seq,
+            Logged::Feedback(m) => m.seq,
+            Logged::Decision(m) => m.seq,
+            Logged::StrategyChanged(m) => m.seq,
+        }
+    }
+
     /// The service that publishes this kind of message (a person's feedback aside).
     pub fn service(&self) -> Service {
         match self {
@@ -379,9 +389,11 @@ pub struct LogBatch {
     pub instance: String,
     /// (µs since the epoch when it was published, the message).
     pub entries: Vec<(u64, Logged)>,
-    /// The service will publish nothing more for this run: the recorder may complete it once
-    /// every service's log has ended.
-    pub last: bool,
+    /// `Some(n)`: the service will publish nothing more for this run, and it published `n`
+    /// messages of its own numbering (sequence numbers `1..=n`), so that the recorder can tell
+    /// a whole log from one whose tail never came. The recorder completes a run once every
+    /// service's log has ended and every number up to each `n` is in.
+    pub last: Option<u64>,
 }
 
 /// The four kinds of service, and the worker, which plays the environment, the learner and the
@@ -433,11 +445,24 @@ pub struct Ready {
     pub instance: String,
 }
 
+/// A submitter's question before it starts a run: what does your file hold of it? Sent as the
+/// payload of a status query ([`crate::keys::status_query`]); a recorder that is not recording
+/// the run answers from its file (without this payload it answers only of the runs it records).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordedQuery {
+    pub run: RunId,
+    /// The plan the run is submitted under ([`RunSpec::plan`]): a file that holds its experiment
+    /// under another plan answers `Refused`.
+    pub plan: String,
+}
+
 /// The recorder's answer to "is run R complete?".
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunStatus {
     pub run: RunId,
-    /// The attempt the state is about (0 when the recorder does not know the run).
+    /// The attempt the state is about (0 when the recorder does not know the run; for an
+    /// answer to a [`RecordedQuery`], the file's attempt, with `Unknown` for an attempt the
+    /// file holds as running that this recorder is not recording: one cut short).
     pub attempt: u32,
     pub state: RunState,
     /// Steps written so far.

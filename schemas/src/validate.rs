@@ -345,6 +345,15 @@ impl Validate for Ready {
     }
 }
 
+impl Validate for RecordedQuery {
+    fn run(&self) -> &crate::RunId {
+        &self.run
+    }
+    fn validate(&self) -> Result<(), Invalid> {
+        name("plan", &self.plan)
+    }
+}
+
 impl Validate for RunStatus {
     fn run(&self) -> &crate::RunId {
         &self.run

@@ -154,6 +154,9 @@ struct RunLog {
     sent: LogEntries,
     /// The service is done with the run: its last batch went out.
     ended: bool,
+    /// The highest sequence number of the service's own messages logged (they are numbered
+    /// from 1 without a gap): what its last batch says it published.
+    top: u64,
 }
 
 /// `entries` of one attempt's log as batches of at most [`LOG_CHUNK`] (one, empty, if there are
@@ -164,7 +167,7 @@ fn log_batches(
     service: Service,
     instance: &str,
     mut entries: LogEntries,
-    last: bool,
+    last: Option<u64>,
 ) -> Vec<LogBatch> {
     let mut out = Vec::new();
     loop {
@@ -176,7 +179,7 @@ fn log_batches(
             service,
             instance: instance.to_owned(),
             entries,
-            last: last && done,
+            last: last.filter(|_| done),
         });
         if done {
             return out;
@@ -266,15 +269,26 @@ impl Bus {
     /// plays a run's services in one process, gives the recorder.
     pub fn log_as(&self, service: Service, msg: impl Into<Logged>) {
         let logged: Logged = msg.into();
+        // Only the service's own kinds of message count for its tail (the learner also logs a
+        // person's feedback it took, in the person's client's numbering).
+        let own = if logged.service() == service {
+            logged.seq()
+        } else {
+            0
+        };
         let entry = (now_us(), logged);
         let mut logs = self.logs.lock().unwrap();
         let key = (entry.1.run().clone(), service);
         match logs.get_mut(&key) {
-            Some(log) => log.unsent.push(entry),
+            Some(log) => {
+                log.unsent.push(entry);
+                log.top = log.top.max(own);
+            }
             None => {
                 let log = RunLog {
                     attempt: 1,
                     unsent: vec![entry],
+                    top: own,
                     ..Default::default()
                 };
                 logs.insert(key, log);
@@ -315,7 +329,7 @@ impl Bus {
             .map(|(k, l)| (k.clone(), l.attempt, std::mem::take(&mut l.unsent)))
             .collect();
         for (key, attempt, entries) in pending {
-            let sent = self.send_log(&key, attempt, entries, false)?;
+            let sent = self.send_log(&key, attempt, entries, None)?;
             self.keep_sent(&key, attempt, sent, false);
         }
         Ok(())
@@ -326,22 +340,22 @@ impl Bus {
     /// has committed the run (its final status), for a recorder that has to recover it.
     pub fn end_run(&self, run: &RunId) -> Result<(), BusError> {
         let _sending = self.sending.lock().unwrap();
-        let mut ending: Vec<((RunId, Service), u32, LogEntries)> = self
+        let mut ending: Vec<((RunId, Service), u32, LogEntries, u64)> = self
             .logs
             .lock()
             .unwrap()
             .iter_mut()
             .filter(|((r, _), _)| r == run)
-            .map(|(k, l)| (k.clone(), l.attempt, std::mem::take(&mut l.unsent)))
+            .map(|(k, l)| (k.clone(), l.attempt, std::mem::take(&mut l.unsent), l.top))
             .collect();
         if ending.is_empty() {
-            // A service that never logged the run still says its log ended.
+            // A service that never logged the run still says its log ended (with nothing).
             if let Some(service) = self.logs_as {
-                ending.push(((run.clone(), service), 1, Vec::new()));
+                ending.push(((run.clone(), service), 1, Vec::new(), 0));
             }
         }
-        for (key, attempt, entries) in ending {
-            let sent = self.send_log(&key, attempt, entries, true)?;
+        for (key, attempt, entries, top) in ending {
+            let sent = self.send_log(&key, attempt, entries, Some(top))?;
             self.keep_sent(&key, attempt, sent, true);
         }
         drop(_sending);
@@ -385,7 +399,7 @@ impl Bus {
         (run, service): &(RunId, Service),
         attempt: u32,
         entries: LogEntries,
-        last: bool,
+        last: Option<u64>,
     ) -> Result<LogEntries, BusError> {
         let service = *service;
         let key = keys::run_from(run, Topic::Log, service);
@@ -435,7 +449,7 @@ impl Bus {
                         .flat_map(|((_, service), l)| {
                             let all = l.sent.iter().chain(&l.unsent).cloned().collect();
                             // The end only once nothing is left unsent: those entries are in here.
-                            let last = l.ended && l.unsent.is_empty();
+                            let last = (l.ended && l.unsent.is_empty()).then_some(l.top);
                             log_batches(&run, l.attempt, *service, &instance, all, last)
                         })
                         .collect()
@@ -599,6 +613,57 @@ impl Bus {
             .status_of(run, wait)
             .await?
             .map_or(tutelage_schemas::RunState::Unknown, |s| s.state))
+    }
+
+    /// What the recorders' files hold of `run`, asked before it is started under `plan`
+    /// ([`tutelage_schemas::RecordedQuery`]): a final state recorded for good, `Refused` (the
+    /// experiment is bound to another plan there), or `Unknown` with the highest attempt any
+    /// file holds (0: none holds it). A recorder that is recording the run says `Running`.
+    pub async fn recorded_state(
+        &self,
+        run: &RunId,
+        plan: &str,
+        wait: Duration,
+    ) -> Result<tutelage_schemas::RunStatus, BusError> {
+        use tutelage_schemas::{RecordedQuery, RunState, RunStatus};
+        let ask = RecordedQuery {
+            run: run.clone(),
+            plan: plan.to_owned(),
+        };
+        let replies = self
+            .session
+            .get(keys::status_query(run))
+            .payload(codec::encode(&ask))
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(wait)
+            .await?;
+        let mut best = RunStatus {
+            run: run.clone(),
+            attempt: 0,
+            state: RunState::Unknown,
+            steps: 0,
+        };
+        while let Ok(reply) = replies.recv_async().await {
+            let Ok(sample) = reply.result() else { continue };
+            let raw = Raw {
+                key: sample.key_expr().as_str().to_owned(),
+                payload: sample.payload().to_bytes().into_owned(),
+                format: Format::Bincode,
+                received_us: now_us(),
+            };
+            let Some(status) = self.decode::<RunStatus>(&raw).filter(|s| s.run == *run) else {
+                continue;
+            };
+            // A file's final word outranks a recorder that does not know the run.
+            if status.state != RunState::Unknown {
+                if !best.state.is_final() {
+                    best = status;
+                }
+            } else if best.state == RunState::Unknown {
+                best.attempt = best.attempt.max(status.attempt);
+            }
+        }
+        Ok(best)
     }
 
     /// How many steps of `run` its recorder has (`None` when no recorder knows it).

@@ -180,6 +180,16 @@ impl SeqTracker {
     pub fn count(&self) -> usize {
         self.seen
     }
+
+    /// Whether `seq` has been seen.
+    pub fn has(&self, seq: u64) -> bool {
+        (1..self.next.max(1)).contains(&seq) || self.beyond.contains(&seq)
+    }
+
+    /// Whether every number from 1 to `n` has been seen (a publisher said it sent `n`).
+    pub fn has_all_to(&self, n: u64) -> bool {
+        self.next.max(1) > n
+    }
 }
 
 /// The ranges (inclusive) of numbers from `from` up to the last of `present` that `present`
@@ -225,6 +235,8 @@ pub struct RunRecord {
     pub strategy_changes: Vec<StrategyChanged>,
     /// Which step each feedback message's reward was credited to, from the learner's decisions.
     credits: BTreeMap<(FeedbackSource, u64), u64>,
+    /// A person's messages the learner's decisions say they took ([`Decision::took`]).
+    took: std::collections::BTreeSet<u64>,
     pub finished: Option<(bool, u32)>,
     /// The step of the observation that finished the session.
     final_step: Option<u64>,
@@ -303,6 +315,7 @@ impl RunRecord {
             row.teacher_reward = Some(row.teacher_reward.unwrap_or(0.0) + c.reward);
             self.credits.insert((c.source, c.feedback_seq), c.step);
         }
+        self.took.extend(d.took.iter().map(|t| t.seq));
         Seen::New
     }
 
@@ -340,8 +353,29 @@ impl RunRecord {
         seen
     }
 
+    /// The feedback messages the learner's decisions credited or took that the record does not
+    /// hold, as (source, seq): the learner heard them, so they were sent, and a record without
+    /// them is not whole (a person's acknowledged reward among them).
+    pub fn unheard(&self) -> Vec<(FeedbackSource, u64)> {
+        let heard = |source: FeedbackSource, seq: u64| match source {
+            FeedbackSource::Simulated => self.teacher_seq.has(seq),
+            FeedbackSource::Human => self.human_seq.has(seq),
+        };
+        let mut out: Vec<(FeedbackSource, u64)> = self
+            .credits
+            .keys()
+            .copied()
+            .chain(self.took.iter().map(|s| (FeedbackSource::Human, *s)))
+            .filter(|(source, seq)| !heard(*source, *seq))
+            .collect();
+        out.sort();
+        out.dedup();
+        out
+    }
+
     /// Whether every message of the finished session has arrived: the final observation is
-    /// in, every decision before it is in, and no publisher's sequence has a gap.
+    /// in, every decision before it is in, no publisher's sequence has a gap, and every
+    /// feedback message the learner credited or took is in.
     pub fn is_complete(&self) -> bool {
         let Some(last) = self.final_step else {
             return false;
@@ -349,6 +383,7 @@ impl RunRecord {
         self.environment_seq.gaps().is_empty()
             && self.learner_seq.gaps().is_empty()
             && self.teacher_seq.gaps().is_empty()
+            && self.unheard().is_empty()
             && (0..last).all(|k| {
                 self.rows
                     .get(k)
@@ -393,6 +428,28 @@ impl RunRecord {
             let g = t.gaps();
             if !g.is_empty() {
                 parts.push(format!("{name} seq {}", describe(&g)));
+            }
+        }
+        let unheard = self.unheard();
+        if !unheard.is_empty() {
+            let seqs = |source| {
+                unheard
+                    .iter()
+                    .filter(|(s, _)| *s == source)
+                    .map(|(_, q)| (*q, *q))
+                    .collect::<Vec<_>>()
+            };
+            for (source, who) in [
+                (FeedbackSource::Simulated, "the teacher's"),
+                (FeedbackSource::Human, "the person's"),
+            ] {
+                let r = seqs(source);
+                if !r.is_empty() {
+                    parts.push(format!(
+                        "{who} feedback the learner took, seq {}",
+                        describe(&r)
+                    ));
+                }
             }
         }
         if let Some(last) = self.final_step {

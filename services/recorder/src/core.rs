@@ -18,8 +18,14 @@ use tutelage_schemas::{
     RunStatus, Service, StrategyChanged,
 };
 
-/// How long a finished session may wait for stragglers before a gap is reported.
-pub const GAP_GRACE_US: u64 = 3_000_000;
+/// How long a finished session may wait for stragglers before a gap is reported: its last
+/// messages, and the end of every log. A run is never completed without them (a service paused
+/// for a while sends its tail when it resumes; one that died sent it nowhere).
+pub const GAP_GRACE_US: u64 = 10_000_000;
+
+/// How long after the session finished a run that is not whole asks the services again for
+/// what they kept of its log ([`RecorderCore::overdue`]).
+pub const ASK_AGAIN_US: u64 = 2_000_000;
 
 /// One row for the store to write.
 #[derive(Debug, Clone, PartialEq)]
@@ -93,6 +99,10 @@ struct Live {
     gap_reported: bool,
     /// The services whose log of this run has not ended yet: a message may still come.
     logs_open: HashSet<Service>,
+    /// How many messages each service whose log ended says it published.
+    tails: HashMap<Service, u64>,
+    /// The services were asked again for their kept logs of this run ([`RecorderCore::overdue`]).
+    asked_again: bool,
     /// Messages delivered more than once (a recovery, a replay), taken once.
     duplicates: u64,
 }
@@ -222,6 +232,8 @@ impl RecorderCore {
                 finished_seen_us: None,
                 gap_reported: false,
                 logs_open: HashSet::new(),
+                tails: HashMap::new(),
+                asked_again: false,
                 duplicates: 0,
             },
         );
@@ -229,18 +241,37 @@ impl RecorderCore {
     }
 
     /// The run is complete only once each of `services` has ended its log
-    /// ([`RecorderCore::log_ended`]), or a grace period after the session finished.
+    /// ([`RecorderCore::log_ended`]) and every message it says it published is in.
     pub fn expect_logs(&mut self, run: &RunId, services: &[Service]) {
         if let Some(live) = self.live.get_mut(run) {
             live.logs_open = services.iter().copied().collect();
         }
     }
 
-    /// `service` will send nothing more about `run`.
-    pub fn log_ended(&mut self, run: &RunId, service: Service) {
+    /// `service` will send nothing more about `run`, and it published `published` messages of
+    /// its own numbering.
+    pub fn log_ended(&mut self, run: &RunId, service: Service, published: u64) {
         if let Some(live) = self.live.get_mut(run) {
             live.logs_open.remove(&service);
+            let top = live.tails.entry(service).or_default();
+            *top = (*top).max(published);
         }
+    }
+
+    /// The runs whose session finished [`ASK_AGAIN_US`] ago and that are not whole yet, each
+    /// once, with their attempt: the adapter asks the services again for their kept logs.
+    pub fn overdue(&mut self, now_us: u64) -> Vec<(RunId, u32)> {
+        let mut out = Vec::new();
+        for (run, live) in self.live.iter_mut() {
+            let late = live
+                .finished_seen_us
+                .is_some_and(|t| now_us.saturating_sub(t) > ASK_AGAIN_US);
+            if late && !live.asked_again {
+                live.asked_again = true;
+                out.push((run.clone(), live.attempt));
+            }
+        }
+        out
     }
 
     /// A message from a service's log (or the in-memory runner), received at `at_us`: the
@@ -378,13 +409,10 @@ impl RecorderCore {
             let graced = live
                 .finished_seen_us
                 .is_some_and(|t| now_us.saturating_sub(t) > GAP_GRACE_US);
-            // The cheap test first: a run is polled after every drain of the inbound messages.
-            if (live.logs_open.is_empty() || graced) && live.record.is_complete() {
+            // The cheap tests first: a run is polled after every drain of the inbound messages.
+            if live.logs_open.is_empty() && tails_in(live) && live.record.is_complete() {
                 if live.duplicates > 0 {
                     tracing::info!(run = %run, duplicates = live.duplicates, "messages delivered more than once were taken once");
-                }
-                if !live.logs_open.is_empty() {
-                    tracing::warn!(run = %run, open = ?live.logs_open, "completing a run whose logs did not all end");
                 }
                 let last = live
                     .record
@@ -408,10 +436,10 @@ impl RecorderCore {
                     steps: last,
                 });
                 completed.push(run.clone());
-            } else if !live.gap_reported && graced && !live.record.is_complete() {
+            } else if !live.gap_reported && graced {
                 live.gap_reported = true;
                 let state = RunState::Gap {
-                    missing: live.record.missing(),
+                    missing: missing(live),
                 };
                 rows.push(Row::Finished {
                     run: run.clone(),
@@ -541,6 +569,53 @@ impl RecorderCore {
             },
         }
     }
+}
+
+/// Whether every message each ended log says its service published is in the record.
+fn tails_in(live: &Live) -> bool {
+    live.tails
+        .iter()
+        .all(|(service, n)| tracker(&live.record, *service).is_none_or(|t| t.has_all_to(*n)))
+}
+
+/// The sequence numbers of a service's own messages in a run's record.
+fn tracker(record: &RunRecord, service: Service) -> Option<&crate::assemble::SeqTracker> {
+    match service {
+        Service::Environment => Some(&record.environment_seq),
+        Service::Learner => Some(&record.learner_seq),
+        Service::Teacher => Some(&record.teacher_seq),
+        Service::Recorder | Service::Worker => None,
+    }
+}
+
+/// What a finished run lacks, in words: the record's gaps, the logs that did not end, and the
+/// last messages a log says were published that never came.
+fn missing(live: &Live) -> String {
+    let mut parts = Vec::new();
+    if !live.record.is_complete() {
+        parts.push(live.record.missing());
+    }
+    let mut open: Vec<&str> = live.logs_open.iter().map(|s| s.as_str()).collect();
+    open.sort();
+    if !open.is_empty() {
+        parts.push(format!(
+            "the {} log did not end within {} s of the session's end (its last messages may be missing)",
+            open.join(" and "),
+            GAP_GRACE_US / 1_000_000
+        ));
+    }
+    let mut tails: Vec<(&Service, &u64)> = live.tails.iter().collect();
+    tails.sort_by_key(|(s, _)| s.as_str());
+    for (service, n) in tails {
+        if let Some(t) = tracker(&live.record, *service).filter(|t| !t.has_all_to(*n)) {
+            parts.push(format!(
+                "the {} said it published {n} messages; {} of them arrived",
+                service.as_str(),
+                t.count()
+            ));
+        }
+    }
+    parts.join("; ")
 }
 
 /// The episodes of a finished session, from its steps.
@@ -806,7 +881,18 @@ mod tests {
         let (early, late) = (&msgs[..last_f], &msgs[last_f..]);
         let mut rows = feed(&mut core, early);
         rows.extend(feed(&mut core, &late[1..]));
-        core.log_ended(&spec.run, Service::Environment);
+        let published = |service: Service| {
+            msgs.iter()
+                .filter(|m| m.service() == service)
+                .map(|m| m.seq())
+                .max()
+                .unwrap_or(0)
+        };
+        core.log_ended(
+            &spec.run,
+            Service::Environment,
+            published(Service::Environment),
+        );
         let (more, statuses) = core.poll(10);
         rows.extend(more);
         assert!(
@@ -814,7 +900,7 @@ mod tests {
             "complete before the teacher's log ended"
         );
         rows.extend(feed(&mut core, &late[..1]));
-        core.log_ended(&spec.run, Service::Teacher);
+        core.log_ended(&spec.run, Service::Teacher, published(Service::Teacher));
         let (more, statuses) = core.poll(20);
         rows.extend(more);
         assert!(matches!(statuses[0].state, RunState::Complete { .. }));
@@ -823,5 +909,110 @@ mod tests {
             .filter(|m| matches!(m, Logged::Feedback(_)))
             .count();
         assert_eq!(feedback_rows(&rows), all, "the late feedback was lost");
+    }
+    /// The tail of a log is part of the record: a run whose teacher's last messages never came
+    /// is not complete, whether its log said how many it published (they are counted) or never
+    /// ended at all (a paused or dead teacher); once the grace period is over it is a gap that
+    /// says what is missing. Issue: the last 29 feedback rows missing from a run recorded
+    /// `complete`.
+    #[test]
+    fn a_missing_tail_is_a_gap_never_complete() {
+        let (spec, msgs) = session();
+        let services = [Service::Environment, Service::Learner, Service::Teacher];
+        let published = |service: Service| {
+            msgs.iter()
+                .filter(|m| m.service() == service)
+                .map(|m| m.seq())
+                .max()
+                .unwrap_or(0)
+        };
+        let teacher_top = published(Service::Teacher);
+        // Every message but the teacher's last three.
+        let cut: Vec<Logged> = msgs
+            .iter()
+            .filter(|m| !(m.service() == Service::Teacher && m.seq() + 3 > teacher_top))
+            .cloned()
+            .collect();
+        for ends in [true, false] {
+            let mut core = RecorderCore::new();
+            core.start(&spec, None, 0).unwrap();
+            core.expect_logs(&spec.run, &services);
+            feed(&mut core, &cut);
+            for s in services {
+                if ends || s != Service::Teacher {
+                    core.log_ended(&spec.run, s, published(s));
+                }
+            }
+            let (_, statuses) = core.poll(10);
+            assert!(statuses.is_empty(), "complete without the teacher's tail");
+            assert_eq!(core.overdue(10 + ASK_AGAIN_US + 1).len(), 1, "asked again");
+            assert!(core.overdue(10 + ASK_AGAIN_US + 2).is_empty(), "once");
+            let (_, statuses) = core.poll(10 + GAP_GRACE_US + 1);
+            let RunState::Gap { missing } = &statuses[0].state else {
+                panic!("{:?}", statuses[0])
+            };
+            if ends {
+                assert!(
+                    missing.contains(&format!("teacher said it published {teacher_top} messages")),
+                    "{missing}"
+                );
+            } else {
+                assert!(missing.contains("teacher log did not end"), "{missing}");
+            }
+        }
+        // The tail comes late (the teacher resumed): complete, with every feedback row.
+        let mut core = RecorderCore::new();
+        core.start(&spec, None, 0).unwrap();
+        core.expect_logs(&spec.run, &services);
+        let mut rows = feed(&mut core, &cut);
+        for s in services {
+            core.log_ended(&spec.run, s, published(s));
+        }
+        assert!(core.poll(GAP_GRACE_US / 2).1.is_empty());
+        rows.extend(feed(&mut core, &msgs));
+        let (more, statuses) = core.poll(GAP_GRACE_US / 2 + 1);
+        rows.extend(more);
+        assert!(matches!(statuses[0].state, RunState::Complete { .. }));
+        let feedback = rows
+            .iter()
+            .filter(|r| matches!(r, Row::Feedback { .. }))
+            .count();
+        assert_eq!(feedback as u64, teacher_top);
+    }
+
+    /// A feedback message the learner credited is part of the record: without it the run is a
+    /// gap, even with no publisher's sequence broken (a person's reward the recorder never heard).
+    #[test]
+    fn feedback_the_learner_credited_must_be_in_the_record() {
+        let (spec, msgs) = session();
+        let credited = msgs
+            .iter()
+            .find_map(|m| match m {
+                Logged::Decision(d) => d.credits.first().map(|c| c.feedback_seq),
+                _ => None,
+            })
+            .expect("a credit");
+        // The credited message and every later teacher message are gone: no gap in the
+        // teacher's numbers that the record could see, only the learner's word.
+        let cut: Vec<Logged> = msgs
+            .iter()
+            .filter(|m| !(matches!(m, Logged::Feedback(_)) && m.seq() >= credited))
+            .cloned()
+            .collect();
+        let mut core = RecorderCore::new();
+        core.start(&spec, None, 0).unwrap();
+        feed(&mut core, &cut);
+        assert!(
+            core.poll(10).1.is_empty(),
+            "complete without a credited reward"
+        );
+        let (_, statuses) = core.poll(10 + GAP_GRACE_US + 1);
+        let RunState::Gap { missing } = &statuses[0].state else {
+            panic!("{:?}", statuses[0])
+        };
+        assert!(
+            missing.contains("the teacher's feedback the learner took"),
+            "{missing}"
+        );
     }
 }

@@ -83,7 +83,7 @@ fn corpus(spec: &RunSpec) -> Vec<Vec<u8>> {
         service: Service::Environment,
         instance: "e".into(),
         entries: msgs.iter().take(8).map(|m| (1, m.clone())).collect(),
-        last: false,
+        last: None,
     }));
     out
 }

@@ -27,6 +27,17 @@ pub enum StoreError {
         path: std::path::PathBuf,
         reason: String,
     },
+    #[error(
+        "{0} is being written by another recorder or command: one database has one writer; \
+         stop the other (`tutelage up`, `tutelage recorder`, `simulate --db`, `merge`) or give \
+         this one another file"
+    )]
+    Taken(std::path::PathBuf),
+    #[error("{path}: {what}")]
+    Io {
+        path: std::path::PathBuf,
+        what: String,
+    },
 }
 
 /// The schema, embedded at build time.
@@ -102,6 +113,10 @@ pub struct Recorded {
     pub plan: String,
     /// Its recorded state, as the recorder announced it (`attempt` the recorded attempt).
     pub status: tutelage_schemas::RunStatus,
+    /// A person taught it.
+    pub person: bool,
+    /// The experiment it was recorded under.
+    pub experiment: String,
 }
 
 /// Which of `runs` the file holds at all, in one query: the recorder asks this of the runs whose
@@ -131,6 +146,26 @@ pub async fn recorded(
     c: &mut SqliteConnection,
     run: &tutelage_schemas::RunId,
 ) -> Result<Option<Recorded>, StoreError> {
+    Ok(in_file(c, run).await?.filter(|r| r.for_good()))
+}
+
+impl Recorded {
+    /// Whether the run must not be recorded again: complete, or a person's run ended.
+    pub fn for_good(&self) -> bool {
+        match self.status.state {
+            RunState::Complete { .. } => true,
+            RunState::Running | RunState::Unknown => false,
+            _ => self.person,
+        }
+    }
+}
+
+/// What the file holds of `run`, whatever its state (`running`: an attempt that is being
+/// recorded, or one cut short by an interruption; its `attempt` is the file's).
+pub async fn in_file(
+    c: &mut SqliteConnection,
+    run: &tutelage_schemas::RunId,
+) -> Result<Option<Recorded>, StoreError> {
     type Head = (
         String,
         i64,
@@ -139,16 +174,17 @@ pub async fn recorded(
         Option<String>,
         String,
         i64,
+        String,
     );
     let head: Option<Head> = sqlx::query_as(
         "SELECT e.plan, r.attempt, r.status, r.reason, r.gap, r.teacher_model, \
-         (SELECT COUNT(*) FROM steps s WHERE s.run_id = r.run_id) \
+         (SELECT COUNT(*) FROM steps s WHERE s.run_id = r.run_id), r.experiment \
          FROM runs r JOIN experiments e ON e.name = r.experiment WHERE r.run_id = ?",
     )
     .bind(run.as_str())
     .fetch_optional(&mut *c)
     .await?;
-    let Some((plan, attempt, status, reason, gap, teacher, steps)) = head else {
+    let Some((plan, attempt, status, reason, gap, teacher, steps, experiment)) = head else {
         return Ok(None);
     };
     let reason = reason.unwrap_or_default();
@@ -191,15 +227,16 @@ pub async fn recorded(
                 },
             }
         }
-        _ if teacher != tutelage_schemas::spec::HUMAN => return Ok(None),
         "gap" => RunState::Gap {
             missing: gap.unwrap_or_default(),
         },
         "aborted" => RunState::Aborted { reason },
         "abandoned" => RunState::Abandoned { reason },
-        _ => return Ok(None),
+        _ => RunState::Running,
     };
     Ok(Some(Recorded {
+        person: teacher == tutelage_schemas::spec::HUMAN,
+        experiment,
         plan,
         status: tutelage_schemas::RunStatus {
             run: run.clone(),
@@ -220,6 +257,9 @@ pub struct Written {
     /// Rows left out because their run had a refused row before: once a run's record holds a
     /// row of another session, nothing more of that delivery is mixed in.
     pub skipped: u64,
+    /// Runs whose recorder said `complete` that were written as a gap ([`NOT_WHOLE`]): some of
+    /// their rows were refused. Whoever announces their state announces that.
+    pub not_whole: Vec<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -269,6 +309,32 @@ pub struct SqliteStore {
     conn: SqliteConnection,
     /// Runs with a refused row: the rest of what is delivered for them is left out.
     refused: std::collections::HashSet<String>,
+    /// The file, locked for this writer alone while the store is open ([`writer_lock`]).
+    _writer: std::fs::File,
+}
+
+/// Takes the database file for one writer: an exclusive `flock` on the file itself (SQLite's
+/// own locks are `fcntl` locks, which `flock` neither takes nor disturbs), released when the
+/// store closes or its process dies. Two recorders on one file would each believe it holds
+/// every run it records, and each would announce "complete" of rows the other may refuse.
+fn writer_lock(path: &Path) -> Result<std::fs::File, StoreError> {
+    let io = |e: std::io::Error| StoreError::Io {
+        path: path.to_owned(),
+        what: e.to_string(),
+    };
+    // An empty file is an empty SQLite database: creating it here changes nothing.
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .map_err(io)?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(StoreError::Taken(path.to_owned())),
+        Err(std::fs::TryLockError::Error(e)) => Err(io(e)),
+    }
 }
 
 pub fn outcome(o: Outcome) -> &'static str {
@@ -294,6 +360,7 @@ fn json(p: &tutelage_schemas::Params) -> String {
 impl SqliteStore {
     /// Opens (creating if missing) the database at `path` and applies the migrations.
     pub async fn open(path: &Path) -> Result<Self, StoreError> {
+        let lock = writer_lock(path)?;
         // Foreign keys are off while the migrations run (a migration that rebuilds a table
         // needs them off, and SQLite cannot turn them off inside a migration's transaction),
         // then checked and turned on.
@@ -324,7 +391,14 @@ impl SqliteStore {
         Ok(SqliteStore {
             conn,
             refused: Default::default(),
+            _writer: lock,
         })
+    }
+
+    /// Whether rows of `run` were refused since its attempt began here: a different row under
+    /// a recorded key. Such a run's record is not whole, and is never written `complete`.
+    pub fn refused(&self, run: &str) -> bool {
+        self.refused.contains(run)
     }
 
     /// The experiments the database holds, with the plan each was run from.
@@ -459,8 +533,10 @@ type Binder<'r, R> =
     &'r (dyn Fn(&mut sqlx::query_builder::Separated<'_, 'r, Sqlite, &'static str>, &'r R) + Sync);
 
 /// One table's idempotent insert: `columns` in order, of which `key` is the primary key and
-/// `content` (every other column but the recorder's own receive times) what makes two rows the
-/// same row.
+/// `content` what makes two rows the same row: what the row says, not when it was said. The
+/// times a message was sent, decided or received (`decided_us`, `sent_us`, `received_us`) are
+/// left out: an attempt played again from its seed (a run cut by an interruption and submitted
+/// again) says the same at other times, and its rows are the same rows.
 struct Table {
     name: &'static str,
     columns: &'static str,
@@ -485,7 +561,6 @@ const STEPS: Table = Table {
         "outcome",
         "env_reward",
         "credited",
-        "decided_us",
         "request",
         "belief",
         "confidence",
@@ -515,7 +590,6 @@ const FEEDBACK: Table = Table {
         "reward",
         "guidance",
         "end_training",
-        "sent_us",
     ],
 };
 const CREDITS: Table = Table {
@@ -547,8 +621,14 @@ const CHANGES: Table = Table {
 struct Segment<'a> {
     conflicts: &'a mut Vec<Conflict>,
     refused: &'a mut std::collections::HashSet<String>,
+    /// Runs whose `complete` was written as a gap (some of their rows were refused).
+    not_whole: &'a mut Vec<String>,
     skipped: u64,
 }
+
+/// The gap of a run whose recorder found it complete but some of whose rows the store refused.
+pub const NOT_WHOLE: &str = "rows of this attempt differ from the rows recorded under the same \
+     keys, and were refused (see the table rejected): the record is not whole";
 
 /// One table's rows for [`insert_idempotent`], with how a row binds to its columns.
 struct Bulk<'r> {
@@ -898,7 +978,11 @@ async fn write_run(
 
 /// A run's final state: its `runs` row (only for the attempt it is about, and a complete run
 /// stays complete), its `attempts` row and, when complete, its measures in `sessions`.
-async fn write_finished(c: &mut SqliteConnection, r: &Row) -> Result<(), sqlx::Error> {
+async fn write_finished(
+    c: &mut SqliteConnection,
+    r: &Row,
+    out: &mut Segment<'_>,
+) -> Result<(), sqlx::Error> {
     let Row::Finished {
         run,
         attempt,
@@ -907,6 +991,19 @@ async fn write_finished(c: &mut SqliteConnection, r: &Row) -> Result<(), sqlx::E
     } = r
     else {
         unreachable!()
+    };
+    // A run some of whose rows were refused is not whole, whatever its recorder saw: the rows
+    // in the file are partly another delivery's.
+    let not_whole;
+    let state = if matches!(state, RunState::Complete { .. }) && out.refused.contains(run.as_str())
+    {
+        not_whole = RunState::Gap {
+            missing: NOT_WHOLE.into(),
+        };
+        out.not_whole.push(run.to_string());
+        &not_whole
+    } else {
+        state
     };
     let (gap, reason, success, actions) = match state {
         RunState::Complete { measures: m } => (
@@ -1008,6 +1105,7 @@ impl Store for SqliteStore {
                 let mut out = Segment {
                     conflicts: &mut written.conflicts,
                     refused: &mut *refused,
+                    not_whole: &mut written.not_whole,
                     skipped: 0,
                 };
                 write_segment(&mut *c, segment, &mut out).await?;
@@ -1029,6 +1127,7 @@ impl Store for SqliteStore {
             let mut out = Segment {
                 conflicts: &mut Vec::new(),
                 refused: &mut Default::default(),
+                not_whole: &mut Vec::new(),
                 skipped: 0,
             };
             write_segment(&mut *c, &refusals, &mut out).await
@@ -1228,7 +1327,7 @@ async fn write_segment(
             )
             .await?;
             for r in &finished {
-                write_finished(&mut *c, r).await?;
+                write_finished(&mut *c, r, out).await?;
             }
             for chunk in shaped(&rejected) {
                 let mut q =
@@ -1614,5 +1713,110 @@ mod tests {
             );
             assert_eq!(chunks.concat(), rows, "{n}");
         }
+    }
+    /// A re-run of a run cut short by an interruption says the same at other times: its rows,
+    /// whose times differ, are the same rows (a no-op, no refusal). A run with a refused row is
+    /// never written `complete`: its recorder's "complete" becomes a gap that says why, and the
+    /// writer is told so that it announces that. Issue: the re-run's rows refused for their
+    /// timestamps and the cut run recorded `complete` with a tenth of its steps.
+    #[tokio::test]
+    async fn timestamps_do_not_make_rows_differ_and_a_run_with_refused_rows_is_never_complete() {
+        let (mut store, _path) = fresh("retimed").await;
+        let rows = session_rows(3, 1);
+        // The first 30 steps, as a run cut short leaves them.
+        let cut: Vec<Row> = rows
+            .iter()
+            .filter(|r| match r {
+                Row::Step { step, .. } => step.step < 30,
+                Row::Run { .. } | Row::Experiment { .. } => true,
+                _ => false,
+            })
+            .cloned()
+            .collect();
+        assert!(store.write(cut).await.unwrap().conflicts.is_empty());
+        let mut again = rows.clone();
+        for r in again.iter_mut() {
+            match r {
+                Row::Step { step, .. } => step.decided_us += 1_000_000,
+                Row::Feedback {
+                    feedback,
+                    received_us,
+                    ..
+                } => {
+                    feedback.sent_at_us += 1_000_000;
+                    *received_us += 1_000_000;
+                }
+                _ => {}
+            }
+        }
+        let w = store.write(again).await.unwrap();
+        assert!(w.conflicts.is_empty(), "{:?}", w.conflicts);
+        assert!(w.not_whole.is_empty());
+        let (status, steps): (String, i64) =
+            sqlx::query_as("SELECT status, (SELECT COUNT(*) FROM steps) FROM runs")
+                .fetch_one(store.connection())
+                .await
+                .unwrap();
+        let whole = rows
+            .iter()
+            .filter(|r| matches!(r, Row::Step { .. }))
+            .count();
+        assert_eq!((status.as_str(), steps), ("complete", whole as i64));
+
+        // Another run whose re-delivery says something else at one step: refused, and however
+        // its recorder ends it, the file says it is not whole.
+        let (mut store, _path) = fresh("not-whole").await;
+        let rows = session_rows(3, 1);
+        let head: Vec<Row> = rows
+            .iter()
+            .filter(|r| !matches!(r, Row::Finished { .. }))
+            .cloned()
+            .collect();
+        store.write(head).await.unwrap();
+        let mut forged = rows.clone();
+        for r in forged.iter_mut() {
+            if let Row::Step { step, .. } = r {
+                if step.step == 5 {
+                    step.state = tutelage_schemas::StateIndex(step.state.0 + 1);
+                }
+            }
+        }
+        let w = store.write(forged).await.unwrap();
+        assert!(!w.conflicts.is_empty());
+        assert_eq!(w.not_whole, vec!["idem.undo.t000.r0".to_owned()]);
+        let (status, gap): (String, Option<String>) =
+            sqlx::query_as("SELECT status, gap FROM runs")
+                .fetch_one(store.connection())
+                .await
+                .unwrap();
+        assert_eq!(status, "gap");
+        assert_eq!(gap.as_deref(), Some(NOT_WHOLE));
+        let sessions: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM sessions")
+            .fetch_one(store.connection())
+            .await
+            .unwrap();
+        assert_eq!(sessions, 0, "a run that is not whole has no measures");
+    }
+
+    /// One database has one writer: a second store on the same file is refused with why, and
+    /// the file can be opened again once the first is closed.
+    #[tokio::test]
+    async fn a_second_writer_of_one_database_is_refused() {
+        let (store, path) = fresh("one-writer").await;
+        let second = SqliteStore::open(&path).await;
+        assert!(
+            matches!(&second, Err(StoreError::Taken(p)) if *p == path),
+            "{:?}",
+            second.err()
+        );
+        let text = second.err().unwrap().to_string();
+        assert!(text.contains("one database has one writer"), "{text}");
+        store.close().await.unwrap();
+        SqliteStore::open(&path)
+            .await
+            .unwrap()
+            .close()
+            .await
+            .unwrap();
     }
 }

@@ -127,7 +127,14 @@ pub async fn wait_for_instances(bus: &Bus, limit: Duration) -> Result<(), Submit
 #[derive(Debug)]
 pub struct Report {
     pub runs: Vec<(RunSpec, RunState)>,
-    /// Attempts ended because a player disappeared or the run stalled, and played again.
+    /// Runs the recorders' files held for good before the submission: answered with their
+    /// recorded state, not played again.
+    pub already: usize,
+    /// Runs the files held as cut short (an attempt still `running` there that nobody records,
+    /// a simulated run's gap or abort): played again whole as their next attempt.
+    pub resumed: usize,
+    /// Attempts ended because a player disappeared, the run stalled or its record had a gap,
+    /// and played again.
     pub retried: usize,
     /// Runs handed to another recorder because theirs disappeared.
     pub handed_over: usize,
@@ -278,6 +285,8 @@ struct Submission<'a> {
     /// Runs whose recorder died while no other was live.
     orphans: Vec<RunId>,
     ended: Vec<Option<RunState>>,
+    /// Each run's first attempt in this submission (1, or the next after one the file holds).
+    first_attempt: Vec<u32>,
     done: usize,
     retried: usize,
     handed_over: usize,
@@ -342,8 +351,16 @@ impl Submission<'_> {
     /// Attempt `f` ended aborted: the run is played again (first, if `first`), unless a person
     /// taught it or it is out of attempts.
     fn after_abort(&mut self, f: InFlight, reason: String, first: bool) {
-        if self.runs[f.index].taught_by_a_person() || f.attempt >= MAX_ATTEMPTS {
-            self.finish(f.index, RunState::Aborted { reason });
+        self.again_or(f, RunState::Aborted { reason }, first);
+    }
+
+    /// Attempt `f` ended in `state` (aborted, or a gap): the run is played again from its seed
+    /// as the next attempt (first, if `first`), unless a person taught it or this submission
+    /// has given it [`MAX_ATTEMPTS`] attempts; then it ends in `state`.
+    fn again_or(&mut self, f: InFlight, state: RunState, first: bool) {
+        let tried = f.attempt + 1 - self.first_attempt[f.index];
+        if self.runs[f.index].taught_by_a_person() || tried >= MAX_ATTEMPTS {
+            self.finish(f.index, state);
         } else {
             self.retried += 1;
             let again = (f.index, f.attempt + 1);
@@ -453,6 +470,12 @@ impl Submission<'_> {
                 reason: reason.clone(),
             });
         }
+        // A record with a gap is not a result: a simulated run is played again whole.
+        if let RunState::Gap { missing } = &status.state {
+            warn!(run = %status.run, attempt = f.attempt, missing = %missing, "the record has a gap: playing the run again");
+            self.again_or(f, status.state, true);
+            return Ok(());
+        }
         self.finish(f.index, status.state);
         if progress && (self.done % 10 == 0 || self.done == self.runs.len()) {
             eprintln!(
@@ -537,6 +560,57 @@ impl Submission<'_> {
         }
     }
 
+    /// Asks the recorders what their files hold of each queued run (in parallel): a run recorded
+    /// for good ends at once with its recorded state; a run the files hold at attempt `a`, not
+    /// whole, is queued as attempt `a + 1` (its earlier rows are replaced). How many of each.
+    async fn ask_the_files(&mut self) -> Result<(usize, usize), SubmitError> {
+        const AT_ONCE: usize = 64;
+        let queued: Vec<usize> = self.queue.iter().map(|(i, _)| *i).collect();
+        let mut answers = Vec::with_capacity(queued.len());
+        for chunk in queued.chunks(AT_ONCE) {
+            let mut asks = tokio::task::JoinSet::new();
+            for &i in chunk {
+                let (bus, spec) = (self.bus.clone(), self.runs[i].clone());
+                asks.spawn(async move {
+                    let s = bus
+                        .recorded_state(&spec.run, &spec.plan, Duration::from_secs(2))
+                        .await;
+                    (i, s)
+                });
+            }
+            while let Some(joined) = asks.join_next().await {
+                let (i, s) = joined.expect("a status query");
+                answers.push((i, s?));
+            }
+        }
+        answers.sort_by_key(|(i, _)| *i);
+        let (mut already, mut resumed) = (0, 0);
+        let mut queue = VecDeque::new();
+        for (i, status) in answers {
+            match status.state {
+                RunState::Refused { reason } => {
+                    return Err(SubmitError::Refused {
+                        run: status.run,
+                        reason,
+                    })
+                }
+                s if s.is_final() => {
+                    already += 1;
+                    self.finish(i, s);
+                }
+                _ if status.attempt > 0 => {
+                    resumed += 1;
+                    info!(run = %status.run, recorded_attempt = status.attempt, "cut short before: playing it again whole");
+                    self.first_attempt[i] = status.attempt + 1;
+                    queue.push_back((i, status.attempt + 1));
+                }
+                _ => queue.push_back((i, 1)),
+            }
+        }
+        self.queue = queue;
+        Ok((already, resumed))
+    }
+
     /// Gives the recording of `run` (in flight) to a live recorder: the same `Start`, the same
     /// attempt, another recorder.
     fn hand_over(&mut self, run: &RunId) -> Result<(), SubmitError> {
@@ -592,6 +666,7 @@ pub async fn run_all(
         aborting: HashMap::new(),
         orphans: Vec::new(),
         ended: vec![None; runs.len()],
+        first_attempt: vec![1; runs.len()],
         done: 0,
         retried: 0,
         handed_over: 0,
@@ -652,6 +727,14 @@ pub async fn run_all(
         }
     }
     let (_sub, mut statuses) = bus.subscribe(&keys::all_runs(Topic::Status)).await?;
+    // What the files hold already: a run recorded for good is answered at once; one cut short
+    // by an interruption is played again whole, as the attempt after the file's.
+    let (already, resumed) = sub.ask_the_files().await?;
+    if progress && already + resumed > 0 {
+        eprintln!(
+            "  {already} runs already recorded (not played again), {resumed} cut short before (played again whole)"
+        );
+    }
     let mut look = tokio::time::interval(stall.min(Duration::from_secs(20)) / 4);
     look.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     // Since when runs have waited for a service with no live instance.
@@ -689,10 +772,49 @@ pub async fn run_all(
             .zip(ended)
             .map(|(s, e)| (s, e.expect("every run ended")))
             .collect(),
+        already,
+        resumed,
         retried,
         handed_over,
         events,
     })
+}
+
+/// Asks the recorders' files again, after the submission, for the state of every run the report
+/// calls complete: each line says of one run that the file does not hold it complete (so the
+/// summary would count a run that is not in the record). Empty when they agree.
+pub async fn verify(bus: &Bus, report: &Report) -> Result<Vec<String>, SubmitError> {
+    let mut asks = tokio::task::JoinSet::new();
+    for (spec, _) in report
+        .runs
+        .iter()
+        .filter(|(_, s)| matches!(s, RunState::Complete { .. }))
+    {
+        let (bus, spec) = (bus.clone(), spec.clone());
+        asks.spawn(async move {
+            let s = bus
+                .recorded_state(&spec.run, &spec.plan, Duration::from_secs(5))
+                .await;
+            (spec.run, s)
+        });
+    }
+    let mut out = Vec::new();
+    while let Some(joined) = asks.join_next().await {
+        let (run, s) = joined.expect("a status query");
+        let s = s?;
+        if !matches!(s.state, RunState::Complete { .. }) {
+            let held = match &s.state {
+                RunState::Unknown if s.attempt == 0 => "nothing of it".to_owned(),
+                RunState::Unknown => format!("attempt {} as running", s.attempt),
+                other => format!("attempt {} as {}", s.attempt, other.as_str()),
+            };
+            out.push(format!(
+                "{run}: announced complete, but the database holds {held}"
+            ));
+        }
+    }
+    out.sort();
+    Ok(out)
 }
 
 /// Sends a strategy change to one run, or to every run of a condition.

@@ -15,7 +15,7 @@ const BENCH_BATCH: usize = 32;
 fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
     use tutelage_schemas::{codec::encode, LogBatch, Logged};
     use tutelage_sim::runner::{play, Hooks};
-    let batch = |service: Service, entries: Vec<(u64, Logged)>, last: bool| {
+    let batch = |service: Service, entries: Vec<(u64, Logged)>, last: Option<u64>| {
         let key = keys::run_from(&spec.run, Topic::Log, service);
         let n = entries.len();
         let b = LogBatch {
@@ -29,6 +29,7 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
         (key, encode(&b), n)
     };
     let mut out = Vec::new();
+    let mut published = [0u64; 3];
     let mut pending: Vec<(Service, Vec<(u64, Logged)>)> =
         [Service::Environment, Service::Learner, Service::Teacher]
             .into_iter()
@@ -44,16 +45,23 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
                     Service::Learner => 1,
                     _ => 2,
                 };
+                published[i] = published[i].max(m.seq());
                 let (service, entries) = &mut pending[i];
                 entries.push((tutelage_bus::now_us(), m.clone()));
                 if entries.len() == BENCH_BATCH {
-                    out.push(batch(*service, std::mem::take(entries), false));
+                    out.push(batch(*service, std::mem::take(entries), None));
                 }
             }),
         },
     )?;
     for (service, entries) in pending {
-        out.push(batch(service, entries, true));
+        // Each service's log ends with how many messages it published.
+        let n = published[match service {
+            Service::Environment => 0,
+            Service::Learner => 1,
+            _ => 2,
+        }];
+        out.push(batch(service, entries, Some(n)));
     }
     Ok(out)
 }

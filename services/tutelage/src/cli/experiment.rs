@@ -128,16 +128,28 @@ impl ExperimentCmd {
                 .map(|(k, n)| format!("{n} {k}"))
                 .collect();
             eprintln!(
-                "  {} sessions ended in {:.1} s: {} ({steps} actions recorded); {} attempts played again, {} runs handed to another recorder",
+                "  {} sessions ended in {:.1} s: {} ({steps} actions recorded); {} already recorded, {} cut short before and played again whole, {} attempts played again, {} runs handed to another recorder",
                 report.runs.len(),
                 t0.elapsed().as_secs_f64(),
                 counts.join(", "),
+                report.already,
+                report.resumed,
                 report.retried,
                 report.handed_over,
             );
             for p in report.problems() {
                 eprintln!("  {p}");
             }
+            // The summary counts what the database holds: asked of the files, not remembered.
+            let disagree = submit::verify(&bus, &report).await?;
+            for d in &disagree {
+                eprintln!("  {d}");
+            }
+            anyhow::ensure!(
+                disagree.is_empty(),
+                "{} runs announced complete are not complete in the database (above): the record is not what the services said; run the same command again to play them again",
+                disagree.len()
+            );
             anyhow::Ok(report)
         };
         // The services started here are supervised like `up`'s: one that dies is started again.

@@ -35,6 +35,11 @@ pub enum RecorderError {
     Bus(#[from] BusError),
     #[error(transparent)]
     Store(#[from] StoreError),
+    /// The writer could not commit (the file locked by another program for longer than the
+    /// busy timeout, a full disk, an I/O error): the recorder withdraws, so that the submitter
+    /// hands its runs to a live recorder, which gets them from the services' kept logs.
+    #[error("the database {} cannot be written ({cause}): this recorder withdraws; its runs go to another recorder (or to this one, started again)", db.display())]
+    Write { db: PathBuf, cause: StoreError },
 }
 
 /// The largest batch the writer takes at once.
@@ -77,10 +82,15 @@ impl ToWrite {
 /// is "complete" only once a query of the database would see all of it.
 pub async fn writer(
     mut store: SqliteStore,
+    db: PathBuf,
     mut rx: mpsc::UnboundedReceiver<ToWrite>,
     bus: Bus,
     committed: mpsc::UnboundedSender<RunId>,
 ) -> Result<u64, RecorderError> {
+    let failed = |cause: StoreError| RecorderError::Write {
+        db: db.clone(),
+        cause,
+    };
     let mut written = 0u64;
     let (announce, announced) = mpsc::unbounded_channel();
     let announcing = tokio::spawn(self::announce(announced, bus, committed));
@@ -114,12 +124,20 @@ pub async fn writer(
             }
         }
         written += rows.len() as u64;
-        let w = store.write(rows).await?;
+        let w = store.write(rows).await.map_err(failed)?;
         for k in &w.conflicts {
             error!(table = k.table, run = %k.run, rows = k.rows, "refused: {k}");
         }
+        // What the file holds is what is announced: a run with refused rows is not whole.
+        for s in statuses.iter_mut() {
+            if w.not_whole.iter().any(|r| r == s.run.as_str()) {
+                s.state = RunState::Gap {
+                    missing: tutelage_store::NOT_WHOLE.into(),
+                };
+            }
+        }
         for (record, query) in participants {
-            let answer = match store.record_participant(&record).await? {
+            let answer = match store.record_participant(&record).await.map_err(failed)? {
                 Ok(()) => Ok(codec::encode(&true)),
                 Err(why) => {
                     error!(run = %record.run, "participant record refused: {why}");
@@ -129,7 +147,8 @@ pub async fn writer(
                             reason: why.clone(),
                             received_us: now_us(),
                         }])
-                        .await?;
+                        .await
+                        .map_err(failed)?;
                     Err(why)
                 }
             };
@@ -145,7 +164,7 @@ pub async fn writer(
     }
     drop(announce);
     announcing.await.expect("the announcing task")?;
-    store.close().await?;
+    store.close().await.map_err(failed)?;
     Ok(written)
 }
 
@@ -252,7 +271,7 @@ pub async fn run(
         let experiments = store.experiments().await?;
         let (rows_tx, rows_rx) = mpsc::unbounded_channel::<ToWrite>();
         let (committed_tx, mut committed) = mpsc::unbounded_channel();
-        let writer = tokio::spawn(writer(store, rows_rx, bus.clone(), committed_tx));
+        let mut writer = tokio::spawn(writer(store, db.clone(), rows_rx, bus.clone(), committed_tx));
         let (tx, mut inbound) = mpsc::unbounded_channel();
         let _control = bus.subscribe_into(&keys::all_runs(Topic::Control), tx.clone()).await?;
         let _logs = bus.subscribe_into(&keys::all_runs(Topic::Log), tx.clone()).await?;
@@ -303,6 +322,16 @@ pub async fn run(
         loop {
             tokio::select! {
                 _ = &mut stop => break,
+                // The writer ends only when told to, or when the file cannot be written: then the
+                // recorder withdraws at once (its token goes), saying why.
+                ended = &mut writer => {
+                    let e = match ended.expect("writer task") {
+                        Err(e) => e,
+                        Ok(_) => RecorderError::Write { db: db.clone(), cause: StoreError::Io { path: db.clone(), what: "the writer stopped".into() } },
+                    };
+                    error!("{e}");
+                    return Err(e);
+                }
                 _ = tick.tick() => {
                     let (rows, statuses) = r.poll(now_us());
                     if !rows.is_empty() || !statuses.is_empty() {
@@ -344,10 +373,25 @@ pub async fn run(
                 }
                 Some(q) = queries.recv() => {
                     let key = q.key_expr().as_str().to_owned();
-                    let status = keys::parse_status_query(&key).and_then(|run| RunId::new(run).ok()).map(|run| r.core.status(&run));
-                    if let Some(s) = status {
-                        let _ = q.reply(key, codec::encode(&s)).await;
+                    let Some(run) = keys::parse_status_query(&key).and_then(|run| RunId::new(run).ok()) else {
+                        continue;
+                    };
+                    let mut status = r.core.status(&run);
+                    // A submitter about to start the run asks what the file holds of it.
+                    let asked = q.payload().map(|p| Raw {
+                        key: key.clone(),
+                        payload: p.to_bytes().into_owned(),
+                        format: codec::Format::Bincode,
+                        received_us: now_us(),
+                    });
+                    // What the file holds is the answer unless the run is being recorded here
+                    // (live, or its last rows not yet committed).
+                    if let Some(ask) = asked.and_then(|raw| bus.decode::<tutelage_schemas::RecordedQuery>(&raw)) {
+                        if status.state != RunState::Running {
+                            status = r.from_file(&run, &ask.plan).await;
+                        }
                     }
+                    let _ = q.reply(key, codec::encode(&status)).await;
                 }
                 _ = drain.tick() => {
                     let mut rows = Vec::new();
@@ -431,6 +475,12 @@ impl Recorder {
             if let Some(again) = self.ready_again.remove(&s.run) {
                 again.stop();
             }
+        }
+        // A finished session still not whole: ask the services again for what they kept (a
+        // tail lost on the way, a log batch that never came).
+        for (run, attempt) in self.core.overdue(now) {
+            tracing::info!(run = %run, attempt, "finished but not whole: asking the services for their kept logs again");
+            tokio::spawn(recover(self.bus.clone(), run, self.inbound.clone()));
         }
         while self.recover_at.front().is_some_and(|(at, ..)| *at <= now) {
             let (_, run, attempt) = self.recover_at.pop_front().expect("a front");
@@ -523,8 +573,8 @@ impl Recorder {
                 for (at, m) in &batch.entries {
                     rows.extend(self.core.logged(m, *at));
                 }
-                if batch.last {
-                    self.core.log_ended(&run, batch.service);
+                if let Some(published) = batch.last {
+                    self.core.log_ended(&run, batch.service, published);
                 }
             }
             Topic::Feedback => match bus.try_decode_feedback(raw) {
@@ -623,6 +673,46 @@ impl Recorder {
         Ok(())
     }
 
+    /// What the file holds of `run`, for a submitter about to start it under `plan`: its state
+    /// if it is recorded for good, `Refused` if its experiment is bound to another plan here,
+    /// else `Unknown` with the file's attempt (0 when the file does not hold it).
+    async fn from_file(&mut self, run: &RunId, plan: &str) -> RunStatus {
+        let unknown = |attempt| RunStatus {
+            run: run.clone(),
+            attempt,
+            state: RunState::Unknown,
+            steps: 0,
+        };
+        let found = match tutelage_store::in_file(&mut self.reader, run).await {
+            Ok(found) => found,
+            Err(e) => {
+                tracing::warn!(run = %run, error = %e, "reading what the file holds of a run");
+                return unknown(0);
+            }
+        };
+        let Some(rec) = found else {
+            return unknown(0);
+        };
+        if !rec.plan.is_empty() && rec.plan != plan {
+            let why = tutelage_recorder::core::StartError::OtherPlan {
+                name: rec.experiment.clone(),
+                recorded: rec.plan.clone(),
+                offered: plan.to_owned(),
+            };
+            return RunStatus {
+                state: RunState::Refused {
+                    reason: why.to_string(),
+                },
+                ..unknown(rec.status.attempt)
+            };
+        }
+        if rec.for_good() {
+            rec.status
+        } else {
+            unknown(rec.status.attempt)
+        }
+    }
+
     /// Keeps a record of a message the recorder refused (it is also counted and logged).
     fn refused(&self, raw: &Raw, reason: &str, rows: &mut Vec<Row>) {
         rows.push(Row::Rejected {
@@ -655,7 +745,7 @@ mod tests {
         let store = SqliteStore::open(&db).await.unwrap();
         let (tx, rx) = mpsc::unbounded_channel();
         let (committed_tx, mut committed) = mpsc::unbounded_channel();
-        let writing = tokio::spawn(writer(store, rx, bus.clone(), committed_tx));
+        let writing = tokio::spawn(writer(store, db.clone(), rx, bus.clone(), committed_tx));
 
         let run = RunId::new("w.undo.t000").unwrap();
         tx.send(ToWrite::rows(
