@@ -150,3 +150,114 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
     }
     assert!(up.terminate().success(), "{}", up.log());
 }
+
+/// Steps recorded in `db` so far (0 while the file is being created).
+async fn steps_so_far(db: &std::path::Path) -> i64 {
+    match tutelage_store::open_read_only(db).await {
+        Ok(mut c) => sqlx::query_scalar("SELECT COUNT(*) FROM steps")
+            .fetch_one(&mut c)
+            .await
+            .unwrap_or(0),
+        Err(_) => 0,
+    }
+}
+
+/// What a lab does on an ordinary day: an experiment interrupted mid-way (Ctrl-C of an
+/// `experiment` that started its own services; SIGTERM of `up`, then a fresh `up`), then the
+/// same command again. The cut runs stay `running` in the file; the re-run plays each of them
+/// again whole as its next attempt (its earlier rows replaced), answers the runs recorded for
+/// good at once, exits 0 only when every run is complete, and every run's record equals the
+/// in-memory runner's. A third time, everything is already recorded: answered at once, nothing
+/// written. Before: the re-run kept only the steps from before the cut, called the runs
+/// complete and exited 0.
+#[tokio::test(flavor = "multi_thread")]
+async fn an_experiment_interrupted_and_run_again_finishes_every_cut_run() {
+    let dir = scratch("rerun");
+    for how in ["ctrl-c", "up-stopped"] {
+        let name = format!("rerun{}", how.replace('-', ""));
+        let text = long_experiment(&name);
+        let file = write(&dir, &format!("{name}.toml"), &text);
+        let db = dir.join(format!("{name}.db"));
+        let again = |hub: &str| experiment_at(&file, hub, &["--db", db.to_str().unwrap()]);
+        // The first attempt, cut once the record holds a few thousand steps.
+        let (mut first, up) = if how == "ctrl-c" {
+            (experiment_alone(&dir, &name, &text).0, None)
+        } else {
+            // Without services it waits `--stall` s for them to come back, then gives up.
+            let (up, hub) = start_up(&db);
+            (experiment_at(&file, &hub, &["--stall", "5"]), Some(up))
+        };
+        let t0 = Instant::now();
+        while steps_so_far(&db).await < 3_000 {
+            assert!(t0.elapsed() < Duration::from_secs(90), "{}", first.log());
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        match up {
+            None => first.signal(libc::SIGINT),
+            Some(mut up) => {
+                assert!(up.terminate().success(), "{}", up.log());
+            }
+        }
+        let status = first.wait(Duration::from_secs(60));
+        assert!(
+            !status.success(),
+            "{how}: the cut experiment exited 0: {}",
+            first.log()
+        );
+        let mut conn = open_db(&db).await;
+        let cut: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE status != 'complete'")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+        assert!(cut > 0, "{how}: nothing was cut");
+        drop(conn);
+
+        // The same command again (on fresh services).
+        let (mut second, up) = if how == "ctrl-c" {
+            (experiment_alone(&dir, &name, &text).0, None)
+        } else {
+            let (up, hub) = start_up(&db);
+            (again(&hub), Some((up, hub)))
+        };
+        let status = second.wait(Duration::from_secs(180));
+        let log = second.log();
+        assert!(status.success(), "{how}: {log}");
+        assert!(log.contains("8 complete"), "{log}");
+        assert!(
+            log.contains(&format!("{cut} cut short before (played again whole)")),
+            "{how}: {cut} runs were cut: {log}"
+        );
+        let (_, runs) = plan::load(&text).unwrap();
+        let mut conn = open_db(&db).await;
+        for spec in &runs {
+            assert_recorded_as_in_memory(&mut conn, spec).await;
+        }
+        let states: Vec<(String, i64)> =
+            sqlx::query_as("SELECT status, COUNT(*) FROM runs GROUP BY status")
+                .fetch_all(&mut conn)
+                .await
+                .unwrap();
+        assert_eq!(states, vec![("complete".to_owned(), 8)], "{how}");
+        let refused: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+        assert_eq!(refused, 0, "{how}: rows were refused");
+        let steps = steps_so_far(&db).await;
+        drop(conn);
+
+        // A third time: all of it is recorded; nothing is played or written.
+        let mut third = match &up {
+            None => experiment_alone(&dir, &name, &text).0,
+            Some((_, hub)) => again(hub),
+        };
+        let status = third.wait(Duration::from_secs(60));
+        let log = third.log();
+        assert!(status.success(), "{log}");
+        assert!(log.contains("8 runs already recorded"), "{log}");
+        assert_eq!(steps_so_far(&db).await, steps);
+        if let Some((mut up, _)) = up {
+            assert!(up.terminate().success(), "{}", up.log());
+        }
+    }
+}

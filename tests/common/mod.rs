@@ -111,6 +111,14 @@ impl Proc {
         self.log.lock().unwrap().clone()
     }
 
+    /// Sends `signal` (SIGINT: a Ctrl-C at the terminal) to the process.
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill(2) on our own child's process id.
+        unsafe {
+            libc::kill(self.child.id() as i32, signal);
+        }
+    }
+
     pub fn is_running(&mut self) -> bool {
         self.child.try_wait().unwrap().is_none()
     }
