@@ -261,3 +261,67 @@ async fn an_experiment_interrupted_and_run_again_finishes_every_cut_run() {
         }
     }
 }
+
+/// The database held locked by another program (a `sqlite3` shell in `BEGIN EXCLUSIVE`) for
+/// longer than the recorder's busy timeout: its writer fails, the recorder says so with the
+/// file and the cause and withdraws, `up` starts it again, its runs are handed over and taken
+/// from the services' kept logs once the lock is gone, and every run ends complete, equal to
+/// the in-memory record. Before: the writer died without a word and every later experiment
+/// on that `up` failed.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_database_locked_by_another_program_costs_time_not_records() {
+    let dir = scratch("locked");
+    let db = dir.join("locked.db");
+    let (mut up, hub) = start_up(&db);
+    let name = "locked";
+    let text = long_experiment(name);
+    let file = write(&dir, &format!("{name}.toml"), &text);
+    let mut exp = experiment_at(&file, &hub, &[]);
+    let t0 = Instant::now();
+    while steps_so_far(&db).await < 2_000 {
+        assert!(t0.elapsed() < Duration::from_secs(90), "{}", exp.log());
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    {
+        use sqlx::ConnectOptions;
+        let mut shell = sqlx::sqlite::SqliteConnectOptions::new()
+            .filename(&db)
+            .connect()
+            .await
+            .unwrap();
+        sqlx::query("BEGIN EXCLUSIVE")
+            .execute(&mut shell)
+            .await
+            .unwrap();
+        up.wait_for("cannot be written", 1, Duration::from_secs(60));
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        sqlx::query("COMMIT").execute(&mut shell).await.unwrap();
+    }
+    let status = exp.wait_or_dump(Duration::from_secs(180), &up);
+    let log = exp.log();
+    assert!(status.success(), "{log}\n{}", up.log());
+    assert!(log.contains("8 complete"), "{log}");
+    let ulog = up.log();
+    assert!(
+        ulog.contains(&format!("the database {} cannot be written", db.display()))
+            && ulog.contains("database is locked")
+            && ulog.contains("this recorder withdraws"),
+        "{ulog}"
+    );
+    let (_, runs) = plan::load(&text).unwrap();
+    let mut conn = open_db(&db).await;
+    for spec in &runs {
+        assert_recorded_as_in_memory(&mut conn, spec).await;
+    }
+    let refused: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    assert_eq!(refused, 0);
+    // The same `up` records the next experiment as well.
+    let next = write(&dir, "after.toml", &small_experiment("after", 2, ""));
+    let mut exp = experiment_at(&next, &hub, &[]);
+    let status = exp.wait_or_dump(Duration::from_secs(120), &up);
+    assert!(status.success(), "{}", exp.log());
+    assert!(up.terminate().success(), "{}", up.log());
+}
