@@ -310,6 +310,14 @@ impl Validate for LogBatch {
             }
             let publisher = match m {
                 Logged::Observation(_) => crate::Service::Environment,
+                // A person's feedback is logged by the learner that took it (nobody else logs
+                // it: the gateway is not a service).
+                Logged::Feedback(f)
+                    if f.source == crate::FeedbackSource::Human
+                        && self.service == crate::Service::Learner =>
+                {
+                    crate::Service::Learner
+                }
                 Logged::Feedback(_) => crate::Service::Teacher,
                 Logged::Decision(_) | Logged::StrategyChanged(_) => crate::Service::Learner,
             };

@@ -313,6 +313,12 @@ pub struct SqliteStore {
     _writer: std::fs::File,
 }
 
+/// Whether a writer could open `path` now (none holds it): what `up` asks before it starts a
+/// recorder on it, so that a second `up` on one database is refused at once, with why.
+pub fn no_other_writer(path: &Path) -> Result<(), StoreError> {
+    writer_lock(path).map(drop)
+}
+
 /// Takes the database file for one writer: an exclusive `flock` on the file itself (SQLite's
 /// own locks are `fcntl` locks, which `flock` neither takes nor disturbs), released when the
 /// store closes or its process dies. Two recorders on one file would each believe it holds

@@ -6,9 +6,24 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-/// Where the `tutelage` binary is, for starting children.
+/// Where the `tutelage` binary is, for starting children: the path this process was started
+/// from, read once. On Linux `current_exe` reads `/proc/self/exe`, which names the file this
+/// process runs; once a rebuild has replaced that file it names `… (deleted)`, and `up` could
+/// start no service again. The path read at start names the new binary.
 pub fn exe() -> PathBuf {
-    std::env::current_exe().unwrap_or_else(|_| PathBuf::from("tutelage"))
+    static EXE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    EXE.get_or_init(|| {
+        std::env::current_exe()
+            .map(|p| {
+                let s = p.to_string_lossy();
+                match s.strip_suffix(" (deleted)") {
+                    Some(live) => PathBuf::from(live),
+                    None => p,
+                }
+            })
+            .unwrap_or_else(|_| PathBuf::from("tutelage"))
+    })
+    .clone()
 }
 
 /// Asks the process `pid` to stop (SIGTERM): a service commits what it has received first.

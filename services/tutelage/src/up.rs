@@ -21,6 +21,8 @@ pub enum UpError {
     Spawn(&'static str, std::io::Error),
     #[error(transparent)]
     Bus(#[from] BusError),
+    #[error(transparent)]
+    Store(#[from] tutelage_store::StoreError),
 }
 
 /// One service process and how to start it again.
@@ -82,6 +84,11 @@ impl Services {
         services_to_start: &[Service],
         workers: usize,
     ) -> Result<Services, UpError> {
+        // One database has one writer: a recorder that could not open it would be started
+        // again and again.
+        if services_to_start.contains(&Service::Recorder) {
+            tutelage_store::no_other_writer(db)?;
+        }
         let hub = match hub {
             Some(h) => h,
             None => free_loopback_endpoint()?,

@@ -153,17 +153,37 @@ impl ExperimentCmd {
             anyhow::Ok(report)
         };
         // The services started here are supervised like `up`'s: one that dies is started again.
+        // Ctrl-C (or SIGTERM) ends the submission; what happens to its runs is said.
+        let interrupted = tutelage_bus::shutdown_signal();
         let result = match services.as_mut() {
             Some(s) => tokio::select! {
-                r = result => r,
+                r = result => Some(r),
+                _ = interrupted => None,
                 _ = s.supervise(std::future::pending()) => unreachable!("supervises until dropped"),
             },
-            None => result.await,
+            None => tokio::select! {
+                r = result => Some(r),
+                _ = interrupted => None,
+            },
         };
+        let own = services.is_some();
         if let Some(s) = services {
             s.stop().await;
         }
         close(&bus.session).await?;
+        let Some(result) = result else {
+            if own {
+                eprintln!(
+                    "tutelage: interrupted; the services it started have stopped and committed what they received ({}). The runs not finished stay there as running; the same command again answers the finished ones at once and plays the others again whole.",
+                    self.db.display()
+                );
+            } else {
+                eprintln!(
+                    "tutelage: interrupted; the runs already started keep playing on the services at {connect}. The same command again answers the finished ones at once and plays the others again whole."
+                );
+            }
+            std::process::exit(130);
+        };
         let report = result?;
         let conditions: Vec<String> = e.conditions.iter().map(|c| c.name.clone()).collect();
         let sessions: Vec<_> = report

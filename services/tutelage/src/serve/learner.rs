@@ -176,7 +176,15 @@ fn on_step_message(bus: &Bus, st: &mut State, raw: &Raw, topic: Topic) -> Result
             }
             let run = f.run.clone();
             let l = st.live.get_mut(&run).expect("mine");
-            (run, l.session.handle_feedback(f, raw.received_us))
+            // A person's message this learner takes is in its log too, kept until the run is
+            // committed: the recorder hears it even if it subscribed to the run's feedback after
+            // the page sent it (a person's first reward was credited and missing before).
+            let person = (f.source == tutelage_schemas::FeedbackSource::Human).then(|| f.clone());
+            let handled = l.session.handle_feedback(f, raw.received_us);
+            if let (Ok(()), Some(f)) = (&handled, person) {
+                bus.log_as(tutelage_schemas::Service::Learner, f);
+            }
+            (run, handled)
         }
     };
     if let Err(e) = handled {
