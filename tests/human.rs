@@ -314,13 +314,13 @@ async fn a_participant_goes_through_the_study_in_a_real_browser_on_a_desktop_and
 #[tokio::test(flavor = "multi_thread")]
 async fn a_python_teacher_in_real_time() {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/python/teacher.py");
-    let check = Command::new("python3")
+    let check = Command::new(python())
         .args(["-c", "import zenoh"])
         .output()
         .expect("python3 runs");
     assert!(
         check.status.success(),
-        "the eclipse-zenoh package is missing: pip install eclipse-zenoh==1.10.2 (.ci/run does)"
+        "the eclipse-zenoh package is missing: tests/run installs it into the project's .venv"
     );
     let dir = scratch("python");
     let text = STUDY
@@ -332,7 +332,7 @@ async fn a_python_teacher_in_real_time() {
     let db = dir.join("py.db");
     let (mut up, hub) = start_up(&db);
     let run = "py.undo.t000.r0";
-    let mut teacher = Command::new("python3")
+    let mut teacher = Command::new(python())
         .arg(&script)
         .args([
             "--connect",

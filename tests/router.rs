@@ -378,7 +378,7 @@ async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs
         .to_owned();
     let mut exp = lab_experiment(&dir, &router);
     let python = |run: &str, config: &str| {
-        Command::new("python3")
+        Command::new(python())
             .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/python/teacher.py"))
             .args([
                 "--client",

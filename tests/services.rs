@@ -891,10 +891,11 @@ async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() 
         "{}",
         again.log()
     );
+    // The submitter asks the recorders' files before it starts anything: both are answered
+    // at once, and no `Start` is sent.
     let log = again.log();
-    assert_eq!(
-        log.matches("already recorded: not recorded again").count(),
-        2,
+    assert!(
+        log.contains("2 runs already recorded (not played again)"),
         "{log}"
     );
     assert!(log.contains("2 complete"), "{log}");

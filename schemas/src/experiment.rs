@@ -378,11 +378,14 @@ impl Experiment {
             reason,
         };
 
+        // No dot in a name: a run id is `{experiment}.{condition}.…`, and with dots `a.b` +
+        // `undo` and `a` + `b.undo` would name the same runs.
+        let plain = |n: &str| crate::ids::RunId::new(n.to_owned()).is_ok() && !n.contains('.');
         let name = raw.name.get_ref().clone();
-        if crate::ids::RunId::new(name.clone()).is_err() || name.len() > 32 {
+        if !plain(&name) || name.len() > 32 {
             return Err(err(
                 raw.name.span(),
-                format!("name {name:?} must be 1 to 32 characters of A-Z, a-z, 0-9, '_', '.', '-'"),
+                format!("name {name:?} must be 1 to 32 characters of A-Z, a-z, 0-9, '_', '-' (no '.': the run ids are the name, a '.', the condition's name, …)"),
             ));
         }
         if *raw.teachers.get_ref() == 0 {
@@ -400,8 +403,8 @@ impl Experiment {
         let mut conditions = Vec::new();
         for c in raw.condition.get_ref() {
             let cname = c.get_ref().name.get_ref().clone();
-            if crate::ids::RunId::new(cname.clone()).is_err() || cname.len() > 16 {
-                return Err(err(c.get_ref().name.span(), format!("condition name {cname:?} must be 1 to 16 characters of A-Z, a-z, 0-9, '_', '.', '-'")));
+            if !plain(&cname) || cname.len() > 16 {
+                return Err(err(c.get_ref().name.span(), format!("condition name {cname:?} must be 1 to 16 characters of A-Z, a-z, 0-9, '_', '-' (no '.': it is part of the run ids)")));
             }
             if conditions.iter().any(|k: &Condition| k.name == cname) {
                 return Err(err(
@@ -742,6 +745,18 @@ params = { threshold = -0.25 }
 
     fn error(text: &str) -> ExperimentError {
         Experiment::parse(text).unwrap_err()
+    }
+
+    /// Run ids are `{experiment}.{condition}.…`: with a dot in a name, `a.b` + `undo` and `a` +
+    /// `b.undo` would name the same runs. A dot is refused in both, with the line.
+    #[test]
+    fn a_dot_in_an_experiment_or_condition_name_is_refused() {
+        let e = error(&GOOD.replace("name = \"t1\"", "name = \"t1.b\""));
+        assert_eq!(e.line, 2, "{e}");
+        assert!(e.reason.contains("no '.'"), "{e}");
+        let e = error(&GOOD.replace("name = \"undo\"", "name = \"b.undo\""));
+        assert_eq!(e.line, 21, "{e}");
+        assert!(e.reason.contains("no '.'"), "{e}");
     }
 
     #[test]

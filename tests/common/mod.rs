@@ -313,6 +313,17 @@ pub fn tutelage_in(dir: Option<&Path>, args: &[&str]) -> (Option<i32>, String, S
     )
 }
 
+/// The Python interpreter of the project's own environment (`.venv`, which `tests/run` makes
+/// and installs the tests' packages into), or the system's `python3` when there is none.
+pub fn python() -> PathBuf {
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python3");
+    if venv.exists() {
+        venv
+    } else {
+        PathBuf::from("python3")
+    }
+}
+
 pub fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     let p = dir.join(name);
     std::fs::write(&p, text).unwrap();

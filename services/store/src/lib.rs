@@ -101,7 +101,49 @@ pub async fn open_read_only(path: &Path) -> Result<SqliteConnection, StoreError>
             }
         }
     }
+    if let Some((v, _)) = applied
+        .iter()
+        .find(|(v, _)| MIGRATOR.iter().all(|m| m.version != *v))
+    {
+        return Err(not_ours(format!(
+            "its migration {v} is unknown to this Tutelage: it was written by a newer version; read it with that one"
+        )));
+    }
+    own_views(&mut conn)
+        .await
+        .map_err(|e| not_ours(format!("its views could not be read: {e}")))?;
     Ok(conn)
+}
+
+/// Gives a reading connection this binary's own views, as temporary views (which SQLite finds
+/// before the file's under the same names): every measure the analysis reads is then defined
+/// by the migrations built into this binary, not by whatever the file says its views are (a
+/// doctored view printed UNDO -93% states). The definitions are those the migrations leave in
+/// an empty in-memory database.
+async fn own_views(conn: &mut SqliteConnection) -> Result<(), StoreError> {
+    let mut scratch = SqliteConnectOptions::new()
+        .in_memory(true)
+        .foreign_keys(false)
+        .connect()
+        .await?;
+    // Every migration's text in one script (no await in a loop: sqlx's executor bounds then
+    // keep the caller's future from being `Send` for every lifetime, which the gateway needs).
+    let script: String = MIGRATOR.iter().map(|m| format!("{};\n", m.sql)).collect();
+    sqlx::Executor::execute(&mut scratch, script.as_str()).await?;
+    let views: Vec<(String,)> =
+        sqlx::query_as("SELECT sql FROM sqlite_master WHERE type = 'view' ORDER BY rowid")
+            .fetch_all(&mut scratch)
+            .await?;
+    scratch.close().await?;
+    let temporary: String = views
+        .into_iter()
+        .filter_map(|(sql,)| {
+            sql.strip_prefix("CREATE VIEW")
+                .map(|body| format!("CREATE TEMP VIEW{body};\n"))
+        })
+        .collect();
+    sqlx::Executor::execute(&mut *conn, temporary.as_str()).await?;
+    Ok(())
 }
 
 /// What the file holds of a run that must not be recorded again: a complete run, or a person's
@@ -1824,5 +1866,57 @@ mod tests {
             .close()
             .await
             .unwrap();
+    }
+    /// The analysis reads this binary's views, not the file's: a view doctored in the file
+    /// changes nothing of what a reading connection sees. A file with a migration this binary
+    /// does not know (written by a newer version) is refused.
+    #[tokio::test]
+    async fn the_analysis_reads_its_own_views_and_refuses_a_newer_schema() {
+        let (mut store, path) = fresh("doctored").await;
+        store.write(session_rows(3, 1)).await.unwrap();
+        let honest: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM session_measures")
+            .fetch_one(store.connection())
+            .await
+            .unwrap();
+        assert_eq!(honest, 1);
+        sqlx::query("DROP VIEW run_refusals")
+            .execute(store.connection())
+            .await
+            .unwrap();
+        sqlx::query(
+            "CREATE VIEW run_refusals AS SELECT 'idem.undo.t000.r0' AS run_id, 999 AS refused, \
+             0 AS first_us, 0 AS last_us, 'forged' AS a_reason",
+        )
+        .execute(store.connection())
+        .await
+        .unwrap();
+        store.close().await.unwrap();
+        let mut c = open_read_only(&path).await.unwrap();
+        let refusals: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM run_refusals")
+            .fetch_one(&mut c)
+            .await
+            .unwrap();
+        assert_eq!(refusals, 0, "the file's doctored view was read");
+        let measured: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM session_measures")
+            .fetch_one(&mut c)
+            .await
+            .unwrap();
+        assert_eq!(measured, 1);
+        drop(c);
+        // A migration of a newer Tutelage.
+        let mut w = writable(&path).connect().await.unwrap();
+        sqlx::query(
+            "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time) \
+             VALUES (9999, 'from the future', 1, x'00', 0)",
+        )
+        .execute(&mut w)
+        .await
+        .unwrap();
+        w.close().await.unwrap();
+        let e = open_read_only(&path).await.unwrap_err().to_string();
+        assert!(
+            e.contains("migration 9999 is unknown to this Tutelage"),
+            "{e}"
+        );
     }
 }
