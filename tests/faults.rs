@@ -175,7 +175,15 @@ async fn an_experiment_interrupted_and_run_again_finishes_every_cut_run() {
     let dir = scratch("rerun");
     for how in ["ctrl-c", "up-stopped"] {
         let name = format!("rerun{}", how.replace('-', ""));
-        let text = long_experiment(&name);
+        // 40 runs of 2,000 training actions, 16 at a time (the submitter's window): when the
+        // interruption comes, runs are under way and others not yet started, however far the
+        // players are ahead of the recorder.
+        let text = small_experiment(
+            &name,
+            20,
+            "population = { goals_to_finish = [1000000, 1000000] }",
+        )
+        .replace("max_training_actions = 400", "max_training_actions = 2000");
         let file = write(&dir, &format!("{name}.toml"), &text);
         let db = dir.join(format!("{name}.db"));
         let again = |hub: &str| experiment_at(&file, hub, &["--db", db.to_str().unwrap()]);
@@ -209,7 +217,11 @@ async fn an_experiment_interrupted_and_run_again_finishes_every_cut_run() {
             .fetch_one(&mut conn)
             .await
             .unwrap();
-        assert!(cut > 0, "{how}: nothing was cut");
+        let done: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE status = 'complete'")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+        assert!(done < 40, "{how}: nothing was left to do");
         drop(conn);
 
         // The same command again (on fresh services).
@@ -222,10 +234,12 @@ async fn an_experiment_interrupted_and_run_again_finishes_every_cut_run() {
         let status = second.wait(Duration::from_secs(180));
         let log = second.log();
         assert!(status.success(), "{how}: {log}");
-        assert!(log.contains("8 complete"), "{log}");
+        assert!(log.contains("40 complete"), "{log}");
         assert!(
-            log.contains(&format!("{cut} cut short before (played again whole)")),
-            "{how}: {cut} runs were cut: {log}"
+            log.contains(&format!(
+                "{done} runs already recorded (not played again), {cut} cut short before (played again whole)"
+            )),
+            "{how}: {done} runs were complete, {cut} cut: {log}"
         );
         let (_, runs) = plan::load(&text).unwrap();
         let mut conn = open_db(&db).await;
@@ -237,7 +251,7 @@ async fn an_experiment_interrupted_and_run_again_finishes_every_cut_run() {
                 .fetch_all(&mut conn)
                 .await
                 .unwrap();
-        assert_eq!(states, vec![("complete".to_owned(), 8)], "{how}");
+        assert_eq!(states, vec![("complete".to_owned(), 40)], "{how}");
         let refused: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rejected")
             .fetch_one(&mut conn)
             .await
@@ -254,7 +268,7 @@ async fn an_experiment_interrupted_and_run_again_finishes_every_cut_run() {
         let status = third.wait(Duration::from_secs(60));
         let log = third.log();
         assert!(status.success(), "{log}");
-        assert!(log.contains("8 runs already recorded"), "{log}");
+        assert!(log.contains("40 runs already recorded"), "{log}");
         assert_eq!(steps_so_far(&db).await, steps);
         if let Some((mut up, _)) = up {
             assert!(up.terminate().success(), "{}", up.log());

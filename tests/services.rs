@@ -630,6 +630,26 @@ fn two_halves_of_a_sweep_merge_into_the_whole_and_a_conflicting_file_is_refused(
         whole,
         "m.db changed"
     );
+    // A truncated file among good ones: every input is checked before anything is merged, and
+    // the damaged one is named with what SQLite said of it; nothing of the others is merged.
+    let bytes = std::fs::read(db("other.db")).unwrap();
+    std::fs::write(db("cut.db"), &bytes[..bytes.len().min(20_000)]).unwrap();
+    let (code, _, err) = run(&[
+        "merge",
+        &db("n.db"),
+        &db("a.db"),
+        &db("cut.db"),
+        &db("b.db"),
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("cut.db") && err.contains("cannot be read") && err.contains("malformed"),
+        "{err}"
+    );
+    assert!(
+        !dir.join("n.db").exists(),
+        "an input was merged before the refusal"
+    );
 }
 
 /// A real-time run across four processes equals the same run on the in-memory runner's virtual

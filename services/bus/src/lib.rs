@@ -83,6 +83,10 @@ pub async fn open_session(opts: &BusConfig) -> Result<Session, BusError> {
     open_as(opts, if opts.client { "client" } else { "peer" }).await
 }
 
+/// The largest message a session reassembles: twice the largest payload any service accepts
+/// ([`codec::MAX_PAYLOAD`]), for Zenoh's own framing of it. A larger one is dropped by Zenoh.
+pub const MAX_MESSAGE: usize = 2 * codec::MAX_PAYLOAD;
+
 /// Opens a session in `mode` ("peer", "client" or "router").
 pub async fn open_as(opts: &BusConfig, mode: &str) -> Result<Session, BusError> {
     let mut config = match &opts.zenoh_config {
@@ -91,6 +95,14 @@ pub async fn open_as(opts: &BusConfig, mode: &str) -> Result<Session, BusError> 
     };
     set(&mut config, "mode", format!("\"{mode}\""))?;
     set(&mut config, "scouting/multicast/enabled", "false".into())?;
+    // No message larger than the protocol needs is reassembled (Zenoh's default is 1 GiB: one
+    // 300 MiB message from a `teacher` user cost the router and three services 600 MB each,
+    // before the payload limit could refuse it). Routers and services alike.
+    set(
+        &mut config,
+        "transport/link/rx/max_message_size",
+        MAX_MESSAGE.to_string(),
+    )?;
     // A peer told nowhere to listen listens nowhere (Zenoh's own default is every interface);
     // a configuration file, or a router, says for itself.
     if !opts.listen.is_empty() || (opts.zenoh_config.is_none() && mode == "peer") {
@@ -785,4 +797,53 @@ pub fn now_us() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_micros() as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A message beyond [`MAX_MESSAGE`] is never reassembled by the receiving session (so it
+    /// costs it no memory); one within the payload limit arrives.
+    #[tokio::test(flavor = "multi_thread")]
+    async fn a_message_larger_than_the_protocol_needs_is_dropped_by_the_transport() {
+        let hub = free_loopback_endpoint().unwrap();
+        let receiver = open_session(&BusConfig {
+            listen: vec![hub.clone()],
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+        let sender = open_session(&BusConfig {
+            listen: vec![free_loopback_endpoint().unwrap()],
+            connect: vec![hub],
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<usize>();
+        let _sub = receiver
+            .declare_subscriber("size-test/message")
+            .callback(move |s| {
+                let _ = tx.send(s.payload().len());
+            })
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let put = |n: usize| {
+            let sender = sender.clone();
+            async move { sender.put("size-test/message", vec![7u8; n]).await.unwrap() }
+        };
+        put(4 * MAX_MESSAGE).await;
+        put(codec::MAX_PAYLOAD / 2).await;
+        let first = tokio::time::timeout(Duration::from_secs(10), rx.recv())
+            .await
+            .expect("the small message")
+            .unwrap();
+        assert_eq!(
+            first,
+            codec::MAX_PAYLOAD / 2,
+            "the large one was reassembled"
+        );
+    }
 }

@@ -83,7 +83,13 @@ pub async fn open_read_only(path: &Path) -> Result<SqliteConnection, StoreError>
     )
     .fetch_all(&mut conn)
     .await
-    .map_err(|_| not_ours("it has no Tutelage schema".into()))?;
+    .map_err(|e| match &e {
+        sqlx::Error::Database(d) if d.message().contains("no such table") => {
+            not_ours("it has no Tutelage schema".into())
+        }
+        // A damaged or truncated file says so, rather than being called another program's.
+        _ => not_ours(format!("it cannot be read: {e}")),
+    })?;
     for m in MIGRATOR.iter() {
         match applied.iter().find(|(v, _)| *v == m.version) {
             Some((_, sum)) if *sum == *m.checksum => {}

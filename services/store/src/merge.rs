@@ -59,14 +59,18 @@ fn circumstantial(column: &str) -> bool {
 /// Merges each of `inputs` (Tutelage databases of this schema, only read) into `out` (created
 /// if missing): each input entirely or, on a conflict, not at all.
 pub async fn merge(out: &Path, inputs: &[PathBuf]) -> Result<Vec<Merged>, MergeError> {
-    let mut store = SqliteStore::open(out).await?;
-    let mut done = Vec::new();
+    // Every input must be ours, of this schema, and readable, before anything is merged: one
+    // that is not refuses the whole command with its name and the reason (a truncated file
+    // after a good one left the good one merged and the rest untried).
     for input in inputs {
         if input.canonicalize().ok() == out.canonicalize().ok() {
             return Err(MergeError::SelfMerge(input.display().to_string()));
         }
-        // The input must be ours, of this schema: refused with the reason otherwise.
         open_read_only(input).await?.close().await?;
+    }
+    let mut store = SqliteStore::open(out).await?;
+    let mut done = Vec::new();
+    for input in inputs {
         let c = store.connection();
         sqlx::query("ATTACH DATABASE ? AS src")
             .bind(input.to_string_lossy().as_ref())

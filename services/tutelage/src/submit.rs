@@ -780,6 +780,9 @@ pub async fn run_all(
     })
 }
 
+/// How long [`verify`] waits for a recorder that still calls a run running.
+const VERIFY_WAIT: Duration = Duration::from_secs(10);
+
 /// Asks the recorders' files again, after the submission, for the state of every run the report
 /// calls complete: each line says of one run that the file does not hold it complete (so the
 /// summary would count a run that is not in the record). Empty when they agree.
@@ -792,10 +795,20 @@ pub async fn verify(bus: &Bus, report: &Report) -> Result<Vec<String>, SubmitErr
     {
         let (bus, spec) = (bus.clone(), spec.clone());
         asks.spawn(async move {
-            let s = bus
-                .recorded_state(&spec.run, &spec.plan, Duration::from_secs(5))
-                .await;
-            (spec.run, s)
+            // A recorder says `Running` of a run whose status it has published until its own
+            // loop has heard the commit: ask again for a while.
+            let t0 = Instant::now();
+            loop {
+                let s = bus
+                    .recorded_state(&spec.run, &spec.plan, Duration::from_secs(5))
+                    .await;
+                match &s {
+                    Ok(st) if st.state == RunState::Running && t0.elapsed() < VERIFY_WAIT => {
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                    }
+                    _ => return (spec.run, s),
+                }
+            }
         });
     }
     let mut out = Vec::new();
@@ -806,6 +819,11 @@ pub async fn verify(bus: &Bus, report: &Report) -> Result<Vec<String>, SubmitErr
             let held = match &s.state {
                 RunState::Unknown if s.attempt == 0 => "nothing of it".to_owned(),
                 RunState::Unknown => format!("attempt {} as running", s.attempt),
+                RunState::Running => format!(
+                    "attempt {} as still being recorded after {} s",
+                    s.attempt,
+                    VERIFY_WAIT.as_secs()
+                ),
                 other => format!("attempt {} as {}", s.attempt, other.as_str()),
             };
             out.push(format!(

@@ -536,6 +536,7 @@ impl Gateway {
             event,
             at_us: tutelage_bus::now_us(),
         };
+        let asked = std::time::Instant::now();
         let replies = self
             .bus
             .session
@@ -552,6 +553,10 @@ impl Gateway {
                     e.payload().try_to_string().unwrap_or_default()
                 )),
             },
+            // The query ends at once when nobody on the bus answers that key.
+            Err(_) if asked.elapsed() < RECORD_WAIT => Err(format!(
+                "the study's recorder ({recorder}) is not on the bus (nothing answered; it may have died)"
+            )),
             Err(_) => Err(format!(
                 "the study's recorder ({recorder}) did not answer within {} s",
                 RECORD_WAIT.as_secs()
