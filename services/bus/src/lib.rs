@@ -200,6 +200,22 @@ fn log_batches(
     }
 }
 
+/// Attempt `attempt` of `run` is over: its kept logs go, and whoever listens on
+/// [`Bus::ends`] hears it.
+fn ended(
+    logs: &std::sync::Mutex<HashMap<(RunId, Service), RunLog>>,
+    ends: &std::sync::Mutex<Vec<tokio::sync::mpsc::UnboundedSender<(RunId, u32)>>>,
+    run: &RunId,
+    attempt: u32,
+) {
+    logs.lock()
+        .unwrap()
+        .retain(|(r, _), l| r != run || l.attempt != attempt);
+    ends.lock()
+        .unwrap()
+        .retain(|tx| tx.send((run.clone(), attempt)).is_ok());
+}
+
 /// A run's messages not yet sent to the recorder: (µs when published, the message).
 type LogEntries = Vec<(u64, Logged)>;
 
@@ -436,12 +452,7 @@ impl Bus {
                     return;
                 };
                 if s.state.is_final() {
-                    logs.lock()
-                        .unwrap()
-                        .retain(|(r, _), l| r != &s.run || l.attempt != s.attempt);
-                    ends.lock()
-                        .unwrap()
-                        .retain(|tx| tx.send((s.run.clone(), s.attempt)).is_ok());
+                    ended(&logs, &ends, &s.run, s.attempt);
                 }
             })
             .await?;
@@ -475,6 +486,13 @@ impl Bus {
             })
             .await?;
         Ok((statuses, queryable))
+    }
+
+    /// An attempt of `run` this instance plays is over although no final status of it was
+    /// heard (it was published while this process was paused, say): what it holds of that
+    /// attempt goes, as on the status ([`Bus::ends`]).
+    pub fn attempt_ended(&self, run: &RunId, attempt: u32) {
+        ended(&self.logs, &self.ends, run, attempt);
     }
 
     /// Every run's final status from now on, as (run, attempt): a service drops what it still
@@ -622,7 +640,7 @@ impl Bus {
         wait: Duration,
     ) -> Result<tutelage_schemas::RunState, BusError> {
         Ok(self
-            .status_of(run, wait)
+            .recorded_status(run, wait)
             .await?
             .map_or(tutelage_schemas::RunState::Unknown, |s| s.state))
     }
@@ -642,30 +660,13 @@ impl Bus {
             run: run.clone(),
             plan: plan.to_owned(),
         };
-        let replies = self
-            .session
-            .get(keys::status_query(run))
-            .payload(codec::encode(&ask))
-            .consolidation(zenoh::query::ConsolidationMode::None)
-            .timeout(wait)
-            .await?;
         let mut best = RunStatus {
             run: run.clone(),
             attempt: 0,
             state: RunState::Unknown,
             steps: 0,
         };
-        while let Ok(reply) = replies.recv_async().await {
-            let Ok(sample) = reply.result() else { continue };
-            let raw = Raw {
-                key: sample.key_expr().as_str().to_owned(),
-                payload: sample.payload().to_bytes().into_owned(),
-                format: Format::Bincode,
-                received_us: now_us(),
-            };
-            let Some(status) = self.decode::<RunStatus>(&raw).filter(|s| s.run == *run) else {
-                continue;
-            };
+        for status in self.statuses(run, Some(codec::encode(&ask)), wait).await? {
             // A file's final word outranks a recorder that does not know the run.
             if status.state != RunState::Unknown {
                 if !best.state.is_final() {
@@ -680,21 +681,43 @@ impl Bus {
 
     /// How many steps of `run` its recorder has (`None` when no recorder knows it).
     pub async fn run_steps(&self, run: &RunId, wait: Duration) -> Result<Option<u64>, BusError> {
-        Ok(self.status_of(run, wait).await?.map(|s| s.steps))
+        Ok(self.recorded_status(run, wait).await?.map(|s| s.steps))
     }
 
-    async fn status_of(
+    /// What the recorders on the bus say of `run`, with the attempt their answer is about
+    /// (`None` when none knows it).
+    pub async fn recorded_status(
         &self,
         run: &RunId,
         wait: Duration,
     ) -> Result<Option<tutelage_schemas::RunStatus>, BusError> {
-        use tutelage_schemas::{RunState, RunStatus};
-        let replies = self
+        use tutelage_schemas::RunState;
+        Ok(self
+            .statuses(run, None, wait)
+            .await?
+            .into_iter()
+            .rfind(|s| s.state != RunState::Unknown))
+    }
+
+    /// Every recorder's answer to a status query of `run` (with `payload`, a
+    /// [`tutelage_schemas::RecordedQuery`], if any), each decoded like any other message (a
+    /// refused one is counted and logged), within `wait`.
+    async fn statuses(
+        &self,
+        run: &RunId,
+        payload: Option<Vec<u8>>,
+        wait: Duration,
+    ) -> Result<Vec<tutelage_schemas::RunStatus>, BusError> {
+        let mut get = self
             .session
             .get(keys::status_query(run))
-            .timeout(wait)
-            .await?;
-        let mut best = None;
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(wait);
+        if let Some(p) = payload {
+            get = get.payload(p);
+        }
+        let replies = get.await?;
+        let mut out = Vec::new();
         while let Ok(reply) = replies.recv_async().await {
             let Ok(sample) = reply.result() else { continue };
             let raw = Raw {
@@ -703,14 +726,14 @@ impl Bus {
                 format: Format::Bincode,
                 received_us: now_us(),
             };
-            let Some(status) = self.decode::<RunStatus>(&raw) else {
-                continue;
-            };
-            if status.run == *run && status.state != RunState::Unknown {
-                best = Some(status);
+            if let Some(status) = self
+                .decode::<tutelage_schemas::RunStatus>(&raw)
+                .filter(|s| s.run == *run)
+            {
+                out.push(status);
             }
         }
-        Ok(best)
+        Ok(out)
     }
 
     /// Like [`Bus::decode`] for feedback, which may also be JSON.

@@ -678,6 +678,15 @@ mod tests {
         (spec, msgs)
     }
 
+    /// How many messages of its own `service` published among `msgs` (what its log's end says).
+    fn published(msgs: &[Logged], service: Service) -> u64 {
+        msgs.iter()
+            .filter(|m| m.service() == service)
+            .map(|m| m.seq())
+            .max()
+            .unwrap_or(0)
+    }
+
     fn feed(core: &mut RecorderCore, msgs: &[Logged]) -> Vec<Row> {
         msgs.iter().flat_map(|m| core.logged(m, 1)).collect()
     }
@@ -881,13 +890,7 @@ mod tests {
         let (early, late) = (&msgs[..last_f], &msgs[last_f..]);
         let mut rows = feed(&mut core, early);
         rows.extend(feed(&mut core, &late[1..]));
-        let published = |service: Service| {
-            msgs.iter()
-                .filter(|m| m.service() == service)
-                .map(|m| m.seq())
-                .max()
-                .unwrap_or(0)
-        };
+        let published = |service: Service| published(&msgs, service);
         core.log_ended(
             &spec.run,
             Service::Environment,
@@ -919,13 +922,7 @@ mod tests {
     fn a_missing_tail_is_a_gap_never_complete() {
         let (spec, msgs) = session();
         let services = [Service::Environment, Service::Learner, Service::Teacher];
-        let published = |service: Service| {
-            msgs.iter()
-                .filter(|m| m.service() == service)
-                .map(|m| m.seq())
-                .max()
-                .unwrap_or(0)
-        };
+        let published = |service: Service| published(&msgs, service);
         let teacher_top = published(Service::Teacher);
         // Every message but the teacher's last three.
         let cut: Vec<Logged> = msgs

@@ -52,6 +52,12 @@ pub async fn run(
             .await?;
         let _token = bus.announce(Service::Environment).await?;
         let mut ends = bus.ends();
+        let looking = super::look_for_missed_ends(&bus, state.clone(), |st: &State| {
+            st.live
+                .keys()
+                .filter_map(|r| st.runs.attempt(r).map(|a| (r.clone(), a)))
+                .collect()
+        });
         info!("ready");
         let stop = shutdown;
         tokio::pin!(stop);
@@ -132,6 +138,7 @@ pub async fn run(
         // finishes before the lock is taken.
         drop(_d);
         let live = state.lock().unwrap().live.len();
+        looking.abort();
         super::stop(&bus, live)
     }
     .instrument(span)

@@ -274,6 +274,45 @@ impl Runs {
     }
 }
 
+/// How often a service asks the recorders whether the attempts it plays are still on.
+pub const LOOK_AGAIN: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Every [`LOOK_AGAIN`], asks the recorders about each attempt `playing` returns (the runs the
+/// service holds, with their attempts); an attempt the recorder has ended, or that a later
+/// attempt has replaced, is ended here as on its final status ([`Bus::attempt_ended`]): the
+/// service's `ends` drop it. A final status is heard once; a process paused meanwhile (SIGSTOP,
+/// a laptop's lid closed) would otherwise play on attempts that ended without it, answering
+/// the next attempt's messages.
+pub fn look_for_missed_ends<S: Send + 'static>(
+    bus: &Bus,
+    state: std::sync::Arc<std::sync::Mutex<S>>,
+    playing: fn(&S) -> Vec<(RunId, u32)>,
+) -> tokio::task::AbortHandle {
+    let bus = bus.clone();
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(LOOK_AGAIN);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        tick.tick().await;
+        loop {
+            tick.tick().await;
+            let held = playing(&state.lock().unwrap());
+            for (run, attempt) in held {
+                let Ok(Some(s)) = bus
+                    .recorded_status(&run, std::time::Duration::from_secs(2))
+                    .await
+                else {
+                    continue;
+                };
+                if s.attempt > attempt || (s.attempt == attempt && s.state.is_final()) {
+                    tracing::warn!(run = %run, attempt, recorded_attempt = s.attempt, state = s.state.as_str(), "an attempt played here ended without this instance hearing it: dropped");
+                    bus.attempt_ended(&run, attempt);
+                }
+            }
+        }
+    })
+    .abort_handle()
+}
+
 /// The rejection for a message of a run nobody started.
 pub fn unknown(run: &RunId) -> Invalid {
     Invalid::UnknownRun(run.to_string())

@@ -45,6 +45,12 @@ pub async fn run(
             .await?;
         let _token = bus.announce(Service::Teacher).await?;
         let mut ends = bus.ends();
+        let looking = super::look_for_missed_ends(&bus, state.clone(), |st: &State| {
+            st.live
+                .keys()
+                .filter_map(|r| st.runs.attempt(r).map(|a| (r.clone(), a)))
+                .collect()
+        });
         info!("ready");
         let stop = shutdown;
         tokio::pin!(stop);
@@ -82,6 +88,7 @@ pub async fn run(
         // finishes before the lock is taken.
         drop(_o);
         let live = state.lock().unwrap().live.len();
+        looking.abort();
         super::stop(&bus, live)
     }
     .instrument(span)
