@@ -146,6 +146,9 @@ pub enum Seen {
     Again,
     /// More than [`SEQ_WINDOW`] beyond the next expected one (or 0): refused.
     OutOfWindow,
+    /// Seen before, saying something else (times aside): one of the two is forged or corrupt.
+    /// The first is kept, and the run's record can no longer be proven whole.
+    Contested,
 }
 
 impl SeqTracker {
@@ -186,9 +189,10 @@ impl SeqTracker {
         (1..self.next.max(1)).contains(&seq) || self.beyond.contains(&seq)
     }
 
-    /// Whether every number from 1 to `n` has been seen (a publisher said it sent `n`).
-    pub fn has_all_to(&self, n: u64) -> bool {
-        self.next.max(1) > n
+    /// Whether exactly the numbers from 1 to `n` have been seen (a publisher said it sent `n`):
+    /// none missing, and none beyond (a forged message numbered after the real ones).
+    pub fn is_exactly(&self, n: u64) -> bool {
+        self.next.max(1) == n + 1 && self.beyond.is_empty()
     }
 }
 
@@ -245,6 +249,11 @@ pub struct RunRecord {
     pub teacher_seq: SeqTracker,
     /// A person's feedback, by its client's numbers (never part of the gap check).
     pub human_seq: SeqTracker,
+    /// Where each feedback message is in `feedback`, by (source, seq).
+    feedback_at: std::collections::HashMap<(FeedbackSource, u64), usize>,
+    /// Messages that came again under a sequence number already taken but said something else,
+    /// as (publisher, seq).
+    pub contested: Vec<(&'static str, u64)>,
 }
 
 impl RunRecord {
@@ -271,6 +280,13 @@ impl RunRecord {
 
     pub fn observation(&mut self, o: &Observation) -> Seen {
         let seen = self.environment_seq.see(o.seq);
+        if seen == Seen::Again {
+            // The row of its step says what the first one said.
+            let same = self.rows.get(o.step).is_some_and(|r| {
+                r.state == Some(o.state) && r.phase == Some(o.phase) && r.episode == o.episode
+            });
+            return self.again(same, "environment", o.seq);
+        }
         if seen != Seen::New {
             return seen;
         }
@@ -297,6 +313,16 @@ impl RunRecord {
 
     pub fn decision(&mut self, d: &Decision) -> Seen {
         let seen = self.learner_seq.see(d.seq);
+        if seen == Seen::Again {
+            let same = self
+                .rows
+                .get(d.step)
+                .is_some_and(|r| r.command == Some(d.command) && r.strategy == d.strategy);
+            // A strategy change shares the learner's numbers: a decision under its number is
+            // another message.
+            let change = self.strategy_changes.iter().any(|c| c.seq == d.seq);
+            return self.again(same && !change, "learner", d.seq);
+        }
         if seen != Seen::New {
             return seen;
         }
@@ -325,9 +351,28 @@ impl RunRecord {
             FeedbackSource::Simulated => self.teacher_seq.see(f.seq),
             FeedbackSource::Human => self.human_seq.see(f.seq),
         };
+        if seen == Seen::Again {
+            let same = self
+                .feedback_at
+                .get(&(f.source, f.seq))
+                .map(|&i| &self.feedback[i])
+                .is_some_and(|r| {
+                    r.step == f.step
+                        && r.reward == f.reward
+                        && r.guidance == f.guidance
+                        && r.end_training == f.end_training
+                });
+            let who = match f.source {
+                FeedbackSource::Simulated => "teacher",
+                FeedbackSource::Human => "person",
+            };
+            return self.again(same, who, f.seq);
+        }
         if seen != Seen::New {
             return seen;
         }
+        self.feedback_at
+            .insert((f.source, f.seq), self.feedback.len());
         self.feedback.push(FeedbackRow {
             seq: f.seq,
             step: f.step,
@@ -347,10 +392,28 @@ impl RunRecord {
 
     pub fn strategy_changed(&mut self, s: &StrategyChanged) -> Seen {
         let seen = self.learner_seq.see(s.seq);
+        if seen == Seen::Again {
+            let same = self
+                .strategy_changes
+                .iter()
+                .any(|c| c.seq == s.seq && c.step == s.step && c.from == s.from && c.to == s.to);
+            return self.again(same, "learner", s.seq);
+        }
         if seen == Seen::New {
             self.strategy_changes.push(s.clone());
         }
         seen
+    }
+
+    /// A sequence number seen before: a duplicate if the message says what the first said,
+    /// else contested (kept in [`Self::contested`]).
+    fn again(&mut self, same: bool, publisher: &'static str, seq: u64) -> Seen {
+        if same {
+            Seen::Again
+        } else {
+            self.contested.push((publisher, seq));
+            Seen::Contested
+        }
     }
 
     /// The feedback messages the learner's decisions credited or took that the record does not
@@ -380,7 +443,8 @@ impl RunRecord {
         let Some(last) = self.final_step else {
             return false;
         };
-        self.environment_seq.gaps().is_empty()
+        self.contested.is_empty()
+            && self.environment_seq.gaps().is_empty()
             && self.learner_seq.gaps().is_empty()
             && self.teacher_seq.gaps().is_empty()
             && self.unheard().is_empty()
@@ -429,6 +493,19 @@ impl RunRecord {
             if !g.is_empty() {
                 parts.push(format!("{name} seq {}", describe(&g)));
             }
+        }
+        if !self.contested.is_empty() {
+            let shown: Vec<String> = self
+                .contested
+                .iter()
+                .take(8)
+                .map(|(p, q)| format!("{p} {q}"))
+                .collect();
+            parts.push(format!(
+                "{} messages said something else under a sequence number already taken (forged or corrupt; the first was kept): {}",
+                self.contested.len(),
+                shown.join(", ")
+            ));
         }
         let unheard = self.unheard();
         if !unheard.is_empty() {

@@ -367,6 +367,13 @@ impl RecorderCore {
                 live.duplicates += 1;
                 Some(Vec::new())
             }
+            Seen::Contested => Some(vec![Row::Rejected {
+                key: keys::run(run, topic),
+                reason: format!(
+                    "sequence number {seq} came again saying something else (times aside): one of the two is forged or corrupt; the first was kept and the run cannot be complete"
+                ),
+                received_us: now_us,
+            }]),
             Seen::OutOfWindow => Some(vec![Row::Rejected {
                 key: keys::run(run, topic),
                 reason: format!(
@@ -575,7 +582,7 @@ impl RecorderCore {
 fn tails_in(live: &Live) -> bool {
     live.tails
         .iter()
-        .all(|(service, n)| tracker(&live.record, *service).is_none_or(|t| t.has_all_to(*n)))
+        .all(|(service, n)| tracker(&live.record, *service).is_none_or(|t| t.is_exactly(*n)))
 }
 
 /// The sequence numbers of a service's own messages in a run's record.
@@ -607,9 +614,9 @@ fn missing(live: &Live) -> String {
     let mut tails: Vec<(&Service, &u64)> = live.tails.iter().collect();
     tails.sort_by_key(|(s, _)| s.as_str());
     for (service, n) in tails {
-        if let Some(t) = tracker(&live.record, *service).filter(|t| !t.has_all_to(*n)) {
+        if let Some(t) = tracker(&live.record, *service).filter(|t| !t.is_exactly(*n)) {
             parts.push(format!(
-                "the {} said it published {n} messages; {} of them arrived",
+                "the {} said it published {n} messages; {} arrived",
                 service.as_str(),
                 t.count()
             ));
@@ -1011,5 +1018,45 @@ mod tests {
             missing.contains("the teacher's feedback the learner took"),
             "{missing}"
         );
+    }
+    /// A message that comes again under a sequence number already taken but says something
+    /// else (a forged log batch that arrived first, a kept log answered by a forger) is never
+    /// taken as a duplicate: it is refused with a `Rejected` row, the first is kept, and the run
+    /// is a gap that says so. Issue: forged teacher batches rewrote every run's feedback, the
+    /// real ones dropped as "delivered more than once", every run `complete`.
+    #[test]
+    fn a_second_message_under_a_taken_sequence_number_that_differs_makes_a_gap() {
+        let (spec, msgs) = session();
+        let forged: Vec<Logged> = msgs
+            .iter()
+            .filter_map(|m| match m {
+                Logged::Feedback(f) => Some(Logged::Feedback(Feedback {
+                    reward: Some(-1.0),
+                    ..f.clone()
+                })),
+                _ => None,
+            })
+            .collect();
+        let mut core = RecorderCore::new();
+        core.start(&spec, None, 0).unwrap();
+        let mut rows = feed(&mut core, &forged[..5]);
+        rows.extend(feed(&mut core, &msgs));
+        let refused = rows
+            .iter()
+            .filter(|r| matches!(r, Row::Rejected { reason, .. } if reason.contains("forged or corrupt")))
+            .count();
+        let differ = forged[..5]
+            .iter()
+            .zip(msgs.iter().filter(|m| matches!(m, Logged::Feedback(_))))
+            .filter(|(f, m)| f != m)
+            .count();
+        assert!(differ > 0);
+        assert_eq!(refused, differ, "each differing message is refused once");
+        assert!(core.poll(10).1.is_empty(), "complete with forged feedback");
+        let (_, statuses) = core.poll(10 + GAP_GRACE_US + 1);
+        let RunState::Gap { missing } = &statuses[0].state else {
+            panic!("{:?}", statuses[0])
+        };
+        assert!(missing.contains("said something else"), "{missing}");
     }
 }
