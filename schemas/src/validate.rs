@@ -39,6 +39,26 @@ pub enum Invalid {
     Refused(String),
 }
 
+impl Invalid {
+    /// The kind of refusal, without what varies from one message to the next (a run id, a
+    /// value): what refusals are counted by, so that a flood of messages about a million
+    /// different runs costs one counter, not a million.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Invalid::Empty => "empty payload",
+            Invalid::WireVersion { .. } => "wire version",
+            Invalid::Malformed(_) => "malformed",
+            Invalid::TooLarge { .. } => "too large",
+            Invalid::Reward(_) => "reward out of range",
+            Invalid::UnknownRun(_) => "unknown run",
+            Invalid::WrongKey { .. } => "another run's key",
+            Invalid::WrongPublisher { .. } => "another publisher's key",
+            Invalid::Encoding(_) => "unexpected encoding",
+            Invalid::Refused(_) => "refused",
+        }
+    }
+}
+
 /// Limits on sizes, so one message cannot make a service allocate without bound.
 pub const MAX_ACTIONS: usize = 256;
 pub const MAX_NAME: usize = 64;

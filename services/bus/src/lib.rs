@@ -219,6 +219,11 @@ fn ended(
 /// A run's messages not yet sent to the recorder: (µs when published, the message).
 type LogEntries = Vec<(u64, Logged)>;
 
+/// How many refusals of each kind are logged in full ([`Bus::reject`]); after them, one line
+/// every [`LOG_EVERY`].
+pub const LOGGED_IN_FULL: u64 = 100;
+pub const LOG_EVERY: u64 = 10_000;
+
 /// How often a service sends the recorder what it published.
 pub const LOG_PERIOD: Duration = Duration::from_millis(5);
 /// The most messages in one batch (within [`tutelage_schemas::validate::MAX_LOG_ENTRIES`]).
@@ -757,17 +762,23 @@ impl Bus {
         result
     }
 
-    /// Counts and logs a rejected message.
+    /// Counts and logs a rejected message: counted by its kind ([`Invalid::kind`], so the
+    /// counts take a few entries whatever the flood), logged in full for the first
+    /// [`LOGGED_IN_FULL`] of each kind and then once every [`LOG_EVERY`] (a flood of 300,000
+    /// messages wrote 85 MB of log).
     pub fn reject(&self, key: &str, why: &Invalid) {
         let n = self.rejected.fetch_add(1, Ordering::Relaxed) + 1;
-        let kind = why
-            .to_string()
-            .split(':')
-            .next()
-            .unwrap_or_default()
-            .to_owned();
-        *self.by_reason.lock().unwrap().entry(kind).or_default() += 1;
-        tracing::warn!(service = self.service, key, reason = %why, rejected_total = n, "rejected message");
+        let of_kind = {
+            let mut counts = self.by_reason.lock().unwrap();
+            let c = counts.entry(why.kind().to_owned()).or_default();
+            *c += 1;
+            *c
+        };
+        if of_kind <= LOGGED_IN_FULL {
+            tracing::warn!(service = self.service, key, reason = %why, rejected_total = n, "rejected message");
+        } else if of_kind % LOG_EVERY == 0 {
+            tracing::warn!(service = self.service, kind = why.kind(), of_kind, rejected_total = n, last_key = key, "rejected messages (only every {LOG_EVERY}th is logged past the first {LOGGED_IN_FULL} of a kind)");
+        }
     }
 
     pub fn rejected(&self) -> u64 {

@@ -20,6 +20,8 @@
 //! - `bench sweep`: sessions per second of a sweep in memory on all cores, with workers, and
 //!   through the services.
 //!
+//! - `bench flood`: messages about runs nobody started, and each service's memory meanwhile.
+//!
 //! Nothing here asserts: the machines are noisy, so the figures are printed for a person.
 //!
 //! One file a benchmark: `transport.rs` (the ping-pong and the bare relay), `bus.rs`
@@ -30,6 +32,7 @@
 mod bus;
 mod compare;
 mod faults;
+mod flood;
 mod gateway;
 mod recorder;
 mod sweep;
@@ -38,6 +41,7 @@ mod transport;
 pub use bus::bus;
 pub use compare::compare;
 pub use faults::faults;
+pub use flood::flood;
 pub use gateway::gateway;
 pub use recorder::recorder;
 pub use sweep::sweep_bench;

@@ -71,6 +71,14 @@ enum What {
         #[arg(long, default_value_t = 30)]
         seconds: u64,
     },
+    /// Messages about runs nobody started, at a steady rate: each service's memory before,
+    /// during and after.
+    Flood {
+        #[arg(long, default_value_t = 300)]
+        seconds: u64,
+        #[arg(long, default_value_t = 3000)]
+        rate: u64,
+    },
     /// `tutelage compare` on a database of many sessions.
     Compare {
         #[arg(long, default_value_t = 1000)]
@@ -105,6 +113,7 @@ impl Execute for Bench {
                     rounds,
                 } => bench::recorder(runs, actions, rounds).await,
                 What::Compare { sessions } => bench::compare(sessions).await,
+                What::Flood { seconds, rate } => bench::flood(seconds, rate).await,
                 What::Gateway {
                     participants,
                     flooders,

@@ -215,7 +215,13 @@ struct Recorder {
     /// When to ask the services for what they kept of an attempt begun here (its run, attempt
     /// and that time), in the order begun: [`RECOVER_AFTER_US`] after its start.
     recover_at: std::collections::VecDeque<(u64, RunId, u32)>,
+    /// Runs nobody started that messages came for, each given one `rejected` row.
+    unknown_runs: std::collections::HashSet<RunId>,
 }
+
+/// How many unknown runs the recorder remembers having written a `rejected` row for (then it
+/// forgets them all and starts again).
+const MAX_UNKNOWN_RUNS: usize = 10_000;
 
 /// How long after its start a run's record is looked at: if it is not complete by then, the
 /// services are asked for what they kept of its log (all of it when this recorder took over
@@ -309,6 +315,7 @@ pub async fn run(
             ready_again: HashMap::new(),
             in_file: Default::default(),
             recover_at: Default::default(),
+            unknown_runs: Default::default(),
         };
         // An experiment in the database stays bound to the plan it was run from.
         for (name, plan) in &experiments {
@@ -547,7 +554,14 @@ impl Recorder {
             if let Whose::Unknown = self.runs.whose(&run, self.core.knows(&run)) {
                 let why = unknown(&run);
                 bus.reject(&raw.key, &why);
-                self.refused(raw, &why.to_string(), rows);
+                // One `rejected` row for each unknown run (its first message), not one per
+                // message: a flood costs the file and the memory little (the bus counts all).
+                if self.unknown_runs.len() >= MAX_UNKNOWN_RUNS {
+                    self.unknown_runs.clear();
+                }
+                if self.unknown_runs.insert(run.clone()) {
+                    self.refused(raw, &why.to_string(), rows);
+                }
             }
             return Ok(());
         }
