@@ -219,8 +219,8 @@ struct Recorder {
     unknown_runs: std::collections::HashSet<RunId>,
 }
 
-/// How many unknown runs the recorder remembers having written a `rejected` row for (then it
-/// forgets them all and starts again).
+/// How many unknown runs the recorder writes a `rejected` row for (the first message of each);
+/// messages about more are only counted.
 const MAX_UNKNOWN_RUNS: usize = 10_000;
 
 /// How long after its start a run's record is looked at: if it is not complete by then, the
@@ -554,12 +554,12 @@ impl Recorder {
             if let Whose::Unknown = self.runs.whose(&run, self.core.knows(&run)) {
                 let why = unknown(&run);
                 bus.reject(&raw.key, &why);
-                // One `rejected` row for each unknown run (its first message), not one per
-                // message: a flood costs the file and the memory little (the bus counts all).
-                if self.unknown_runs.len() >= MAX_UNKNOWN_RUNS {
-                    self.unknown_runs.clear();
-                }
-                if self.unknown_runs.insert(run.clone()) {
+                // One `rejected` row for each of the first [`MAX_UNKNOWN_RUNS`] unknown runs
+                // (its first message), then none: a flood of made-up run ids costs the file and
+                // the memory a bounded amount; the bus counts every message, and its log says so.
+                if self.unknown_runs.len() < MAX_UNKNOWN_RUNS
+                    && self.unknown_runs.insert(run.clone())
+                {
                     self.refused(raw, &why.to_string(), rows);
                 }
             }
