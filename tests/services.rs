@@ -474,7 +474,7 @@ async fn workers_play_whole_runs_and_a_killed_worker_costs_nothing_of_the_record
     ]);
     up.wait_for("and 2 workers", 1, Duration::from_secs(60));
     // Fed by workers, the recorder is the sweep's bottleneck: it runs at the system's default
-    // priority and the workers at nice 19 (the README's performance section measures both
+    // priority and the workers at nice 19 (`docs/performance.md` measures both
     // orders).
     let (nice, policy) = scheduling(pid_of(&up.log(), "recorder"));
     assert_eq!(

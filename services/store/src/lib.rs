@@ -1496,6 +1496,19 @@ mod tests {
         rows
     }
 
+    /// `rows` with step 5 saying another state: a forged or corrupted delivery.
+    fn with_step_5_changed(rows: &[Row]) -> Vec<Row> {
+        let mut forged = rows.to_vec();
+        for r in forged.iter_mut() {
+            if let Row::Step { step, .. } = r {
+                if step.step == 5 {
+                    step.state = tutelage_schemas::StateIndex(step.state.0 + 1);
+                }
+            }
+        }
+        forged
+    }
+
     async fn counts(s: &mut SqliteStore) -> Vec<i64> {
         let mut v = Vec::new();
         for t in [
@@ -1609,14 +1622,7 @@ mod tests {
         );
         // The same session with one step that differs (a forged or corrupted delivery): that
         // row is refused, and the rest of the delivery is left out.
-        let mut forged = rows.clone();
-        for r in forged.iter_mut() {
-            if let Row::Step { step, .. } = r {
-                if step.step == 5 {
-                    step.state = tutelage_schemas::StateIndex(step.state.0 + 1);
-                }
-            }
-        }
+        let forged = with_step_5_changed(&rows);
         let w = store.write(forged).await.unwrap();
         assert!(
             w.conflicts
@@ -1827,14 +1833,7 @@ mod tests {
             .cloned()
             .collect();
         store.write(head).await.unwrap();
-        let mut forged = rows.clone();
-        for r in forged.iter_mut() {
-            if let Row::Step { step, .. } = r {
-                if step.step == 5 {
-                    step.state = tutelage_schemas::StateIndex(step.state.0 + 1);
-                }
-            }
-        }
+        let forged = with_step_5_changed(&rows);
         let w = store.write(forged).await.unwrap();
         assert!(!w.conflicts.is_empty());
         assert_eq!(w.not_whole, vec!["idem.undo.t000.r0".to_owned()]);

@@ -65,7 +65,7 @@ pub async fn wait_listening(endpoint: &str, limit: Duration) {
 /// How much of the CPU a process claims, set before it starts any thread. On a small machine
 /// the order is what matters: the services, on every step's path, before the recorder, which
 /// is on none; the recorder before the workers, which play runs far ahead of what it can write
-/// (the README's performance section).
+/// (docs/performance.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Priority {
     /// `SCHED_IDLE`: any other thread that wakes takes the core at once, and a core running

@@ -56,7 +56,7 @@ impl Services {
     /// The four services in the order they start. The teacher starts before the learner:
     /// Zenoh sends a sample to its subscribers in the order they connected, and of the
     /// environment's observation the teacher's copy is on a lockstep step's path (its answer
-    /// is what the learner waits for), the learner's is not (the README's performance section:
+    /// is what the learner waits for), the learner's is not (docs/performance.md:
     /// 75 µs to the teacher before, 48 µs after).
     pub const FOUR: [Service; 4] = [
         Service::Recorder,
@@ -76,7 +76,7 @@ impl Services {
     /// and then `workers` workers (`tutelage worker`). A sweep played by workers needs only
     /// the recorder. With workers the recorder runs at the system's default priority and they
     /// at nice 19 (their default): fed by workers, the recorder is the sweep's bottleneck, and
-    /// one left only what they leave slowed it (the README's performance section measures it).
+    /// one left only what they leave slowed it (docs/performance.md measures it).
     pub async fn spawn_only(
         hub: Option<String>,
         db: &Path,

@@ -54,7 +54,7 @@ pub struct Recorder {
     db: PathBuf,
     /// How much of the CPU the recorder claims: `idle` (`SCHED_IDLE`), `low` (nice 19) or
     /// `normal`. It is on no step's path: by default it takes only what the services leave
-    /// (see the README's performance section), and confirms a run complete once it is
+    /// (see docs/performance.md), and confirms a run complete once it is
     /// written, however far behind it is. Fed by workers, it is the sweep's bottleneck:
     /// `tutelage up --workers N` starts it at `normal`.
     #[arg(long, default_value = "idle")]
