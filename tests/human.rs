@@ -413,6 +413,21 @@ async fn a_python_teacher_in_real_time() {
     }
 }
 
+/// The head of the answer to a GET of `path` on the study's page.
+fn http_head(port: u16, path: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out.split_once("\r\n\r\n")
+        .map_or(out.clone(), |(h, _)| h.to_owned())
+}
+
 /// One HTTP/1.1 request to the study's page on loopback: (status code, body); a redirect's
 /// target is given as its body. A body starting with `{` is sent as JSON, any other as a form.
 fn http(port: u16, method: &str, path: &str, body: &str) -> (u16, String) {
@@ -461,6 +476,19 @@ async fn a_participant_who_leaves_is_abandoned_and_a_restarted_study_keeps_every
     let mut first_rows = None;
     for opening in 0..2 {
         let (mut study, port) = start_study(&file, &db, &["--abandon-after", "2"]);
+        // Every page says it sends no referrer, is framed by nobody, and loads only from here.
+        for path in ["/", "/teach", "/end?token=nobody"] {
+            let head = http_head(port, path).to_ascii_lowercase();
+            for header in [
+                "referrer-policy: no-referrer",
+                "x-frame-options: deny",
+                "x-content-type-options: nosniff",
+                "content-security-policy: default-src 'self'",
+                "frame-ancestors 'none'",
+            ] {
+                assert!(head.contains(header), "{path}: no {header:?} in\n{head}");
+            }
+        }
         // Without consent nothing starts: a bare join, and a form without the box ticked.
         for body in ["", "participant=P-refused"] {
             let (code, page) = http(port, "POST", "/join", body);

@@ -60,6 +60,18 @@ struct KeyQuery {
     run: Option<String>,
 }
 
+/// Whether the key given is the lab's, in time that does not depend on where they differ (a
+/// `!=` on the strings stops at the first differing byte, which a patient client can time):
+/// the SHA-256 digests of both are compared in full.
+fn key_matches(given: &str, expected: &str) -> bool {
+    use sha2::{Digest, Sha256};
+    let (a, b) = (Sha256::digest(given), Sha256::digest(expected));
+    a.iter()
+        .zip(b.iter())
+        .fold(0u8, |acc, (x, y)| acc | (x ^ y))
+        == 0
+}
+
 fn forbidden() -> Response {
     (
         StatusCode::FORBIDDEN,
@@ -69,7 +81,7 @@ fn forbidden() -> Response {
 }
 
 fn page(lab: &Lab, key: &str, html: &'static str) -> Response {
-    if key != lab.key {
+    if !key_matches(key, &lab.key) {
         return forbidden();
     }
     Html(html).into_response()
@@ -78,7 +90,7 @@ fn page(lab: &Lab, key: &str, html: &'static str) -> Response {
 /// The study's live sessions: condition, where the participant is, progress, the last
 /// feedback and the page's connection.
 async fn live(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>) -> Response {
-    if q.key != lab.key {
+    if !key_matches(&q.key, &lab.key) {
         return forbidden();
     }
     let Some(g) = &lab.live else {
@@ -88,7 +100,7 @@ async fn live(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>) -> Respons
 }
 
 async fn runs(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>) -> Response {
-    if q.key != lab.key {
+    if !key_matches(&q.key, &lab.key) {
         return forbidden();
     }
     match recorded_runs(&lab).await {
@@ -134,7 +146,7 @@ async fn recorded_runs(lab: &Lab) -> Result<Value, String> {
 }
 
 async fn replay(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>) -> Response {
-    if q.key != lab.key {
+    if !key_matches(&q.key, &lab.key) {
         return forbidden();
     }
     let Some(run) = q.run else {
@@ -258,8 +270,21 @@ pub async fn serve_alone(
     listener: super::PageListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    let app = lab.router().route("/kitchen.js", get(super::kitchen_js));
+    let app = super::safe_headers(lab.router().route("/kitchen.js", get(super::kitchen_js)));
     axum::serve(listener, app)
         .with_graceful_shutdown(shutdown)
         .await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::key_matches;
+
+    #[test]
+    fn the_lab_key_matches_only_itself() {
+        assert!(key_matches("s3cret-key", "s3cret-key"));
+        assert!(!key_matches("s3cret-kez", "s3cret-key"));
+        assert!(!key_matches("", "s3cret-key"));
+        assert!(!key_matches("s3cret-key-and-more", "s3cret-key"));
+    }
 }

@@ -1314,6 +1314,37 @@ pub async fn bind(listen: &str) -> Result<PageListener, GatewayError> {
         .map_err(|e| GatewayError::Listen(listen.into(), e))
 }
 
+/// What every page and answer of the gateway says about itself: no `Referer` sent on from it
+/// (the lab's key travels in its addresses), never shown inside another site's frame, its
+/// types not guessed, and scripts, styles, images and connections only from the gateway itself.
+/// The pages' own scripts and styles are inline, hence `'unsafe-inline'`; nothing else is.
+const SAFE_HEADERS: [(&str, &str); 4] = [
+    ("referrer-policy", "no-referrer"),
+    ("x-frame-options", "DENY"),
+    ("x-content-type-options", "nosniff"),
+    (
+        "content-security-policy",
+        "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; \
+         img-src 'self' data: blob:; connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; \
+         form-action 'self'",
+    ),
+];
+
+/// `app` with [`SAFE_HEADERS`] on every response.
+pub fn safe_headers(app: Router) -> Router {
+    app.layer(axum::middleware::map_response(
+        |mut r: Response| async move {
+            for (name, value) in SAFE_HEADERS {
+                r.headers_mut().insert(
+                    axum::http::HeaderName::from_static(name),
+                    axum::http::HeaderValue::from_static(value),
+                );
+            }
+            r
+        },
+    ))
+}
+
 /// Serves the pages on a bound `listener` until `shutdown`, with the experimenter's view if
 /// `lab` is given.
 pub async fn serve(
@@ -1333,6 +1364,7 @@ pub async fn serve(
     if let Some(lab) = lab {
         app = app.merge(lab.router());
     }
+    let app = safe_headers(app);
     axum::serve(listener, app)
         .with_graceful_shutdown(shutdown)
         .await
