@@ -896,8 +896,21 @@ async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
     reward(&doomed, 0.8, step_of(&s));
     wait_step(&doomed, step_of(&s) + 1);
     test_sophie(&doomed).await;
-    let (code, _) = http(port, "GET", &format!("/end?token={doomed}"), "");
-    assert_eq!(code, 200);
+    // The end page and its code only after the questionnaire: going there first leads to it.
+    let (code, to) = http(port, "GET", &format!("/end?token={doomed}"), "");
+    assert_eq!(
+        (code, to.as_str()),
+        (303, format!("/questions?token={doomed}").as_str())
+    );
+    let (code, to) = http(
+        port,
+        "POST",
+        "/answers",
+        &format!("token={doomed}&q_understood=5&q_negative_meant=undo+it"),
+    );
+    assert_eq!(code, 303, "{to}");
+    let (code, page) = http(port, "GET", &format!("/end?token={doomed}"), "");
+    assert_eq!(code, 200, "{page}");
     drop(study);
     drop(up);
     let mut conn = open_db(&db).await;

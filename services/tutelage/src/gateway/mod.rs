@@ -130,6 +130,8 @@ pub struct Seat {
     pub began: Option<Instant>,
     /// The attempt playing (a session carried on after a crash is the next attempt).
     attempt: u32,
+    /// The questionnaire's answers are recorded: only then is the end page (and its code) given.
+    answered: bool,
 }
 
 impl Seat {
@@ -642,6 +644,7 @@ impl Gateway {
             stage: Stage::Instructions,
             began: None,
             attempt: 1,
+            answered: false,
         };
         let t = self
             .serve_run(run.clone(), &environment, wait_ms, Some(seat))
@@ -697,10 +700,12 @@ impl Gateway {
             Option<String>,
             Option<i64>,
             Option<i64>,
+            i64,
         );
         let open: Vec<Open> = sqlx::query_as(
             "SELECT p.run_id, p.token_sha256, r.status, r.environment_instance, r.learner_instance, r.recorder_instance, r.attempt, \
-             (SELECT MAX(f.seq) FROM feedback f WHERE f.run_id = p.run_id AND f.source = 'human') \
+             (SELECT MAX(f.seq) FROM feedback f WHERE f.run_id = p.run_id AND f.source = 'human'), \
+             (SELECT COUNT(*) FROM answers a WHERE a.run_id = p.run_id) \
              FROM participants p LEFT JOIN runs r ON r.run_id = p.run_id WHERE p.study = ? AND p.ended IS NULL",
         )
         .bind(&name)
@@ -718,7 +723,18 @@ impl Gateway {
             }
         }
         let mut restored = 0;
-        for (run, token_sha256, status, environment, learner, recorder, attempt, last_seq) in open {
+        for (
+            run,
+            token_sha256,
+            status,
+            environment,
+            learner,
+            recorder,
+            attempt,
+            last_seq,
+            answered,
+        ) in open
+        {
             let spec = {
                 let s = study.lock().unwrap();
                 let e = &s.experiment;
@@ -777,6 +793,7 @@ impl Gateway {
                 stage,
                 began: (stage == Stage::Teaching).then(Instant::now),
                 attempt: attempt.map_or(1, |a| a as u32),
+                answered: answered > 0,
             });
             self.seat_view(&token_sha256, v);
             restored += 1;
@@ -1146,12 +1163,32 @@ async fn answers(
                     return page_or_refusal(Err(refused(StatusCode::SERVICE_UNAVAILABLE, "Your answers were not saved", format!("Your answers could not be saved ({e}). Please press the browser's back button and send them again."))));
                 }
             }
+            if let Some(seat) = view.lock().unwrap().seat.as_mut() {
+                seat.answered = true;
+            }
             Redirect::to(&format!("/end?token={token}")).into_response()
         }
     }
 }
 
 async fn end(State(g): State<Arc<Gateway>>, Query(q): Query<TokenQuery>) -> Response {
+    // The questionnaire comes before the code: a participant (or a script) who goes to the end
+    // page with the questions unanswered is sent to them (the code was given after three
+    // actions and no questionnaire, and the run counted).
+    let questions = g
+        .texts
+        .as_ref()
+        .is_some_and(|t| !t.flow.questions.is_empty());
+    let unanswered = g.view(&q.token).is_some_and(|v| {
+        v.lock()
+            .unwrap()
+            .seat
+            .as_ref()
+            .is_some_and(|s| s.stage == Stage::After && !s.answered)
+    });
+    if questions && unanswered {
+        return Redirect::to(&format!("/questions?token={}", q.token)).into_response();
+    }
     page_or_refusal(g.complete(&q.token).await)
 }
 
