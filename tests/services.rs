@@ -966,3 +966,68 @@ async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() 
         "a run of the old plan stayed: {seeds:?}"
     );
 }
+
+/// A study participant's session counts only if they finished the study's flow (the
+/// questionnaire, then the end page and its code): `compare` leaves out a complete run whose
+/// participant did not, and says so. Here a simulated experiment's file stands for a study's:
+/// two of its runs get participant records, one finished and one not.
+#[tokio::test(flavor = "multi_thread")]
+async fn compare_leaves_out_a_participant_who_did_not_finish_the_flow() {
+    let dir = scratch("flow");
+    let text = small_experiment("flow", 4, "");
+    let file = write(&dir, "flow.toml", &text);
+    let db = dir.join("flow.db");
+    let (code, _, err) = tutelage_in(
+        None,
+        &[
+            "simulate",
+            "--experiment",
+            file.to_str().unwrap(),
+            "--db",
+            db.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(code, Some(0), "{err}");
+    let table = |db: &std::path::Path| {
+        let (code, out, err) = tutelage_in(None, &["compare", "--db", db.to_str().unwrap()]);
+        assert_eq!(code, Some(0), "{err}");
+        out
+    };
+    let before = table(&db);
+    assert!(before.contains("n=4"), "{before}");
+    {
+        use sqlx::ConnectOptions;
+        let mut w = sqlx::sqlite::SqliteConnectOptions::new()
+            .filename(&db)
+            .connect()
+            .await
+            .unwrap();
+        for (run, ended) in [
+            ("flow.undo.t000.r0", Some("completed")),
+            ("flow.undo.t001.r0", None),
+        ] {
+            sqlx::query(
+                "INSERT INTO participants (run_id, study, condition, consent_sha256, consented_us, token_sha256, ended) \
+                 VALUES (?, 'flow', 'undo', 'c', 1, 't', ?)",
+            )
+            .bind(run)
+            .bind(ended)
+            .execute(&mut w)
+            .await
+            .unwrap();
+        }
+    }
+    let after = table(&db);
+    assert!(
+        after.contains("1 complete whose participant did not finish the study"),
+        "{after}"
+    );
+    assert!(
+        after.contains("n=3"),
+        "the unfinished run was compared: {after}"
+    );
+    assert!(
+        after.contains("n=4"),
+        "the finished one was left out: {after}"
+    );
+}

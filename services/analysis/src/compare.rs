@@ -101,6 +101,12 @@ pub struct Comparison {
     pub refused: (i64, i64),
 }
 
+/// A run that is compared: not a study participant's, or one whose participant finished the
+/// study's flow (the questionnaire, then the end page and its code). A person who stopped after
+/// the test episode taught a complete session but did not take part as the study says.
+const FOLLOWED_THE_FLOW: &str =
+    "run_id NOT IN (SELECT run_id FROM participants WHERE ended IS NOT 'completed')";
+
 /// Reads the sessions of `experiment` (the only one in the database when `None`) and compares
 /// every condition with `baseline` (default: the condition named "baseline", else the one
 /// running the symmetric strategy, else the first by name).
@@ -123,16 +129,29 @@ pub async fn compare(
             }
         }
     };
-    let rows = sqlx::query("SELECT m.condition, m.measure, CAST(m.value AS REAL), r.teacher_index, r.seed FROM measure_values m JOIN runs r USING (run_id) WHERE m.experiment = ? ORDER BY m.run_id")
+    let rows = sqlx::query(&format!("SELECT m.condition, m.measure, CAST(m.value AS REAL), r.teacher_index, r.seed FROM measure_values m JOIN runs r USING (run_id) WHERE m.experiment = ? AND m.{FOLLOWED_THE_FLOW} ORDER BY m.run_id"))
         .bind(&experiment)
         .fetch_all(&mut *db)
         .await?;
-    let left_out: Vec<(String, i64)> = sqlx::query_as(
+    let mut left_out: Vec<(String, i64)> = sqlx::query_as(
         "SELECT status, COUNT(*) FROM runs WHERE experiment = ? AND status != 'complete' GROUP BY status ORDER BY status",
     )
     .bind(&experiment)
     .fetch_all(&mut *db)
     .await?;
+    let unfinished: i64 = sqlx::query_scalar(&format!(
+        "SELECT COUNT(*) FROM runs WHERE experiment = ? AND status = 'complete' AND NOT {FOLLOWED_THE_FLOW}"
+    ))
+    .bind(&experiment)
+    .fetch_one(&mut *db)
+    .await?;
+    if unfinished > 0 {
+        left_out.push((
+            "complete whose participant did not finish the study (no questionnaire and code recorded)"
+                .into(),
+            unfinished,
+        ));
+    }
     let refused: (i64, i64) = sqlx::query_as(
         "SELECT COUNT(*), COALESCE(SUM(f.refused), 0) FROM run_refusals f JOIN runs r USING (run_id) WHERE r.experiment = ?",
     )
@@ -162,9 +181,9 @@ pub async fn compare(
         values.entry(c).or_default().entry(m).or_default().push(v);
     }
     let mut times: BTreeMap<String, Vec<TimeToEvent>> = BTreeMap::new();
-    for (c, to_goal, actions) in sqlx::query_as::<_, (String, Option<i64>, i64)>(
-        "SELECT condition, actions_to_goal, actions FROM sessions WHERE experiment = ? ORDER BY run_id",
-    )
+    for (c, to_goal, actions) in sqlx::query_as::<_, (String, Option<i64>, i64)>(&format!(
+        "SELECT condition, actions_to_goal, actions FROM sessions WHERE experiment = ? AND {FOLLOWED_THE_FLOW} ORDER BY run_id"
+    ))
     .bind(&experiment)
     .fetch_all(&mut *db)
     .await?
