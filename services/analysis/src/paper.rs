@@ -1,6 +1,6 @@
 //! The paper's published numbers, in one place: Table I (97 people over the web) and the share
 //! of positive rewards of its earlier 18-person study. The calibration of the simulated
-//! teachers and the README's tables read them from here.
+//! teachers and the tables of `docs/table1.md` read them from here.
 
 /// One line of Table I: the measure's name in `measure_values`, the label, the means of the
 /// baseline and of UNDO, and the published t(96) and p.
