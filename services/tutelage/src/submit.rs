@@ -564,26 +564,12 @@ impl Submission<'_> {
     /// for good ends at once with its recorded state; a run the files hold at attempt `a`, not
     /// whole, is queued as attempt `a + 1` (its earlier rows are replaced). How many of each.
     async fn ask_the_files(&mut self) -> Result<(usize, usize), SubmitError> {
-        const AT_ONCE: usize = 64;
         let queued: Vec<usize> = self.queue.iter().map(|(i, _)| *i).collect();
-        let mut answers = Vec::with_capacity(queued.len());
-        for chunk in queued.chunks(AT_ONCE) {
-            let mut asks = tokio::task::JoinSet::new();
-            for &i in chunk {
-                let (bus, spec) = (self.bus.clone(), self.runs[i].clone());
-                asks.spawn(async move {
-                    let s = bus
-                        .recorded_state(&spec.run, &spec.plan, Duration::from_secs(2))
-                        .await;
-                    (i, s)
-                });
-            }
-            while let Some(joined) = asks.join_next().await {
-                let (i, s) = joined.expect("a status query");
-                answers.push((i, s?));
-            }
-        }
-        answers.sort_by_key(|(i, _)| *i);
+        let specs: Vec<&RunSpec> = queued.iter().map(|&i| &self.runs[i]).collect();
+        let answers = queued
+            .iter()
+            .copied()
+            .zip(ask_files(self.bus, &specs, Duration::ZERO).await?);
         let (mut already, mut resumed) = (0, 0);
         let mut queue = VecDeque::new();
         for (i, status) in answers {
@@ -780,6 +766,46 @@ pub async fn run_all(
     })
 }
 
+/// What the recorders' files hold of each of `specs`, in their order ([`Bus::recorded_state`]),
+/// 64 questions at a time. A recorder says `Running` of a run whose status it has published
+/// until its own loop has heard the commit: such an answer is asked again for up to `settle`.
+async fn ask_files(
+    bus: &Bus,
+    specs: &[&RunSpec],
+    settle: Duration,
+) -> Result<Vec<RunStatus>, SubmitError> {
+    const AT_ONCE: usize = 64;
+    let mut answers = Vec::with_capacity(specs.len());
+    for chunk in specs.chunks(AT_ONCE) {
+        let mut asks = tokio::task::JoinSet::new();
+        for (n, spec) in chunk.iter().enumerate() {
+            let (bus, run, plan) = (bus.clone(), spec.run.clone(), spec.plan.clone());
+            asks.spawn(async move {
+                let t0 = Instant::now();
+                loop {
+                    let s = bus
+                        .recorded_state(&run, &plan, Duration::from_secs(2))
+                        .await;
+                    match &s {
+                        Ok(st) if st.state == RunState::Running && t0.elapsed() < settle => {
+                            tokio::time::sleep(Duration::from_millis(50)).await;
+                        }
+                        _ => return (n, s),
+                    }
+                }
+            });
+        }
+        let mut got = Vec::with_capacity(chunk.len());
+        while let Some(joined) = asks.join_next().await {
+            let (n, s) = joined.expect("a status query");
+            got.push((n, s?));
+        }
+        got.sort_by_key(|(n, _)| *n);
+        answers.extend(got.into_iter().map(|(_, s)| s));
+    }
+    Ok(answers)
+}
+
 /// How long [`verify`] waits for a recorder that still calls a run running.
 const VERIFY_WAIT: Duration = Duration::from_secs(10);
 
@@ -787,34 +813,15 @@ const VERIFY_WAIT: Duration = Duration::from_secs(10);
 /// calls complete: each line says of one run that the file does not hold it complete (so the
 /// summary would count a run that is not in the record). Empty when they agree.
 pub async fn verify(bus: &Bus, report: &Report) -> Result<Vec<String>, SubmitError> {
-    let mut asks = tokio::task::JoinSet::new();
-    for (spec, _) in report
+    let complete: Vec<&RunSpec> = report
         .runs
         .iter()
         .filter(|(_, s)| matches!(s, RunState::Complete { .. }))
-    {
-        let (bus, spec) = (bus.clone(), spec.clone());
-        asks.spawn(async move {
-            // A recorder says `Running` of a run whose status it has published until its own
-            // loop has heard the commit: ask again for a while.
-            let t0 = Instant::now();
-            loop {
-                let s = bus
-                    .recorded_state(&spec.run, &spec.plan, Duration::from_secs(5))
-                    .await;
-                match &s {
-                    Ok(st) if st.state == RunState::Running && t0.elapsed() < VERIFY_WAIT => {
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                    }
-                    _ => return (spec.run, s),
-                }
-            }
-        });
-    }
+        .map(|(spec, _)| spec)
+        .collect();
     let mut out = Vec::new();
-    while let Some(joined) = asks.join_next().await {
-        let (run, s) = joined.expect("a status query");
-        let s = s?;
+    for s in ask_files(bus, &complete, VERIFY_WAIT).await? {
+        let run = &s.run;
         if !matches!(s.state, RunState::Complete { .. }) {
             let held = match &s.state {
                 RunState::Unknown if s.attempt == 0 => "nothing of it".to_owned(),

@@ -303,7 +303,7 @@ pub fn look_for_missed_ends<S: Send + 'static>(
                 else {
                     continue;
                 };
-                if s.attempt > attempt || (s.attempt == attempt && s.state.is_final()) {
+                if ended_elsewhere(&s, attempt) {
                     tracing::warn!(run = %run, attempt, recorded_attempt = s.attempt, state = s.state.as_str(), "an attempt played here ended without this instance hearing it: dropped");
                     bus.attempt_ended(&run, attempt);
                 }
@@ -311,6 +311,12 @@ pub fn look_for_missed_ends<S: Send + 'static>(
         }
     })
     .abort_handle()
+}
+
+/// Whether the recorder's `status` of a run says that attempt `attempt`, which an instance holds,
+/// is over: it ended (a final state of that attempt), or a later attempt replaced it.
+pub fn ended_elsewhere(status: &tutelage_schemas::RunStatus, attempt: u32) -> bool {
+    status.attempt > attempt || (status.attempt == attempt && status.state.is_final())
 }
 
 /// The rejection for a message of a run nobody started.
@@ -331,6 +337,26 @@ mod tests {
             recorder: "r".into(),
             resume: None,
         }
+    }
+
+    /// An attempt held by a paused instance is over when the recorder has ended it or started a
+    /// later one; not while that attempt still plays, nor because an earlier one ended.
+    #[test]
+    fn an_attempt_is_over_when_ended_or_replaced() {
+        use tutelage_schemas::{RunState, RunStatus};
+        let status = |attempt, state| RunStatus {
+            run: RunId::new("x.c.t000.r0").unwrap(),
+            attempt,
+            state,
+            steps: 0,
+        };
+        let aborted = || RunState::Aborted {
+            reason: "gone".into(),
+        };
+        assert!(ended_elsewhere(&status(1, aborted()), 1));
+        assert!(ended_elsewhere(&status(2, RunState::Running), 1));
+        assert!(!ended_elsewhere(&status(1, RunState::Running), 1));
+        assert!(!ended_elsewhere(&status(1, aborted()), 2));
     }
 
     /// A `Start` again (a replay, or a hand-over to another recorder) changes nothing for an
