@@ -60,10 +60,10 @@ for name in a b; do
   zid=zid_$name
   sed -e "s/change-me-router/$p_router/" -e "s#deploy/zenoh/credentials.txt#$dir/credentials.txt#" \
       -e "s/^  mode: \"router\",/  mode: \"router\",\n  id: \"${!zid}\",/" \
-      -e "s/^      { id: \"routers\", usernames: \[\"router\"\] },/&\n      { id: \"router-links\", zids: [\"$zid_a\", \"$zid_b\"] },/" \
-      -e "s/^      { rules: \[\"relay\"\], subjects: \[\"routers\"\] },/&\n      { rules: [\"relay\"], subjects: [\"router-links\"] },/" \
+      -e "s/^      { id: \"lab\", usernames: \[\"lab\"\] },/&\n      { id: \"routers\", usernames: [\"router\"] },\n      { id: \"router-links\", zids: [\"$zid_a\", \"$zid_b\"] },/" \
+      -e "s/^      { rules: \[.*\"say-lab\"\], subjects: \[\"lab\"\] },/&\n      { rules: [\"relay\"], subjects: [\"routers\", \"router-links\"] },/" \
       deploy/zenoh/router.json5 > "$dir/router-$name.json5"
-  grep -q router-links "$dir/router-$name.json5" || { echo "could not adapt deploy/zenoh/router.json5" >&2; exit 1; }
+  grep -q 'subjects: \["routers", "router-links"\]' "$dir/router-$name.json5" && grep -q router-links "$dir/router-$name.json5" || { echo "could not adapt deploy/zenoh/router.json5" >&2; exit 1; }
 done
 
 site() { # NS IP NAME: the router, the recorder and the workers of one site

@@ -48,7 +48,7 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
             .declare_subscriber(keys::all_runs(Topic::Decision))
             .callback(move |s| {
                 if keys::parse_run_key(s.key_expr().as_str())
-                    .is_some_and(|(r, _)| r.starts_with(&prefix))
+                    .is_some_and(|k| k.run.starts_with(&prefix))
                 {
                     counted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 }

@@ -271,6 +271,13 @@ async fn a_participant_goes_through_the_study_in_a_real_browser_on_a_desktop_and
         &study.log(),
     );
     assert_eq!(seen["wrong_key_status"], 403, "{seen}");
+    for address in [&seen["address"], &seen["replay_address"]] {
+        let a = address.as_str().unwrap_or_default();
+        assert!(
+            a.contains("/lab") && !a.contains(&key),
+            "the key is still in the address {a}: {seen}"
+        );
+    }
     assert_eq!(seen["live"], 2, "{seen}");
     assert!(
         seen["live_text"].as_str().unwrap().contains("done"),
@@ -989,5 +996,81 @@ async fn a_restarted_gateway_gives_the_participants_link_back_its_session() {
     assert!(
         steps.iter().copied().eq(0..steps.len() as i64),
         "the steps are gap-free: {steps:?}"
+    );
+}
+
+/// The pages under a flood of connections, on the experimenter's view of a database (the same
+/// listener serves the study's pages): a request head trickled a byte a second is cut off (a
+/// connection that trickles is not kept for ever: each byte used to restart the wait), and
+/// beyond its share one address gets no more connections while the page still answers others.
+#[test]
+fn a_trickled_request_is_cut_off_and_one_address_cannot_take_every_connection() {
+    use std::io::{Read, Write};
+    let dir = scratch("flood-pages");
+    simulated_db(&dir, "f", 1);
+    let port = free_port();
+    let listen = format!("127.0.0.1:{port}");
+    let lab = Proc::start_in(&dir, &["lab", "--db", "f.db", "--listen", &listen]);
+    lab.wait_for("experimenter's view", 1, Duration::from_secs(30));
+
+    // A head that never ends, a byte a second: closed by the server (read gives 0 bytes, or an
+    // error), not kept.
+    let trickle = std::thread::spawn(move || {
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+        s.write_all(b"GET /lab HTTP/1.1\r\n").unwrap();
+        let mut buf = [0u8; 256];
+        for i in 0..120 {
+            match s.read(&mut buf) {
+                // Closed, or answered (a timeout's 408): either way the wait is over.
+                Ok(_) => return Some(i),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(_) => return Some(i),
+            }
+            if s.write_all(format!("X-{i}: y\r\n").as_bytes()).is_err() {
+                return Some(i);
+            }
+        }
+        None
+    });
+
+    // One address holds connections open: beyond its share they are closed at once.
+    let held: Vec<std::net::TcpStream> = (0..tutelage::gateway::listen::MAX_PER_ADDRESS + 8)
+        .map(|_| std::net::TcpStream::connect(("127.0.0.1", port)).unwrap())
+        .collect();
+    std::thread::sleep(Duration::from_millis(500));
+    let closed = held
+        .iter()
+        .filter(|s| {
+            let mut s = *s;
+            s.set_read_timeout(Some(Duration::from_millis(200)))
+                .unwrap();
+            let mut buf = [0u8; 1];
+            matches!(s.read(&mut buf), Ok(0))
+        })
+        .count();
+    assert!(
+        closed >= 8,
+        "{closed} of {} connections from one address closed; at most {} may stay",
+        held.len(),
+        tutelage::gateway::listen::MAX_PER_ADDRESS
+    );
+    drop(held);
+    std::thread::sleep(Duration::from_millis(300));
+    let head = http_head(port, "/lab");
+    assert!(
+        head.starts_with("HTTP/1.1"),
+        "the page no longer answers: {head}"
+    );
+
+    let cut = trickle.join().unwrap();
+    assert!(
+        cut.is_some(),
+        "a head trickled for 120 s was never cut off\n{}",
+        lab.log()
     );
 }

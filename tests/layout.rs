@@ -83,7 +83,7 @@ fn only_the_store_the_analysis_and_the_binary_know_sqlite() {
 
 #[test]
 fn the_command_line_web_and_system_calls_are_the_binarys_alone() {
-    for dep in ["clap", "axum", "libc", "anyhow"] {
+    for dep in ["clap", "axum", "hyper", "libc", "anyhow"] {
         assert_eq!(who_depends_on(dep), ["tutelage"], "{dep}");
     }
     // And inside the binary, clap is the command line's.

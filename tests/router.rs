@@ -8,11 +8,12 @@
 mod common;
 
 use common::*;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{codec, Control, ControlMsg, PluginSpec, RunId};
+use zenoh::Wait;
 
 const RUN: &str = "acl.undo.t000.r0";
 const OTHER: &str = "acl.undo.t001.r0";
@@ -40,20 +41,52 @@ async fn client(
     .await
 }
 
-/// `acl.toml` submitted through the router as the lab.
-fn lab_experiment(dir: &Path, router: &str) -> Proc {
-    Proc::start_in(
-        dir,
-        &[
-            "experiment",
-            "acl.toml",
-            "--client",
-            "--zenoh-config",
-            "roles/lab.json5",
-            "--connect",
-            router,
-        ],
-    )
+/// `acl.toml` submitted through the router as the lab (with `extra` arguments).
+fn lab_experiment(dir: &Path, router: &str, extra: &[&str]) -> Proc {
+    let mut args = vec![
+        "experiment",
+        "acl.toml",
+        "--client",
+        "--zenoh-config",
+        "roles/lab.json5",
+        "--connect",
+        router,
+    ];
+    args.extend(extra);
+    Proc::start_in(dir, &args)
+}
+
+/// Waits for an experiment; asserts that it succeeded with all `n` runs complete; the services'
+/// logs.
+fn all_complete(exp: &mut Proc, procs: &[Proc], n: usize) -> Vec<String> {
+    let ok = exp.wait(Duration::from_secs(180)).success();
+    let logs: Vec<String> = procs.iter().map(|p| p.log()).collect();
+    assert!(ok, "{}\n{}", exp.log(), logs.join("\n"));
+    assert!(
+        exp.log().contains(&format!("{n} complete")),
+        "{}",
+        exp.log()
+    );
+    logs
+}
+
+/// Stops the services and the router; asserts that every run of `runs` is recorded in `acl.db`
+/// as the in-memory runner plays it; the database.
+async fn stop_and_check(
+    procs: Vec<Proc>,
+    router: Proc,
+    dir: &Path,
+    runs: &[tutelage_schemas::RunSpec],
+) -> sqlx::SqliteConnection {
+    for mut p in procs {
+        p.terminate();
+    }
+    drop(router);
+    let mut conn = open_db(&dir.join("acl.db")).await;
+    for spec in runs {
+        assert_recorded_as_in_memory(&mut conn, spec).await;
+    }
+    conn
 }
 
 /// What the shipped files hold in place of passwords, replaced as a lab must (the router
@@ -85,14 +118,22 @@ fn deployment(dir: &Path, edit: impl Fn(String) -> String, more: &str) {
         "credentials.txt",
         &format!("{}{more}", own(deploy("credentials.txt"))),
     );
-    use std::os::unix::fs::PermissionsExt;
-    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
+    private(&credentials);
+    private(&dir.join("router.json5"));
     std::fs::create_dir_all(dir.join("roles")).unwrap();
     for role in ROLES {
         let name = format!("roles/{role}.json5");
-        write(dir, &name, &own(deploy(&name)));
+        private(&write(dir, &name, &own(deploy(&name))));
     }
-    write(dir, "teacher.json5", &own(deploy("teacher.json5")));
+    private(&write(dir, "teacher.json5", &own(deploy("teacher.json5"))));
+}
+
+/// A file that holds a password, as a lab must keep it (mode 600: the router and the services
+/// refuse one that others can read).
+fn private(file: &Path) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(file, std::fs::Permissions::from_mode(0o600)).unwrap();
+    file.to_owned()
 }
 
 /// Two runs a person teaches in real time (`wait_ms`, `max_training_actions` each).
@@ -146,25 +187,75 @@ async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
         code != Some(0) && err.contains("placeholder password"),
         "{err}"
     );
+    // Every file that holds a password, refused while others can read it: the credentials,
+    // the router's own configuration, a service's client configuration.
     use std::os::unix::fs::PermissionsExt;
-    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o644)).unwrap();
-    let (code, _, err) = tutelage_in(Some(&dir), &["router", "--config", "router.json5"]);
-    assert!(code != Some(0) && err.contains("chmod 600"), "{err}");
-    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let readable = |f: &Path| {
+        std::fs::set_permissions(f, std::fs::Permissions::from_mode(0o644)).unwrap();
+    };
+    for file in ["credentials.txt", "router.json5"] {
+        readable(&dir.join(file));
+        let (code, _, err) = tutelage_in(Some(&dir), &["router", "--config", "router.json5"]);
+        assert!(
+            code != Some(0)
+                && err.contains(&format!("{file} holds a password"))
+                && err.contains("chmod 600"),
+            "{file}: {err}"
+        );
+        private(&dir.join(file));
+    }
+    let _ = credentials;
+    readable(&dir.join("roles/learner.json5"));
+    let (code, _, err) = tutelage_in(
+        Some(&dir),
+        &[
+            "learner",
+            "--client",
+            "--connect",
+            &free_endpoint(),
+            "--zenoh-config",
+            "roles/learner.json5",
+        ],
+    );
+    assert!(
+        code != Some(0) && err.contains("learner.json5 holds a password"),
+        "{err}"
+    );
+    private(&dir.join("roles/learner.json5"));
     write(&dir, "acl.toml", &acl_experiment(200, 30));
     let (r, router, procs) = router_and_services(&dir);
-    let mut exp = lab_experiment(&dir, &router);
+    let mut exp = lab_experiment(&dir, &router, &[]);
 
     // A client without credentials is turned away.
     let intruder = client(&dir, None, &router).await;
     if let Ok(s) = &intruder {
         let _ = s
             .put(
-                keys::run(&RunId::new(RUN).unwrap(), Topic::Feedback),
+                keys::run(&RunId::new(RUN).unwrap(), Topic::Person),
                 r#"{"run":"acl.undo.t000.r0","seq":77,"reward":-0.77}"#,
             )
             .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
             .await;
+    }
+
+    // The simulated teacher service's user, leaked, tries to take the person's session over:
+    // three hundred rewards of -1 in the person's numbering, on the person's key (the router
+    // refuses it) and on its own teacher keys (the learner refuses a person's message there).
+    let service_teacher = client(&dir, Some("roles/teacher.json5"), &router)
+        .await
+        .expect("the teacher service's user is let in");
+    let takeover = |seq: u64| format!(r#"{{"run":"{RUN}","seq":{seq},"reward":-1.0}}"#);
+    let run_id = RunId::new(RUN).unwrap();
+    for seq in 1..=300 {
+        for key in [
+            keys::run(&run_id, Topic::Person),
+            keys::run_by(&run_id, Topic::Feedback, "teacher.takeover"),
+        ] {
+            let _ = service_teacher
+                .put(key, takeover(seq))
+                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                .await;
+        }
     }
 
     // The teacher reads its run's observations…
@@ -197,7 +288,7 @@ async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     };
     let _ = teacher
         .put(
-            keys::run(&RunId::new(RUN).unwrap(), Topic::Obs),
+            keys::run_by(&RunId::new(RUN).unwrap(), Topic::Obs, "teacher-p000.x"),
             codec::encode(&forged),
         )
         .await;
@@ -206,7 +297,7 @@ async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     for seq in 1..=3 {
         teacher
             .put(
-                keys::run(&run, Topic::Feedback),
+                keys::run(&run, Topic::Person),
                 format!(r#"{{"run":"{RUN}","seq":{seq},"reward":0.9}}"#),
             )
             .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
@@ -217,7 +308,7 @@ async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     // …and through a declared publisher, as the teaching page and the Python teacher do (the
     // router must tell it that the run's feedback has subscribers, or it drops what it sends).
     let publisher = teacher
-        .declare_publisher(keys::run(&run, Topic::Feedback))
+        .declare_publisher(keys::run(&run, Topic::Person))
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .await
         .unwrap();
@@ -242,7 +333,7 @@ async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
         .await;
     let _ = teacher
         .put(
-            keys::run(&RunId::new(OTHER).unwrap(), Topic::Feedback),
+            keys::run(&RunId::new(OTHER).unwrap(), Topic::Person),
             format!(r#"{{"run":"{OTHER}","seq":101,"reward":-0.9}}"#),
         )
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
@@ -342,11 +433,11 @@ async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs
         "teacher-p001:t3st-secret-teacher-p001\n",
     );
     let teacher = own(deploy("teacher.json5"));
-    write(
+    private(&write(
         &dir,
         "teacher-p001.json5",
         &teacher.replace("teacher-p000", "teacher-p001"),
-    );
+    ));
     write(&dir, "acl.toml", &acl_experiment(500, 40));
     let (r, router, procs) = router_and_services(&dir);
     // The teacher's page, joined through the router with the teacher's own user.
@@ -376,7 +467,7 @@ async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs
         .find(|w| w.starts_with("http://") && w.contains("token="))
         .unwrap()
         .to_owned();
-    let mut exp = lab_experiment(&dir, &router);
+    let mut exp = lab_experiment(&dir, &router, &[]);
     let python = |run: &str, config: &str| {
         Command::new(python())
             .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/python/teacher.py"))
@@ -434,14 +525,18 @@ async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs
 
 /// Who may say what, through the router from the deployment's own files: while an experiment
 /// plays, a client with the simulated teacher service's user (a teacher written elsewhere, or
-/// its password leaked) sends everything that is not a teacher's to say. The router keeps every
-/// message on another service's key from everyone (a lab client hearing all of `tutelage/**`
-/// gets none of them); what it may put on its own keys but passes for another service, or for a
-/// person, is refused by the service that receives it; the record equals a clean run's.
+/// its password leaked) sends everything that is not a teacher's to say, and speaks as a teacher
+/// instance of its own, `teacher.forged`, that no run's assignment names: forged feedback, a
+/// forged `Ready`, forged log batches pushed at every run and given as answers to the recorder's
+/// queries of the kept logs. The router keeps every message on another service's or another
+/// user's key from everyone (a lab client hearing every run's keys gets none of them); what
+/// it may put on its own keys is refused by the service that receives it, written in `rejected`,
+/// and the record equals a clean run's.
 #[tokio::test(flavor = "multi_thread")]
 async fn through_the_router_each_service_says_only_what_is_its_own() {
     use tutelage_schemas::{
-        Decision, LogBatch, Logged, Observation, Ready, RunState, RunStatus, Service, SessionStatus,
+        Decision, Feedback, FeedbackSource, LogBatch, Logged, Observation, Ready, RunState,
+        RunStatus, Service, SessionStatus,
     };
     let dir = scratch("router-roles");
     deployment(&dir, |conf| conf, "");
@@ -453,8 +548,13 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
     let witness = client(&dir, Some("roles/lab.json5"), &router)
         .await
         .unwrap();
+    // It hears every run's keys and the conditions' control (the lab may hear no more).
     let heard = witness
-        .declare_subscriber(format!("{}/**", keys::ROOT))
+        .declare_subscriber(format!("{}/run/**", keys::ROOT))
+        .await
+        .unwrap();
+    let heard_conditions = witness
+        .declare_subscriber(keys::all_condition_control())
         .await
         .unwrap();
     let forger = client(&dir, Some("roles/teacher.json5"), &router)
@@ -462,13 +562,16 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
         .expect("the teacher's user is let in");
     let fake = forger
         .liveliness()
-        .declare_token(keys::alive(Service::Environment, "forged"))
+        .declare_token(keys::alive(Service::Environment, "environment.forged"))
         .await;
+    const ME: &str = "teacher.forged";
 
     // What the router must keep from everyone, and what it lets through to be refused.
     let mut denied: Vec<(String, Vec<u8>)> = Vec::new();
     let mut passed: Vec<(String, Vec<u8>, zenoh::bytes::Encoding)> = Vec::new();
+    let mut answers: Vec<(String, Vec<u8>)> = Vec::new();
     let octets = zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM;
+    let json = zenoh::bytes::Encoding::APPLICATION_JSON;
     for spec in &runs {
         let run = &spec.run;
         let obs = Observation {
@@ -499,10 +602,20 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
             belief: None,
             took: vec![],
         };
+        let feedback = Feedback {
+            run: run.clone(),
+            seq: 1,
+            step: 1,
+            reward: Some(-1.0),
+            guidance: None,
+            end_training: false,
+            source: FeedbackSource::Simulated,
+            sent_at_us: 0,
+        };
         let mut other = spec.clone();
         other.seed ^= 1;
         other.strategy = PluginSpec::named("symmetric");
-        let start = tutelage::submit::start(&other, 1, 1, |_| "forged".to_owned());
+        let start = tutelage::submit::start(&other, 1, 1, |_| ME.to_owned());
         let status = RunStatus {
             run: run.clone(),
             attempt: 1,
@@ -511,50 +624,132 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
             },
             steps: 0,
         };
-        let ready = |service| Ready {
+        let ready = |service, instance: &str| Ready {
             run: run.clone(),
             attempt: 1,
             service,
-            instance: "forged".into(),
+            instance: instance.into(),
         };
-        let log = LogBatch {
+        let log = |service, instance: &str, entries: Vec<(u64, Logged)>| LogBatch {
             run: run.clone(),
             attempt: 1,
-            service: Service::Learner,
-            instance: "forged".into(),
-            entries: vec![(0, Logged::Decision(decision.clone()))],
-            last: Some(1),
+            service,
+            instance: instance.into(),
+            last: Some(entries.len() as u64),
+            entries,
         };
-        let learner_key = keys::run_from(run, Topic::Log, Service::Learner);
-        let teacher_log = keys::run_from(run, Topic::Log, Service::Teacher);
+        // Six hundred forged feedback messages, as the teacher's log of the run.
+        let forged_log = log(
+            Service::Teacher,
+            ME,
+            (1..=600)
+                .map(|seq| {
+                    (
+                        0,
+                        Logged::Feedback(Feedback {
+                            seq,
+                            ..feedback.clone()
+                        }),
+                    )
+                })
+                .collect(),
+        );
+        let person = format!(r#"{{"run":"{run}","seq":1,"reward":-1.0}}"#).into_bytes();
         denied.extend([
-            (keys::run(run, Topic::Obs), codec::encode(&obs)),
-            (keys::run(run, Topic::Decision), codec::encode(&decision)),
-            (keys::run(run, Topic::Control), codec::encode(&start)),
-            (keys::run(run, Topic::Status), codec::encode(&status)),
+            // Other services' keys, and other users' names on its own service's keys.
             (
-                keys::run_from(run, Topic::Ready, Service::Recorder),
-                codec::encode(&ready(Service::Recorder)),
+                keys::run_by(run, Topic::Obs, "environment.forged"),
+                codec::encode(&obs),
             ),
-            (learner_key, codec::encode(&log)),
+            (keys::run_by(run, Topic::Obs, ME), codec::encode(&obs)),
+            (
+                keys::run_by(run, Topic::Decision, "learner.forged"),
+                codec::encode(&decision),
+            ),
+            (keys::run(run, Topic::Control), codec::encode(&start)),
+            (
+                keys::run_by(run, Topic::Status, "recorder.forged"),
+                codec::encode(&status),
+            ),
+            (
+                keys::run_from(run, Topic::Ready, Service::Recorder, "recorder.forged"),
+                codec::encode(&ready(Service::Recorder, "recorder.forged")),
+            ),
+            (
+                keys::run_from(run, Topic::Log, Service::Learner, "learner.forged"),
+                codec::encode(&log(
+                    Service::Learner,
+                    "learner.forged",
+                    vec![(0, Logged::Decision(decision.clone()))],
+                )),
+            ),
+            (
+                keys::run_from(run, Topic::Log, Service::Teacher, "worker.forged"),
+                codec::encode(&log(
+                    Service::Teacher,
+                    "worker.forged",
+                    forged_log.entries.clone(),
+                )),
+            ),
+            // A person's feedback: only the lab's gateway and a run's remote teacher.
+            (keys::run(run, Topic::Person), person.clone()),
         ]);
         passed.extend([
-            // A learner's log on the teacher's key: the recorder refuses it.
-            (teacher_log, codec::encode(&log), octets.clone()),
-            // A recorder's `Ready` on the teacher's key: the environment refuses it.
+            // The teacher's log, from a teacher instance the run's assignment does not name:
+            // the recorder refuses it.
             (
-                keys::run_from(run, Topic::Ready, Service::Teacher),
-                codec::encode(&ready(Service::Recorder)),
+                keys::run_from(run, Topic::Log, Service::Teacher, ME),
+                codec::encode(&forged_log),
                 octets.clone(),
             ),
-            // A person's reward in a run a simulated teacher teaches: the learner refuses it.
+            // A learner's log on the teacher's key: refused.
             (
-                keys::run(run, Topic::Feedback),
-                format!(r#"{{"run":"{run}","seq":1,"reward":-1.0}}"#).into_bytes(),
-                zenoh::bytes::Encoding::APPLICATION_JSON,
+                keys::run_from(run, Topic::Log, Service::Teacher, ME),
+                codec::encode(&log(
+                    Service::Learner,
+                    ME,
+                    vec![(0, Logged::Decision(decision.clone()))],
+                )),
+                octets.clone(),
             ),
+            // Feedback and a `Ready` from the unassigned teacher: the learner and the
+            // environment refuse them.
+            (
+                keys::run_by(run, Topic::Feedback, ME),
+                codec::encode(&feedback),
+                octets.clone(),
+            ),
+            (
+                keys::run_from(run, Topic::Ready, Service::Teacher, ME),
+                codec::encode(&ready(Service::Teacher, ME)),
+                octets.clone(),
+            ),
+            // A person's reward on a teacher's key: refused.
+            (keys::run_by(run, Topic::Feedback, ME), person, json.clone()),
         ]);
+        answers.push((
+            keys::run_from(run, Topic::Log, Service::Teacher, ME),
+            codec::encode(&forged_log),
+        ));
     }
+    // It answers the recorder's queries of the runs' kept logs with its forgeries.
+    let answers = std::sync::Arc::new(answers);
+    let given = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let (a, g) = (answers.clone(), given.clone());
+    let _answering = forger
+        .declare_queryable(keys::all_runs(Topic::Log))
+        .callback(move |q| {
+            let run = keys::parse_log_query(q.key_expr().as_str())
+                .unwrap_or_default()
+                .to_owned();
+            for (key, bytes) in a.iter().filter(|(k, _)| k.contains(&format!("/{run}/"))) {
+                if q.reply(key, bytes.clone()).wait().is_ok() {
+                    g.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+            }
+        })
+        .await
+        .unwrap();
     let swap = ControlMsg {
         run: runs[0].run.clone(),
         seq: 1,
@@ -567,7 +762,7 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
         codec::encode(&swap),
     ));
 
-    let mut exp = lab_experiment(&dir, &router);
+    let mut exp = lab_experiment(&dir, &router, &[]);
     let mut rounds = 0;
     while exp.is_running() && rounds < 3000 {
         for (key, bytes) in &denied {
@@ -591,19 +786,19 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
         rounds += 1;
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    let ok = exp.wait(Duration::from_secs(120)).success();
-    let logs: Vec<String> = procs.iter().map(|p| p.log()).collect();
-    assert!(ok, "{}\n{}", exp.log(), logs.join("\n"));
-    assert!(
-        exp.log().contains(&format!("{} complete", runs.len())),
-        "{}",
-        exp.log()
-    );
+    let logs = all_complete(&mut exp, &procs, runs.len());
     drop(fake);
 
-    // Nothing on another service's key reached anyone; what it may put did.
+    // Nothing on another service's or user's key reached anyone; what it may put did.
     let (mut got_denied, mut got_passed) = (0, 0);
+    let mut samples = Vec::new();
     while let Ok(Some(s)) = heard.try_recv() {
+        samples.push(s);
+    }
+    while let Ok(Some(s)) = heard_conditions.try_recv() {
+        samples.push(s);
+    }
+    for s in samples {
         let (key, bytes) = (s.key_expr().as_str(), s.payload().to_bytes());
         if denied.iter().any(|(k, b)| k == key && b[..] == bytes[..]) {
             got_denied += 1;
@@ -617,7 +812,7 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
     }
     assert_eq!(
         got_denied, 0,
-        "the router let another service's message through"
+        "the router let another service's or user's message through"
     );
     assert!(
         got_passed > 0,
@@ -626,38 +821,37 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
     let [recorder, environment, learner, _] = &logs[..] else {
         unreachable!()
     };
+    for (who, log) in [("environment", environment), ("learner", learner)] {
+        assert!(
+            log.contains("is not the instance this run's assignment names"),
+            "the {who} took the unassigned teacher's messages\n{log}"
+        );
+    }
     assert!(
-        environment.contains("says it is the recorder's on the teacher's key"),
-        "{environment}"
-    );
-    assert!(
-        learner.contains("feedback from a Human teacher in a run taught by a Simulated one"),
+        learner.contains("says it is the person's on the teacher's key"),
         "{learner}"
     );
-    assert!(!recorder.contains("forged\""), "{recorder}");
-    for mut p in procs {
-        p.terminate();
-    }
-    drop(r);
-
-    let mut conn = open_db(&dir.join("acl.db")).await;
-    for spec in &runs {
-        assert_recorded_as_in_memory(&mut conn, spec).await;
-    }
-    let refused: i64 = sqlx::query_scalar(
-        "SELECT COUNT(*) FROM rejected WHERE reason LIKE '%says it is the learner''s on the teacher''s key%'",
-    )
-    .fetch_one(&mut conn)
-    .await
-    .unwrap();
     assert!(
-        refused > 0,
-        "the recorder did not record refusing a learner's log on the teacher's key"
+        recorder.contains("teacher.forged is not the instance this run's assignment names"),
+        "the recorder took the unassigned teacher's log\n{recorder}"
+    );
+    let mut conn = stop_and_check(procs, r, &dir, &runs).await;
+    let count = |pattern: &'static str| {
+        sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM rejected WHERE reason LIKE ?")
+            .bind(pattern)
+    };
+    let unassigned = count("%teacher.forged is not the instance this run's assignment names%")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    assert!(
+        unassigned > 0,
+        "the recorder did not record refusing the forged logs"
     );
     let (forged_players, changes, people): (i64, i64, i64) = sqlx::query_as(
-        "SELECT (SELECT COUNT(*) FROM attempts WHERE 'forged' IN (environment_instance, \
-         learner_instance, teacher_instance, recorder_instance)), (SELECT COUNT(*) FROM strategy_changes), \
-         (SELECT COUNT(*) FROM participants)",
+        "SELECT (SELECT COUNT(*) FROM attempts WHERE environment_instance LIKE '%forged' \
+         OR learner_instance LIKE '%forged' OR teacher_instance LIKE '%forged' OR recorder_instance LIKE '%forged'), \
+         (SELECT COUNT(*) FROM strategy_changes), (SELECT COUNT(*) FROM participants)",
     )
     .fetch_one(&mut conn)
     .await
@@ -667,4 +861,123 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
         (0, 0, 0),
         "a forged instance, strategy change or participant record got in"
     );
+}
+
+/// A helper's user added as `deploy/README.md` says ("One user per instance"): a line in the
+/// credentials, a copy of its role's `say-…` rule with the user's name, a subject and a policy.
+fn with_helper(conf: &str, role: &str, user: &str) -> String {
+    let rule_at = conf.find(&format!("id: \"say-{role}\"")).unwrap();
+    let start = conf[..rule_at].rfind("      {").unwrap();
+    let end = rule_at + conf[rule_at..].find("      },\n").unwrap() + "      },\n".len();
+    let rule = conf[start..end]
+        .replace(&format!("say-{role}"), &format!("say-{user}"))
+        .replace(&format!("{role}.$*"), &format!("{user}.$*"));
+    let subjects = "    subjects: [\n";
+    let policies = "    policies: [\n";
+    let rules_end = conf.find("    ],\n    subjects: [").unwrap();
+    let mut out = String::new();
+    out.push_str(&conf[..rules_end]);
+    out.push_str(&rule);
+    out.push_str(&conf[rules_end..]);
+    out.replacen(
+        subjects,
+        &format!("{subjects}      {{ id: \"{user}\", usernames: [\"{user}\"] }},\n"),
+        1,
+    )
+    .replacen(
+        policies,
+        &format!(
+            "{policies}      {{ rules: [\"hear\", \"listen\", \"ask\", \"keep-logs\", \"say-{user}\"], subjects: [\"{user}\"] }},\n"
+        ),
+        1,
+    )
+}
+
+/// A fake worker: a helper's `worker-helper` user (added as `deploy/README.md` says) declares a
+/// worker's liveliness token and never plays what it is given; and, with the same user, tries a
+/// token in the shipped `worker` user's name. The router refuses the second; the first gets its
+/// share of the runs, each of which stalls once, then no more; every run is played by the real
+/// worker and recorded as in memory, and the submitter's exit status and summary say so.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_player_that_takes_runs_and_never_plays_them_loses_them_to_one_that_does() {
+    use tutelage_schemas::Service;
+    let dir = scratch("router-fake-worker");
+    deployment(
+        &dir,
+        |conf| with_helper(&conf, "worker", "worker-helper"),
+        "worker-helper:t3st-secret-worker-helper\n",
+    );
+    private(&write(
+        &dir,
+        "worker-helper.json5",
+        &own(deploy("roles/worker.json5"))
+            .replace("\"worker\"", "\"worker-helper\"")
+            .replace("t3st-secret-worker", "t3st-secret-worker-helper"),
+    ));
+    let text = small_experiment("fake", 4, "");
+    write(&dir, "acl.toml", &text);
+    let (_, runs) = tutelage_sim::plan::load(&text).unwrap();
+    let router = free_endpoint();
+    let r = Proc::start_in(
+        &dir,
+        &["router", "--config", "router.json5", "--listen", &router],
+    );
+    r.wait_for("zenoh router", 1, Duration::from_secs(30));
+    let mut procs = Vec::new();
+    for (s, config) in [
+        ("recorder", "roles/recorder.json5"),
+        ("worker", "roles/worker.json5"),
+    ] {
+        let mut args = vec![
+            s,
+            "--client",
+            "--connect",
+            &router,
+            "--zenoh-config",
+            config,
+        ];
+        if s == "recorder" {
+            args.extend(["--db", "acl.db"]);
+        }
+        let p = Proc::start_in(&dir, &args);
+        p.wait_for("ready", 1, Duration::from_secs(30));
+        procs.push(p);
+    }
+    let helper = client(&dir, Some("worker-helper.json5"), &router)
+        .await
+        .expect("the helper's user is let in");
+    let fake = helper
+        .liveliness()
+        .declare_token(keys::alive(Service::Worker, "worker-helper.fake"))
+        .await
+        .unwrap();
+    let impostor = helper
+        .liveliness()
+        .declare_token(keys::alive(Service::Worker, "worker.impostor"))
+        .await
+        .unwrap();
+    let lab = client(&dir, Some("roles/lab.json5"), &router)
+        .await
+        .unwrap();
+    let seen = tutelage_bus::discover(&lab, Duration::from_secs(2))
+        .await
+        .unwrap();
+    let workers = seen.get(&Service::Worker).cloned().unwrap_or_default();
+    assert!(
+        workers.iter().any(|w| w == "worker-helper.fake"),
+        "the helper's own token is heard: {workers:?}"
+    );
+    assert!(
+        !workers.iter().any(|w| w == "worker.impostor"),
+        "a token in another user's name got through: {workers:?}"
+    );
+    let mut exp = lab_experiment(&dir, &router, &["--stall", "5", "--window", "2"]);
+    all_complete(&mut exp, &procs, runs.len());
+    assert!(
+        exp.log().contains("no more runs go to it"),
+        "the fake worker was never given a run: the test tried nothing\n{}",
+        exp.log()
+    );
+    drop((fake, impostor));
+    stop_and_check(procs, r, &dir, &runs).await;
 }

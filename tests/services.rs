@@ -92,28 +92,34 @@ async fn bad_messages_are_counted_and_change_nothing() {
             let mut wrong_version = codec::encode(&bad(r, 0.5));
             wrong_version[0] = 7;
             let puts: Vec<(String, Vec<u8>)> = vec![
-                (keys::run(r, Topic::Obs), vec![0xde, 0xad, 0xbe, 0xef]),
                 (
-                    keys::run(r, Topic::Decision),
+                    keys::run_by(r, Topic::Obs, "noise"),
+                    vec![0xde, 0xad, 0xbe, 0xef],
+                ),
+                (
+                    keys::run_by(r, Topic::Decision, "noise"),
                     vec![codec::WIRE_VERSION, 2, 3],
                 ),
                 (keys::run(r, Topic::Control), b"not a message".to_vec()),
                 (
-                    keys::run_from(r, Topic::Log, tutelage_schemas::Service::Learner),
+                    keys::run_from(r, Topic::Log, tutelage_schemas::Service::Learner, "noise"),
                     vec![codec::WIRE_VERSION, 9, 9, 9],
                 ),
-                (keys::run(r, Topic::Feedback), wrong_version),
+                (keys::run_by(r, Topic::Feedback, "noise"), wrong_version),
                 (
-                    keys::run(r, Topic::Feedback),
+                    keys::run_by(r, Topic::Feedback, "noise"),
                     codec::encode(&bad(r, f64::NAN)),
                 ),
-                (keys::run(r, Topic::Feedback), codec::encode(&bad(r, 1.5))),
                 (
-                    keys::run(r, Topic::Feedback),
+                    keys::run_by(r, Topic::Feedback, "noise"),
+                    codec::encode(&bad(r, 1.5)),
+                ),
+                (
+                    keys::run_by(r, Topic::Feedback, "noise"),
                     codec::encode(&bad(&stranger, 0.5)),
                 ),
                 (
-                    keys::run(&stranger, Topic::Feedback),
+                    keys::run_by(&stranger, Topic::Feedback, "noise"),
                     codec::encode(&bad(&stranger, 0.5)),
                 ),
             ];
@@ -974,20 +980,7 @@ async fn a_changed_plan_under_an_existing_name_is_refused_and_changes_nothing() 
 #[tokio::test(flavor = "multi_thread")]
 async fn compare_leaves_out_a_participant_who_did_not_finish_the_flow() {
     let dir = scratch("flow");
-    let text = small_experiment("flow", 4, "");
-    let file = write(&dir, "flow.toml", &text);
-    let db = dir.join("flow.db");
-    let (code, _, err) = tutelage_in(
-        None,
-        &[
-            "simulate",
-            "--experiment",
-            file.to_str().unwrap(),
-            "--db",
-            db.to_str().unwrap(),
-        ],
-    );
-    assert_eq!(code, Some(0), "{err}");
+    let db = simulated_db(&dir, "flow", 4);
     let table = |db: &std::path::Path| {
         let (code, out, err) = tutelage_in(None, &["compare", "--db", db.to_str().unwrap()]);
         assert_eq!(code, Some(0), "{err}");

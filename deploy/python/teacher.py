@@ -66,7 +66,7 @@ def main():
     conf.insert_json5("scouting/multicast/enabled", "false")
     session = zenoh.open(conf)
 
-    feedback_key = f"tutelage/run/{args.run}/feedback"
+    feedback_key = f"tutelage/run/{args.run}/person"
     state = {"seq": 0, "done": threading.Event()}
     lock = threading.Lock()
 
@@ -102,7 +102,7 @@ def main():
 
         threading.Timer(args.delay, send).start()
 
-    sub = session.declare_subscriber(f"tutelage/run/{args.run}/obs", on_observation)
+    sub = session.declare_subscriber(f"tutelage/run/{args.run}/obs/*", on_observation)
     try:
         state["done"].wait()
         time.sleep(0.5)

@@ -1,15 +1,18 @@
 //! Every key expression Tutelage uses, built here and nowhere else.
 //!
-//! Per-run traffic lives under `tutelage/run/{run}/…`, one key per kind of message, so a
-//! router's access-control rules can allow a remote teacher to publish `feedback` and read
-//! `obs` of its own run and nothing else, and each service's user to publish only what its
-//! service says. The two kinds that several services publish (`ready`, `log`) carry the
-//! publishing service as a last chunk (`…/log/learner`), so that a rule can keep each service
-//! to its own key and the receiver can check that a message is the key's service's.
-//! `docs/protocol.md` lists them all.
+//! Per-run traffic lives under `tutelage/run/{run}/…`, one key per kind of message, and every
+//! kind a service publishes ends in the publishing **instance** (`…/obs/{instance}`, and for
+//! the two kinds several services publish, `…/log/{service}/{instance}`). An instance joined
+//! through a router with a user of its own is named after that user, and the router's rules let
+//! each user publish only keys that end in its own name: who said a message is then part of its
+//! key, enforced by the router, and every receiver checks it against the run's assignment (a
+//! run's observations are taken only from the environment the assignment names, its log only
+//! from the instances it names). A person's feedback travels on a key of its own
+//! (`…/person`), which only the lab's gateway and the run's own remote teacher may publish; the
+//! lab's control messages on `…/control`. `docs/protocol.md` lists them all.
 
 use crate::ids::RunId;
-use crate::message::Service;
+use crate::message::{Assignment, Service};
 
 pub const ROOT: &str = "tutelage";
 
@@ -18,9 +21,11 @@ pub const ROOT: &str = "tutelage";
 pub enum Topic {
     /// Environment → everyone: [`crate::Observation`].
     Obs,
-    /// Teacher (simulated or human) → learner: [`crate::Feedback`]. The recorder subscribes
-    /// to it only for a person's run; a simulated teacher's feedback reaches it in the log.
+    /// A simulated teacher → learner: [`crate::Feedback`] (the recorder has it from the log).
     Feedback,
+    /// A person (through the gateway, the teaching page or another client of the run's remote
+    /// teacher) → learner and recorder: [`crate::Feedback`] with source `Human`.
+    Person,
     /// Learner → environment: [`crate::Decision`] (the recorder has it from the log).
     Decision,
     /// Submitter → services: [`crate::ControlMsg`].
@@ -37,9 +42,10 @@ pub enum Topic {
 }
 
 impl Topic {
-    pub const ALL: [Topic; 8] = [
+    pub const ALL: [Topic; 9] = [
         Topic::Obs,
         Topic::Feedback,
+        Topic::Person,
         Topic::Decision,
         Topic::Control,
         Topic::Event,
@@ -48,15 +54,23 @@ impl Topic {
         Topic::Log,
     ];
 
-    /// Whether the topic's keys end in the publishing service (`…/{topic}/{service}`).
+    /// Whether the topic's keys name the publishing service before its instance
+    /// (`…/{topic}/{service}/{instance}`).
     pub fn by_service(self) -> bool {
         matches!(self, Topic::Ready | Topic::Log)
+    }
+
+    /// Whether the topic's keys end in the publishing instance: all but the lab's control and
+    /// a person's feedback.
+    pub fn by_instance(self) -> bool {
+        !matches!(self, Topic::Control | Topic::Person)
     }
 
     pub fn as_str(self) -> &'static str {
         match self {
             Topic::Obs => "obs",
             Topic::Feedback => "feedback",
+            Topic::Person => "person",
             Topic::Decision => "decision",
             Topic::Control => "control",
             Topic::Event => "event",
@@ -72,6 +86,7 @@ impl crate::Logged {
     pub fn topic(&self) -> Topic {
         match self {
             crate::Logged::Observation(_) => Topic::Obs,
+            crate::Logged::Feedback(f) if f.source == crate::FeedbackSource::Human => Topic::Person,
             crate::Logged::Feedback(_) => Topic::Feedback,
             crate::Logged::Decision(_) => Topic::Decision,
             crate::Logged::StrategyChanged(_) => Topic::Event,
@@ -79,26 +94,49 @@ impl crate::Logged {
     }
 }
 
-/// The key of one run's topic: `tutelage/run/{run}/{topic}`; for a topic keyed by service,
-/// every service's: `tutelage/run/{run}/{topic}/*` (to subscribe or query; a service
-/// publishes on [`run_from`]).
+/// The key of one run's topic to subscribe to or query: `tutelage/run/{run}/{topic}`, with
+/// `/*` for every publishing instance (`/*/*` for a topic keyed by service).
 pub fn run(run: &RunId, topic: Topic) -> String {
     let mut key = run_prefix(run);
     key.push_str(topic.as_str());
+    key.push_str(wildcards(topic));
+    key
+}
+
+fn wildcards(topic: Topic) -> &'static str {
     if topic.by_service() {
-        key.push_str("/*");
+        "/*/*"
+    } else if topic.by_instance() {
+        "/*"
+    } else {
+        ""
+    }
+}
+
+/// The key on which `instance` publishes a topic keyed by instance:
+/// `tutelage/run/{run}/{topic}/{instance}` (for a topic without a publisher's chunk, the
+/// topic's one key).
+pub fn run_by(run: &RunId, topic: Topic, instance: &str) -> String {
+    debug_assert!(!topic.by_service(), "{topic:?} is keyed by service");
+    let mut key = run_prefix(run);
+    key.push_str(topic.as_str());
+    if topic.by_instance() {
+        key.push('/');
+        key.push_str(instance);
     }
     key
 }
 
-/// The key on which `service` publishes a topic keyed by service:
-/// `tutelage/run/{run}/{topic}/{service}`.
-pub fn run_from(run: &RunId, topic: Topic, service: Service) -> String {
+/// The key on which `instance` publishes a topic keyed by service, as `service`:
+/// `tutelage/run/{run}/{topic}/{service}/{instance}`.
+pub fn run_from(run: &RunId, topic: Topic, service: Service, instance: &str) -> String {
     debug_assert!(topic.by_service(), "{topic:?} is not keyed by service");
     let mut key = run_prefix(run);
     key.push_str(topic.as_str());
     key.push('/');
     key.push_str(service.as_str());
+    key.push('/');
+    key.push_str(instance);
     key
 }
 
@@ -107,11 +145,9 @@ pub fn run_prefix(run: &RunId) -> String {
     format!("{ROOT}/run/{run}/")
 }
 
-/// The topic across all runs: `tutelage/run/*/{topic}` (and `/*` for a topic keyed by
-/// service).
+/// The topic across all runs and publishers: `tutelage/run/*/{topic}` (with `/*` or `/*/*`).
 pub fn all_runs(topic: Topic) -> String {
-    let all = if topic.by_service() { "/*" } else { "" };
-    format!("{ROOT}/run/*/{}{all}", topic.as_str())
+    format!("{ROOT}/run/*/{}{}", topic.as_str(), wildcards(topic))
 }
 
 /// Control for every run of a condition: `tutelage/condition/{experiment}/{condition}/control`.
@@ -153,35 +189,89 @@ pub fn all_participant_queries(instance: &str) -> String {
     format!("{ROOT}/recorder/{instance}/participant/*")
 }
 
+/// The run of a participant query's key.
+pub fn parse_participant_query(key: &str) -> Option<&str> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix("/recorder/")?;
+    let (_, run) = rest.split_once("/participant/")?;
+    (!run.is_empty() && !run.contains('/')).then_some(run)
+}
+
 /// A benchmark's key, `tutelage/bench/{name}` (the ping-pong and the bare relay of `tutelage
 /// bench bus`): outside every run's keys, so no service ever sees it.
 pub fn bench(name: &str) -> String {
     format!("{ROOT}/bench/{name}")
 }
 
-/// The parts of a per-run key, or `None` for a key that is not one (a topic keyed by service
-/// without its service, or with one that does not exist, is not one).
-pub fn parse_run_key(key: &str) -> Option<(&str, Topic)> {
-    parse_run_key_from(key).map(|(run, topic, _)| (run, topic))
+/// A per-run key, taken apart.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunKey<'a> {
+    pub run: &'a str,
+    pub topic: Topic,
+    /// The publishing service, for a topic keyed by service.
+    pub service: Option<Service>,
+    /// The publishing instance, for a topic keyed by instance.
+    pub instance: Option<&'a str>,
 }
 
-/// The parts of a per-run key, with the publishing service of a topic keyed by service.
-pub fn parse_run_key_from(key: &str) -> Option<(&str, Topic, Option<Service>)> {
+impl RunKey<'_> {
+    /// Whether the instance that published on this key is the one `assignment` names for what
+    /// the key carries: a run's observations come from its environment, its decisions and
+    /// events from its learner, a simulated teacher's feedback from its teacher, its statuses
+    /// from its recorder, a log or a `Ready` from the instance assigned the service it names.
+    /// The lab's control and a person's feedback name no instance (the router keeps those
+    /// keys to the lab and the run's remote teacher).
+    pub fn from_assigned(&self, assignment: &Assignment) -> bool {
+        let service = match self.topic {
+            Topic::Control | Topic::Person => return true,
+            Topic::Obs => Service::Environment,
+            Topic::Feedback => Service::Teacher,
+            Topic::Decision | Topic::Event => Service::Learner,
+            Topic::Status => Service::Recorder,
+            Topic::Ready | Topic::Log => match self.service {
+                Some(s) => s,
+                None => return false,
+            },
+        };
+        self.instance == Some(assignment.instance_of(service))
+    }
+}
+
+/// A per-run key taken apart, or `None` for a key that is not one (a key of a topic that names
+/// its publisher without one, or with a service that does not exist, is not one).
+pub fn parse_run_key(key: &str) -> Option<RunKey<'_>> {
     let rest = key.strip_prefix(ROOT)?.strip_prefix("/run/")?;
     let (run, rest) = rest.split_once('/')?;
-    let (topic, service) = match rest.split_once('/') {
-        Some((topic, service)) => (topic, Some(Service::parse(service)?)),
+    let (topic, rest) = match rest.split_once('/') {
+        Some((topic, rest)) => (topic, Some(rest)),
         None => (rest, None),
     };
     let topic = Topic::ALL.into_iter().find(|t| t.as_str() == topic)?;
-    (topic.by_service() == service.is_some()).then_some((run, topic, service))
+    let chunk = |s: &str| !s.is_empty() && !s.contains(['/', '*', '$', '?', '#']);
+    let (service, instance) = match (topic.by_service(), topic.by_instance(), rest) {
+        (true, _, Some(rest)) => {
+            let (service, instance) = rest.split_once('/')?;
+            (Some(Service::parse(service)?), Some(instance))
+        }
+        (false, true, Some(instance)) => (None, Some(instance)),
+        (false, false, None) => (None, None),
+        _ => return None,
+    };
+    if instance.is_some_and(|i| !chunk(i)) || run.is_empty() {
+        return None;
+    }
+    Some(RunKey {
+        run,
+        topic,
+        service,
+        instance,
+    })
 }
 
-/// The run of a query of a run's logs (`tutelage/run/{run}/log/*`, as [`run`] makes it).
+/// The run of a query of a run's logs (`tutelage/run/{run}/log/*/*`, as [`run`] makes it).
 pub fn parse_log_query(key: &str) -> Option<&str> {
     let rest = key.strip_prefix(ROOT)?.strip_prefix("/run/")?;
     let (run, tail) = rest.split_once('/')?;
-    (tail == "log/*").then_some(run)
+    (tail == "log/*/*").then_some(run)
 }
 
 /// The experiment and condition of a condition-control key.
@@ -214,30 +304,88 @@ mod tests {
     fn keys_round_trip() {
         let r = RunId::new("t1.undo.t001.r0").unwrap();
         for t in Topic::ALL {
-            if t.by_service() {
-                let k = run_from(&r, t, Service::Learner);
-                assert_eq!(
-                    parse_run_key_from(&k),
-                    Some((r.as_str(), t, Some(Service::Learner)))
-                );
+            let key = if t.by_service() {
+                run_from(&r, t, Service::Learner, "learner-1")
+            } else {
+                run_by(&r, t, "learner-1")
+            };
+            let k = parse_run_key(&key).unwrap_or_else(|| panic!("{key}"));
+            assert_eq!((k.run, k.topic), (r.as_str(), t));
+            assert_eq!(k.service, t.by_service().then_some(Service::Learner));
+            assert_eq!(k.instance, t.by_instance().then_some("learner-1"));
+            if t.by_instance() {
                 assert_eq!(
                     parse_run_key(&run(&r, t)),
                     None,
                     "a wildcard is no one's key"
                 );
-            } else {
-                assert_eq!(parse_run_key(&run(&r, t)), Some((r.as_str(), t)));
             }
         }
         assert_eq!(parse_log_query(&run(&r, Topic::Log)), Some(r.as_str()));
-        assert_eq!(parse_run_key("tutelage/run/x/nope"), None);
+        assert_eq!(parse_run_key("tutelage/run/x/nope/a"), None);
         assert_eq!(
-            parse_run_key("tutelage/run/x/log"),
+            parse_run_key("tutelage/run/x/log/learner"),
             None,
-            "a log names its service"
+            "a log names its instance"
         );
-        assert_eq!(parse_run_key("tutelage/run/x/log/nobody"), None);
-        assert_eq!(parse_run_key("tutelage/run/x/obs/learner"), None);
+        assert_eq!(
+            parse_run_key("tutelage/run/x/obs"),
+            None,
+            "an observation names its instance"
+        );
+        assert_eq!(parse_run_key("tutelage/run/x/log/nobody/a"), None);
+        assert_eq!(parse_run_key("tutelage/run/x/person/someone"), None);
+        assert_eq!(parse_run_key("tutelage/run/x/control/lab"), None);
+        assert_eq!(parse_run_key("tutelage/run/x/obs/a/b"), None);
+    }
+
+    #[test]
+    fn only_the_assigned_instance_speaks_for_a_run() {
+        let r = RunId::new("t1.undo.t001.r0").unwrap();
+        let a = Assignment {
+            attempt: 1,
+            environment: "env".into(),
+            learner: "lea".into(),
+            teacher: "tea".into(),
+            recorder: "rec".into(),
+            resume: None,
+        };
+        let assigned = |key: String| parse_run_key(&key).unwrap().from_assigned(&a);
+        assert!(assigned(run_by(&r, Topic::Obs, "env")));
+        assert!(
+            !assigned(run_by(&r, Topic::Obs, "tea")),
+            "the teacher passing for the environment"
+        );
+        assert!(assigned(run_by(&r, Topic::Feedback, "tea")));
+        assert!(!assigned(run_by(&r, Topic::Feedback, "teacher-FORGED")));
+        assert!(assigned(run_by(&r, Topic::Decision, "lea")));
+        assert!(assigned(run_by(&r, Topic::Status, "rec")));
+        assert!(!assigned(run_by(&r, Topic::Status, "lea")));
+        assert!(assigned(run_from(&r, Topic::Log, Service::Teacher, "tea")));
+        assert!(!assigned(run_from(
+            &r,
+            Topic::Log,
+            Service::Teacher,
+            "teacher-FORGED"
+        )));
+        assert!(!assigned(run_from(
+            &r,
+            Topic::Log,
+            Service::Environment,
+            "tea"
+        )));
+        assert!(assigned(run_from(
+            &r,
+            Topic::Ready,
+            Service::Recorder,
+            "rec"
+        )));
+        assert!(assigned(run_by(&r, Topic::Person, "")));
+    }
+
+    #[test]
+    fn other_keys_round_trip() {
+        let r = RunId::new("t1.undo.t001.r0").unwrap();
         assert_eq!(
             parse_condition_control(&condition_control("table1", "undo")),
             Some(("table1", "undo"))

@@ -274,6 +274,25 @@ pub struct Assignment {
     pub resume: Option<Box<Resume>>,
 }
 
+impl Assignment {
+    /// The instance assigned `service`; for a worker, the one instance assigned the
+    /// environment, the learner and the teacher (`""` when they are not one instance).
+    pub fn instance_of(&self, service: Service) -> &str {
+        match service {
+            Service::Environment => &self.environment,
+            Service::Learner => &self.learner,
+            Service::Teacher => &self.teacher,
+            Service::Recorder => &self.recorder,
+            Service::Worker
+                if self.learner == self.environment && self.teacher == self.environment =>
+            {
+                &self.environment
+            }
+            Service::Worker => "",
+        }
+    }
+}
+
 /// A message on a run's control key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Control {

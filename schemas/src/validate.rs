@@ -29,10 +29,9 @@ pub enum Invalid {
     #[error("message for run {msg} on the key of run {key}")]
     WrongKey { key: String, msg: String },
     #[error("a message that says it is the {msg}'s on the {key}'s key")]
-    WrongPublisher {
-        key: &'static str,
-        msg: &'static str,
-    },
+    WrongPublisher { key: String, msg: String },
+    #[error("{key} is not the instance this run's assignment names ({assigned})")]
+    NotAssigned { key: String, assigned: String },
     #[error("unexpected encoding {0:?}")]
     Encoding(String),
     #[error("{0}")]
@@ -53,6 +52,7 @@ impl Invalid {
             Invalid::UnknownRun(_) => "unknown run",
             Invalid::WrongKey { .. } => "another run's key",
             Invalid::WrongPublisher { .. } => "another publisher's key",
+            Invalid::NotAssigned { .. } => "not the run's assigned instance",
             Invalid::Encoding(_) => "unexpected encoding",
             Invalid::Refused(_) => "refused",
         }
@@ -90,9 +90,13 @@ fn name(what: &'static str, s: &str) -> Result<(), Invalid> {
 pub trait Validate {
     fn run(&self) -> &crate::RunId;
     fn validate(&self) -> Result<(), Invalid>;
-    /// The service that the message says published it, for the kinds that say so (they travel
-    /// on keys that name their publisher: [`crate::keys::Topic::by_service`]).
-    fn publisher(&self) -> Option<Service> {
+    /// The service and instance that the message says published it, for the kinds that say so
+    /// (they travel on keys that name both: [`crate::keys::Topic::by_service`]).
+    fn publisher(&self) -> Option<(Service, &str)> {
+        None
+    }
+    /// For feedback, where it says it came from (a person's travels on a key of its own).
+    fn source(&self) -> Option<crate::FeedbackSource> {
         None
     }
 }
@@ -121,6 +125,9 @@ impl Validate for Observation {
 impl Validate for Feedback {
     fn run(&self) -> &crate::RunId {
         &self.run
+    }
+    fn source(&self) -> Option<crate::FeedbackSource> {
+        Some(self.source)
     }
     fn validate(&self) -> Result<(), Invalid> {
         if let Some(r) = self.reward {
@@ -343,8 +350,8 @@ impl Validate for LogBatch {
             };
             if publisher != self.service {
                 return Err(Invalid::WrongPublisher {
-                    key: self.service.as_str(),
-                    msg: publisher.as_str(),
+                    key: self.service.as_str().into(),
+                    msg: publisher.as_str().into(),
                 });
             }
             match m {
@@ -356,8 +363,8 @@ impl Validate for LogBatch {
         }
         Ok(())
     }
-    fn publisher(&self) -> Option<Service> {
-        Some(self.service)
+    fn publisher(&self) -> Option<(Service, &str)> {
+        Some((self.service, &self.instance))
     }
 }
 
@@ -368,8 +375,8 @@ impl Validate for Ready {
     fn validate(&self) -> Result<(), Invalid> {
         name("instance id", &self.instance)
     }
-    fn publisher(&self) -> Option<Service> {
-        Some(self.service)
+    fn publisher(&self) -> Option<(Service, &str)> {
+        Some((self.service, &self.instance))
     }
 }
 
@@ -391,24 +398,40 @@ impl Validate for RunStatus {
     }
 }
 
-/// A message arrived on `key_run`'s key (published, if the key says so, by `key_service`): it
-/// must be about that run, and a message that names its publisher must be that service's. A
-/// router's rules give each service's user its own keys, so a service cannot pass for another.
-pub fn on_key<T: Validate>(
-    key_run: &str,
-    key_service: Option<Service>,
-    msg: T,
-) -> Result<T, Invalid> {
+/// Checks that a message is about the run its key names.
+pub fn of_run<T: Validate>(key_run: &str, msg: T) -> Result<T, Invalid> {
     if msg.run().as_str() != key_run {
         return Err(Invalid::WrongKey {
             key: key_run.to_owned(),
             msg: msg.run().to_string(),
         });
     }
-    match (key_service, msg.publisher()) {
-        (Some(key), Some(says)) if key != says => Err(Invalid::WrongPublisher {
-            key: key.as_str(),
-            msg: says.as_str(),
+    Ok(msg)
+}
+
+/// Checks a message against the per-run key it came on: the run it names, and for the kinds
+/// that name their publisher, the service and instance (a log that says it is the learner's on
+/// the teacher's key, or instance B's on A's key, is refused); a person's feedback only on a
+/// person's key, a simulated teacher's only on a teacher's.
+pub fn on_key<T: Validate>(key: &crate::keys::RunKey<'_>, msg: T) -> Result<T, Invalid> {
+    let msg = of_run(key.run, msg)?;
+    if let (Some(service), Some((says, instance))) = (key.service, msg.publisher()) {
+        if service != says || key.instance != Some(instance) {
+            return Err(Invalid::WrongPublisher {
+                key: format!("{} {}", service.as_str(), key.instance.unwrap_or("")),
+                msg: format!("{} {instance}", says.as_str()),
+            });
+        }
+    }
+    let person = key.topic == crate::keys::Topic::Person;
+    match msg.source() {
+        Some(crate::FeedbackSource::Human) if !person => Err(Invalid::WrongPublisher {
+            key: "teacher".into(),
+            msg: "person".into(),
+        }),
+        Some(crate::FeedbackSource::Simulated) if person => Err(Invalid::WrongPublisher {
+            key: "person".into(),
+            msg: "simulated teacher".into(),
         }),
         _ => Ok(msg),
     }

@@ -12,6 +12,8 @@ try {
   seen.wrong_key_status = refused.status();
   await page.goto(`${base}/lab?key=${key}`);
   await page.waitForSelector('#live tbody tr', { timeout: 10000 });
+  // The key is now a cookie; no address shows it again.
+  seen.address = page.url();
   await page.waitForSelector('#runs tbody tr', { timeout: 10000 });
   seen.live = await page.locator('#live tbody tr').count();
   seen.live_text = await page.textContent('#live tbody');
@@ -19,6 +21,7 @@ try {
   await page.screenshot({ path: `${outdir}/lab-1-sessions.png`, fullPage: true });
   await page.click(`#runs tr[data-run="${run}"] a.replay`);
   await page.waitForURL(/\/lab\/replay/);
+  seen.replay_address = page.url();
   await page.waitForSelector('#object-flour', { timeout: 10000 });
   seen.title = await page.textContent('#title');
   const at = await page.evaluate(s => session.steps.findIndex(x => x.step === s), Number(step));
@@ -27,7 +30,7 @@ try {
   seen.action = await page.textContent('#action');
   seen.rewards = await page.locator('#rewards li.reward').allTextContents();
   await page.screenshot({ path: `${outdir}/lab-2-replay.png`, fullPage: true });
-  const missing = await page.goto(`${base}/lab/api/replay?key=${key}&run=no.such.run`);
+  const missing = await page.goto(`${base}/lab/api/replay?run=no.such.run`);
   seen.missing_status = missing.status();
   seen.missing_text = await missing.text();
 } finally {

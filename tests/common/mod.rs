@@ -394,6 +394,29 @@ pub fn start_study(file: &Path, db: &Path, extra: &[&str]) -> (Proc, u16) {
 }
 
 /// A small experiment: both conditions, `teachers` teachers, short sessions.
+/// `{name}.toml` (a [`small_experiment`] with `teachers`) played in memory into `{name}.db` in
+/// `dir` (`tutelage simulate --db`): the database's path.
+pub fn simulated_db(dir: &Path, name: &str, teachers: u32) -> PathBuf {
+    let file = write(
+        dir,
+        &format!("{name}.toml"),
+        &small_experiment(name, teachers, ""),
+    );
+    let db = dir.join(format!("{name}.db"));
+    let (code, _, err) = tutelage_in(
+        None,
+        &[
+            "simulate",
+            "--experiment",
+            file.to_str().unwrap(),
+            "--db",
+            db.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(code, Some(0), "{err}");
+    db
+}
+
 pub fn small_experiment(name: &str, teachers: u32, extra: &str) -> String {
     format!(
         r#"name = "{name}"

@@ -32,6 +32,10 @@ pub enum BusError {
         value: String,
         error: String,
     },
+    #[error("{path} holds a password and other users of this machine can read it (mode {mode:o}): `chmod 600 {path}`")]
+    Readable { path: String, mode: u32 },
+    #[error("reading {path}: {error}")]
+    Unreadable { path: String, error: String },
     #[error("could not find a free loopback port: {0}")]
     Port(std::io::Error),
     #[error("the services did not all announce themselves within {0:?} (seen: {1})")]
@@ -112,6 +116,64 @@ pub async fn open_as(opts: &BusConfig, mode: &str) -> Result<Session, BusError> 
         set(&mut config, "connect/endpoints", list(&opts.connect))?;
     }
     Ok(zenoh::open(config).await?)
+}
+
+/// The longest user name: with a `.` and a Zenoh id (32 hex digits), an instance's name stays
+/// within [`tutelage_schemas::validate::MAX_NAME`].
+pub const MAX_USER: usize = 31;
+
+/// The user a configuration file authenticates as (`transport/auth/usrpwd/user`), if any: the
+/// name of the instance that joins with it. A name that cannot be a key's chunk is refused.
+pub fn authenticated_user(opts: &BusConfig) -> Result<Option<String>, BusError> {
+    let Some(path) = &opts.zenoh_config else {
+        return Ok(None);
+    };
+    let config = zenoh::Config::from_file(path)?;
+    if config
+        .get_json("transport/auth/usrpwd/password")
+        .is_ok_and(|v| v != "null")
+    {
+        private(path)?;
+    }
+    let user = config
+        .get_json("transport/auth/usrpwd/user")
+        .ok()
+        .and_then(|v| serde_json::from_str::<Option<String>>(&v).ok().flatten());
+    match user {
+        Some(u)
+            if !u.is_empty()
+            && u.len() <= MAX_USER
+            && !u.contains(['/', '*', '$', '?', '#', '.']) =>
+        {
+            Ok(Some(u))
+        }
+        Some(u) => Err(BusError::Config {
+            key: "transport/auth/usrpwd/user".into(),
+            value: u,
+            error: format!("a user names its instances in keys (user.zenoh-id): at most {MAX_USER} characters, none of / * $ ? # ."),
+        }),
+        None => Ok(None),
+    }
+}
+
+/// Refuses a file that holds a secret (a password, the credentials) when users other than its
+/// owner can read or write it.
+pub fn private(path: &std::path::Path) -> Result<(), BusError> {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(path)
+        .map_err(|e| BusError::Unreadable {
+            path: path.display().to_string(),
+            error: e.to_string(),
+        })?
+        .permissions()
+        .mode();
+    if mode & 0o077 != 0 {
+        return Err(BusError::Readable {
+            path: path.display().to_string(),
+            mode: mode & 0o777,
+        });
+    }
+    Ok(())
 }
 
 /// A sample as it came off the bus, before decoding.
@@ -235,8 +297,16 @@ impl Bus {
     /// recorder every [`LOG_PERIOD`]; a worker keeps the logs of the three it plays; the
     /// recorder keeps none.
     pub async fn open(opts: &BusConfig, service: &'static str) -> Result<Bus, BusError> {
+        let user = authenticated_user(opts)?;
         let session = open_session(opts).await?;
-        let instance = format!("{service}-{}", session.zid());
+        // Through a router, the instance is named after its user (`teacher.{zid}`): the router's
+        // rules let a user publish only keys that end in a name of its own (`…/teacher.$*`), so
+        // no one can speak for this instance without its user's password. Among peers on one
+        // machine, the Zenoh id tells instances apart.
+        let instance = match &user {
+            Some(u) => format!("{u}.{}", session.zid()),
+            None => format!("{service}-{}", session.zid()),
+        };
         let bus = Bus {
             session,
             service,
@@ -270,12 +340,13 @@ impl Bus {
         Ok(bus)
     }
 
-    /// This instance plays `run` and will receive its messages on `topics` (through its wildcard
-    /// subscriptions): declares those keys until [`Bus::end_run`].
-    pub fn follow(&self, run: &RunId, topics: &[Topic]) -> Result<(), BusError> {
+    /// This instance plays `run` and will receive its messages on `keys` (each a publisher's
+    /// exact key, [`keys::run_by`], through its wildcard subscriptions): declares them until
+    /// [`Bus::end_run`].
+    pub fn follow(&self, run: &RunId, from: &[(Topic, &str)]) -> Result<(), BusError> {
         let mut following = self.following.lock().unwrap();
-        for topic in topics {
-            let key = keys::run(run, *topic);
+        for (topic, instance) in from {
+            let key = keys::run_by(run, *topic, instance);
             if !following.contains_key(&key) {
                 let declared = self.session.declare_keyexpr(key.clone()).wait()?;
                 following.insert(key, declared);
@@ -289,7 +360,7 @@ impl Bus {
     /// the message: the log keeps it, and a step's path copies nothing it does not send.
     pub fn publish(&self, msg: impl Into<Logged>) -> Result<(), BusError> {
         let logged: Logged = msg.into();
-        let key = keys::run(logged.run(), logged.topic());
+        let key = keys::run_by(logged.run(), logged.topic(), &self.instance);
         let bytes = codec::encode_logged(&logged);
         self.publisher(&key)?.put(bytes).wait()?;
         if let Some(service) = self.logs_as {
@@ -435,7 +506,7 @@ impl Bus {
         last: Option<u64>,
     ) -> Result<LogEntries, BusError> {
         let service = *service;
-        let key = keys::run_from(run, Topic::Log, service);
+        let key = keys::run_from(run, Topic::Log, service, &self.instance);
         let mut sent = Vec::with_capacity(entries.len());
         for batch in log_batches(run, attempt, service, &self.instance, entries, last) {
             self.put(&key, &batch)?;
@@ -483,7 +554,7 @@ impl Bus {
                         .collect()
                 };
                 for b in &batches {
-                    let from = keys::run_from(&run, Topic::Log, b.service);
+                    let from = keys::run_from(&run, Topic::Log, b.service, &instance);
                     if let Err(e) = q.reply(from, codec::encode(b)).wait() {
                         tracing::warn!(error = %e, run = %run, "answering a recorder's log query");
                     }
@@ -610,11 +681,8 @@ impl Bus {
         &self,
         service: Service,
     ) -> Result<zenoh::liveliness::LivelinessToken, BusError> {
-        Ok(self
-            .session
-            .liveliness()
-            .declare_token(keys::alive(service, &self.instance))
-            .await?)
+        let key = keys::alive(service, &self.instance);
+        Ok(self.session.liveliness().declare_token(key).await?)
     }
 
     /// Decodes a binary message of a per-run key, checking that it belongs to that run.
@@ -752,8 +820,8 @@ impl Bus {
     }
 
     fn check<T: Validate>(&self, raw: &Raw, result: Result<T, Invalid>) -> Result<T, Invalid> {
-        let result = result.and_then(|m| match keys::parse_run_key_from(&raw.key) {
-            Some((run, _, service)) => tutelage_schemas::validate::on_key(run, service, m),
+        let result = result.and_then(|m| match keys::parse_run_key(&raw.key) {
+            Some(key) => tutelage_schemas::validate::on_key(&key, m),
             None => Ok(m),
         });
         if let Err(e) = &result {

@@ -19,6 +19,7 @@ use tokio::sync::mpsc;
 use tracing::{info, warn};
 use tutelage_bus::{Bus, BusError};
 use tutelage_schemas::keys::{self, Topic};
+use tutelage_schemas::validate::Invalid;
 use tutelage_schemas::{
     Assignment, Control, ControlMsg, RunId, RunSpec, RunState, RunStatus, Service,
 };
@@ -214,6 +215,10 @@ struct Live {
     /// Runs are played by workers (each run's environment, learner and teacher one worker),
     /// not by the services.
     workers: bool,
+    /// Players of a run that stalled: no more runs go to them while another instance of their
+    /// service is live (a player that takes runs and never plays them, or a paused one, would
+    /// otherwise keep getting its share).
+    benched: std::collections::HashSet<String>,
 }
 
 impl Live {
@@ -240,7 +245,24 @@ impl Live {
             s => s,
         };
         let v = &self.instances[&service];
-        v[turn % v.len()].clone()
+        let fit: Vec<&String> = v.iter().filter(|i| !self.benched.contains(*i)).collect();
+        if fit.is_empty() {
+            v[turn % v.len()].clone()
+        } else {
+            fit[turn % fit.len()].clone()
+        }
+    }
+
+    /// No more runs for the players of a stalled run; whether any was not benched before.
+    fn bench(&mut self, a: &Assignment) -> Vec<String> {
+        let mut newly = Vec::new();
+        for s in [Service::Environment, Service::Learner, Service::Teacher] {
+            let i = instance_of(a, s);
+            if self.benched.insert(i.to_owned()) {
+                newly.push(i.to_owned());
+            }
+        }
+        newly
     }
 
     fn add(&mut self, service: Service, instance: &str) {
@@ -433,6 +455,14 @@ impl Submission<'_> {
         Ok(())
     }
 
+    /// The recorder of `run`'s attempt in flight (or being aborted).
+    fn recorder_of(&self, run: &RunId) -> Option<&str> {
+        self.flying
+            .get(run)
+            .or_else(|| self.aborting.get(run).map(|(f, _)| f))
+            .map(|f| f.assignment.recorder.as_str())
+    }
+
     /// A run's status from its recorder: the end of an attempt in flight, or the answer to an
     /// abort. Refused: every run of the plan would be, so the submission stops.
     fn status(
@@ -516,6 +546,11 @@ impl Submission<'_> {
         for (run, steps, attempt) in stalled {
             let reason = format!("no progress for {} s (step {steps})", stall.as_secs());
             warn!(run = %run, attempt, reason = %reason, "stalled");
+            if let Some(f) = self.flying.get(&run) {
+                for i in self.live.bench(&f.assignment) {
+                    warn!(instance = %i, "a player of a stalled run: no more runs go to it while another instance of its service is live");
+                }
+            }
             self.request_abort(&run, reason)?;
         }
         let unanswered: Vec<RunId> = self
@@ -738,6 +773,15 @@ pub async fn run_all(
             Some((service, instance, alive)) = presence.recv() => sub.presence(service, &instance, alive)?,
             Some(raw) = statuses.recv() => {
                 if let Some(status) = bus.decode::<RunStatus>(&raw) {
+                    // Only the run's own recorder says how it ended.
+                    let from = keys::parse_run_key(&raw.key).and_then(|k| k.instance);
+                    if sub.recorder_of(&status.run).is_some_and(|r| Some(r) != from) {
+                        bus.reject(&raw.key, &Invalid::NotAssigned {
+                            key: raw.key.clone(),
+                            assigned: format!("recorder {}", sub.recorder_of(&status.run).unwrap_or_default()),
+                        });
+                        continue;
+                    }
                     sub.status(status, progress, t0)?;
                 }
             }

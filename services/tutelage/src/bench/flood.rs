@@ -63,9 +63,9 @@ pub async fn flood(seconds: u64, rate: u64) -> Result<()> {
                 sent_at_us: 0,
             };
             let key = match sent % 3 {
-                0 => keys::run(&run, Topic::Feedback),
-                1 => keys::run(&run, Topic::Obs),
-                _ => keys::run_from(&run, Topic::Log, Service::Teacher),
+                0 => keys::run_by(&run, Topic::Feedback, "flood"),
+                1 => keys::run_by(&run, Topic::Obs, "flood"),
+                _ => keys::run_from(&run, Topic::Log, Service::Teacher, "flood"),
             };
             // Undeclared puts, as an attacker's script would send them.
             bus.session

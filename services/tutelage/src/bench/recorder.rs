@@ -16,7 +16,7 @@ fn session_logs(spec: &RunSpec) -> Result<Vec<(String, Vec<u8>, usize)>> {
     use tutelage_schemas::{codec::encode, LogBatch, Logged};
     use tutelage_sim::runner::{play, Hooks};
     let batch = |service: Service, entries: Vec<(u64, Logged)>, last: Option<u64>| {
-        let key = keys::run_from(&spec.run, Topic::Log, service);
+        let key = keys::run_from(&spec.run, Topic::Log, service, "bench");
         let n = entries.len();
         let b = LogBatch {
             attempt: 1,

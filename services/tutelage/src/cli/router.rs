@@ -23,8 +23,9 @@ pub struct Router {
 /// What a deployment's files ship with in place of passwords (`deploy/zenoh/`).
 const PLACEHOLDER: &str = "change-me";
 
-/// Refuses a router configuration that still has the shipped placeholder passwords, or whose
-/// credentials file other users of the machine can read.
+/// Refuses a router configuration that still has the shipped placeholder passwords, or that
+/// (or whose credentials file) other users of the machine can read: the file holds the router's
+/// own password.
 fn check_secrets(config: &std::path::Path) -> Result<()> {
     let text = std::fs::read_to_string(config)
         .map_err(|e| anyhow::anyhow!("reading {}: {e}", config.display()))?;
@@ -34,6 +35,7 @@ fn check_secrets(config: &std::path::Path) -> Result<()> {
          (deploy/README.md, the router) before the router lets anyone in",
         config.display()
     );
+    tutelage_bus::private(config)?;
     let Some(at) = text.find("dictionary_file") else {
         return Ok(());
     };
@@ -50,17 +52,7 @@ fn check_secrets(config: &std::path::Path) -> Result<()> {
          user a password of its own (and the same in its client configuration)",
         dict.display()
     );
-    use std::os::unix::fs::PermissionsExt;
-    let mode = std::fs::metadata(dict)?.permissions().mode();
-    anyhow::ensure!(
-        mode & 0o077 == 0,
-        "the credentials file {} can be read by other users of this machine (mode {:o}): \
-         `chmod 600 {}`",
-        dict.display(),
-        mode & 0o777,
-        dict.display()
-    );
-    Ok(())
+    Ok(tutelage_bus::private(dict)?)
 }
 
 impl Execute for Router {

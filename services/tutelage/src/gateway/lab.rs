@@ -10,6 +10,7 @@
 use super::view::kitchen;
 use super::Gateway;
 use axum::extract::{Query, State};
+use axum::http::HeaderMap;
 use axum::http::StatusCode;
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::get;
@@ -44,8 +45,22 @@ impl Lab {
     /// [`serve_alone`]).
     pub fn router(self: Arc<Self>) -> Router {
         Router::new()
-            .route("/lab", get(|q: Query<KeyQuery>, s: State<Arc<Lab>>| async move { page(&s, &q.key, LAB_PAGE) }))
-            .route("/lab/replay", get(|q: Query<KeyQuery>, s: State<Arc<Lab>>| async move { page(&s, &q.key, REPLAY_PAGE) }))
+            .route(
+                "/lab",
+                get(
+                    |q: Query<KeyQuery>, h: HeaderMap, s: State<Arc<Lab>>| async move {
+                        page(&s, &q, &h, "/lab", LAB_PAGE)
+                    },
+                ),
+            )
+            .route(
+                "/lab/replay",
+                get(
+                    |q: Query<KeyQuery>, h: HeaderMap, s: State<Arc<Lab>>| async move {
+                        page(&s, &q, &h, "/lab/replay", REPLAY_PAGE)
+                    },
+                ),
+            )
             .route("/lab/api/live", get(live))
             .route("/lab/api/runs", get(runs))
             .route("/lab/api/replay", get(replay))
@@ -80,17 +95,70 @@ fn forbidden() -> Response {
         .into_response()
 }
 
-fn page(lab: &Lab, key: &str, html: &'static str) -> Response {
-    if !key_matches(key, &lab.key) {
+/// The cookie that carries the lab's key after the first visit, so that the key is in no
+/// address after it (addresses end up in histories, logs and screenshots).
+const COOKIE: &str = "tutelage_lab";
+
+/// The key a request gives: its `key` parameter, or else the lab's cookie.
+fn given(q: &KeyQuery, headers: &HeaderMap) -> String {
+    if !q.key.is_empty() {
+        return q.key.clone();
+    }
+    headers
+        .get_all(axum::http::header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .find_map(|c| {
+            c.trim()
+                .strip_prefix(COOKIE)?
+                .strip_prefix('=')
+                .map(str::to_owned)
+        })
+        .unwrap_or_default()
+}
+
+/// A page of the view. Reached with the key in its address (the one `tutelage study` printed),
+/// it sets the key as a cookie (sent back to `/lab` only, never readable by the page's scripts)
+/// and sends the browser to the same address without the key.
+fn page(lab: &Lab, q: &KeyQuery, headers: &HeaderMap, path: &str, html: &'static str) -> Response {
+    if !key_matches(&given(q, headers), &lab.key) {
         return forbidden();
     }
-    Html(html).into_response()
+    if q.key.is_empty() {
+        return Html(html).into_response();
+    }
+    let to = match &q.run {
+        Some(run) => format!("{path}?run={}", url_escape(run)),
+        None => path.to_owned(),
+    };
+    (
+        StatusCode::SEE_OTHER,
+        [
+            (axum::http::header::LOCATION, to),
+            (
+                axum::http::header::SET_COOKIE,
+                format!("{COOKIE}={}; Path=/lab; HttpOnly; SameSite=Strict", lab.key),
+            ),
+        ],
+    )
+        .into_response()
+}
+
+/// A run id in an address (run ids are `A-Z a-z 0-9 _ . -`; anything else is escaped).
+fn url_escape(s: &str) -> String {
+    s.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'_' | b'.' | b'-' => (b as char).to_string(),
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
 }
 
 /// The study's live sessions: condition, where the participant is, progress, the last
 /// feedback and the page's connection.
-async fn live(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>) -> Response {
-    if !key_matches(&q.key, &lab.key) {
+async fn live(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>, h: HeaderMap) -> Response {
+    if !key_matches(&given(&q, &h), &lab.key) {
         return forbidden();
     }
     let Some(g) = &lab.live else {
@@ -99,8 +167,8 @@ async fn live(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>) -> Respons
     Json(g.live_sessions()).into_response()
 }
 
-async fn runs(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>) -> Response {
-    if !key_matches(&q.key, &lab.key) {
+async fn runs(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>, h: HeaderMap) -> Response {
+    if !key_matches(&given(&q, &h), &lab.key) {
         return forbidden();
     }
     match recorded_runs(&lab).await {
@@ -145,8 +213,8 @@ async fn recorded_runs(lab: &Lab) -> Result<Value, String> {
     ))
 }
 
-async fn replay(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>) -> Response {
-    if !key_matches(&q.key, &lab.key) {
+async fn replay(State(lab): State<Arc<Lab>>, Query(q): Query<KeyQuery>, h: HeaderMap) -> Response {
+    if !key_matches(&given(&q, &h), &lab.key) {
         return forbidden();
     }
     let Some(run) = q.run else {
@@ -271,9 +339,13 @@ pub async fn serve_alone(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let app = super::safe_headers(lab.router().route("/kitchen.js", get(super::kitchen_js)));
-    axum::serve(listener, app)
-        .with_graceful_shutdown(shutdown)
-        .await
+    super::listen::serve(
+        listener,
+        app,
+        super::listen::Limits::from_descriptors(),
+        shutdown,
+    )
+    .await
 }
 
 #[cfg(test)]

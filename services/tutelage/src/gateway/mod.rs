@@ -21,7 +21,9 @@
 
 pub mod flow;
 pub mod lab;
+pub mod listen;
 pub mod view;
+pub use listen::{bind, PageListener, IDLE};
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Form, Query, State};
@@ -158,7 +160,13 @@ pub struct Gateway {
     abandon_after: Option<Duration>,
     /// New participants: at most [`JOIN_RATE`] a second, in bursts of [`JOIN_BURST`].
     joins: Mutex<view::Bucket>,
+    /// The WebSockets open on each participant's token (at most [`MAX_SOCKETS`]).
+    sockets: Arc<Mutex<HashMap<String, usize>>>,
 }
+
+/// The most WebSockets open on one participant's token: a page and a reload or two; 1,000 on one
+/// token were accepted and kept 129 KB each.
+pub const MAX_SOCKETS: usize = 4;
 
 /// How many participants may join a second, and at once: a lab's participants arrive minutes
 /// apart; a script that opens runs in a loop is refused.
@@ -217,6 +225,7 @@ impl Gateway {
             study: study.map(Mutex::new),
             abandon_after,
             joins: Mutex::new(view::Bucket::new(JOIN_RATE, JOIN_BURST)),
+            sockets: Arc::default(),
         })
     }
 
@@ -913,7 +922,7 @@ impl Gateway {
             }
         };
         self.bus
-            .put(&keys::run(&f.run, Topic::Feedback), &f)
+            .put(&keys::run(&f.run, Topic::Person), &f)
             .map_err(|e| (StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
         view.lock().unwrap().count_sent(f);
         Ok(())
@@ -941,10 +950,13 @@ impl Gateway {
             }
         }
         while let Some(raw) = rx.recv().await {
-            let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
+            let Some(key) = keys::parse_run_key(&raw.key) else {
                 continue;
             };
-            let Ok(run) = RunId::new(run) else { continue };
+            let topic = key.topic;
+            let Ok(run) = RunId::new(key.run) else {
+                continue;
+            };
             let Some(view) = self.view_of(&run) else {
                 continue;
             };
@@ -1262,10 +1274,45 @@ async fn ws(
     upgrade: WebSocketUpgrade,
 ) -> Response {
     match g.view(&q.token) {
-        Some(view) => upgrade
-            .max_message_size(4096)
-            .on_upgrade(move |socket| push(g, q.token, view, socket)),
+        Some(view) => {
+            let Some(held) = SocketHeld::take(&g.sockets, &q.token) else {
+                return listen::too_many("this page is already open in several windows: close one");
+            };
+            upgrade
+                .max_message_size(4096)
+                .on_upgrade(move |socket| async move {
+                    push(g, q.token, view, socket).await;
+                    drop(held);
+                })
+        }
         None => (StatusCode::NOT_FOUND, "unknown token").into_response(),
+    }
+}
+
+/// One of a token's open WebSockets, counted while held.
+struct SocketHeld(Arc<Mutex<HashMap<String, usize>>>, String);
+
+impl SocketHeld {
+    fn take(sockets: &Arc<Mutex<HashMap<String, usize>>>, token: &str) -> Option<SocketHeld> {
+        let mut s = sockets.lock().unwrap();
+        let n = s.entry(token.to_owned()).or_default();
+        if *n >= MAX_SOCKETS {
+            return None;
+        }
+        *n += 1;
+        Some(SocketHeld(sockets.clone(), token.to_owned()))
+    }
+}
+
+impl Drop for SocketHeld {
+    fn drop(&mut self) {
+        let mut s = self.0.lock().unwrap();
+        if let Some(n) = s.get_mut(&self.1) {
+            *n -= 1;
+            if *n == 0 {
+                s.remove(&self.1);
+            }
+        }
     }
 }
 
@@ -1309,48 +1356,6 @@ async fn push(g: Arc<Gateway>, token: String, view: Arc<Mutex<RunView>>, mut soc
     }
 }
 
-/// How long a connection to the pages may send nothing before it is closed: an open page sends
-/// something every second (its heartbeat), so only a half-open connection, or one that trickles
-/// a request to hold a socket, waits this long.
-pub const IDLE: Duration = Duration::from_secs(30);
-
-/// The pages' listener: every connection it accepts is closed once a read has waited [`IDLE`].
-pub struct PageListener(tokio::net::TcpListener);
-
-impl axum::serve::Listener for PageListener {
-    type Io = std::pin::Pin<Box<tokio_io_timeout::TimeoutStream<tokio::net::TcpStream>>>;
-    type Addr = std::net::SocketAddr;
-
-    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
-        loop {
-            match self.0.accept().await {
-                Ok((stream, addr)) => {
-                    let mut io = tokio_io_timeout::TimeoutStream::new(stream);
-                    io.set_read_timeout(Some(IDLE));
-                    return (Box::pin(io), addr);
-                }
-                // Out of descriptors, or a connection reset before it was taken: wait a moment.
-                Err(e) => {
-                    tracing::warn!(error = %e, "accepting a connection to the pages");
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                }
-            }
-        }
-    }
-
-    fn local_addr(&self) -> std::io::Result<Self::Addr> {
-        self.0.local_addr()
-    }
-}
-
-/// Binds the page's address, so that whoever is told it is open can connect at once.
-pub async fn bind(listen: &str) -> Result<PageListener, GatewayError> {
-    tokio::net::TcpListener::bind(listen)
-        .await
-        .map(PageListener)
-        .map_err(|e| GatewayError::Listen(listen.into(), e))
-}
-
 /// What every page and answer of the gateway says about itself: no `Referer` sent on from it
 /// (the lab's key travels in its addresses), never shown inside another site's frame, its
 /// types not guessed, and scripts, styles, images and connections only from the gateway itself.
@@ -1390,7 +1395,8 @@ pub async fn serve(
     lab: Option<Arc<lab::Lab>>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), GatewayError> {
-    let listen = axum::serve::Listener::local_addr(&listener)
+    let listen = listener
+        .local_addr()
         .map(|a| a.to_string())
         .unwrap_or_default();
     tracing::info!(%listen, "teaching page served");
@@ -1402,8 +1408,32 @@ pub async fn serve(
         app = app.merge(lab.router());
     }
     let app = safe_headers(app);
-    axum::serve(listener, app)
-        .with_graceful_shutdown(shutdown)
+    listen::serve(listener, app, listen::Limits::from_descriptors(), shutdown)
         .await
         .map_err(|e| GatewayError::Listen(listen, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_token_gets_at_most_its_share_of_websockets_and_a_closed_one_makes_room() {
+        let sockets: Arc<Mutex<HashMap<String, usize>>> = Arc::default();
+        let held: Vec<SocketHeld> = (0..MAX_SOCKETS)
+            .map(|_| SocketHeld::take(&sockets, "tok").expect("within the share"))
+            .collect();
+        assert!(SocketHeld::take(&sockets, "tok").is_none(), "one too many");
+        assert!(
+            SocketHeld::take(&sockets, "other").is_some(),
+            "another token's own"
+        );
+        drop(held);
+        assert!(SocketHeld::take(&sockets, "tok").is_some());
+        assert_eq!(
+            sockets.lock().unwrap().len(),
+            0,
+            "nothing kept of closed sockets"
+        );
+    }
 }

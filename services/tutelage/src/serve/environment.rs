@@ -26,7 +26,7 @@ struct State {
     live: HashMap<RunId, EnvironmentCore>,
     /// Services ready for an attempt this instance has not seen start yet (a `Ready` normally
     /// precedes its `Start` by microseconds), at most [`MAX_EARLY`] runs, the oldest dropped.
-    early: HashMap<RunId, (u32, HashSet<Service>)>,
+    early: HashMap<RunId, (u32, HashSet<(Service, String)>)>,
     early_order: std::collections::VecDeque<RunId>,
     runs: Runs,
 }
@@ -73,8 +73,8 @@ pub async fn run(
                 }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
-                    let (spec, attempt) = match st.runs.take_control(&bus, &raw, Service::Environment) {
-                        ControlEvent::Begin(spec, a) => (spec, a.attempt),
+                    let (spec, attempt, assignment) = match st.runs.take_control(&bus, &raw, Service::Environment) {
+                        ControlEvent::Begin(spec, a) => (spec, a.attempt, a),
                         ControlEvent::Abort(run) => {
                             st.live.remove(&run);
                             st.early.remove(&run);
@@ -87,9 +87,11 @@ pub async fn run(
                     match EnvironmentCore::new(&spec) {
                         Ok(mut core) => {
                             info!(run = %spec.run, "run started");
-                            bus.follow(&spec.run, &[Topic::Decision])?;
+                            bus.follow(&spec.run, &[(Topic::Decision, &assignment.learner)])?;
                             let early = st.early.remove(&spec.run).filter(|(a, _)| *a == attempt);
-                            for s in early.map(|(_, s)| s).unwrap_or_default() {
+                            // Only the `Ready`s of the instances the assignment names.
+                            let said = early.map(|(_, s)| s).unwrap_or_default();
+                            for (s, _) in said.into_iter().filter(|(s, i)| assignment.instance_of(*s) == i) {
                                 if let Some(first) = core.handle_ready(s) {
                                     bus.publish(first)?;
                                 }
@@ -122,12 +124,19 @@ pub async fn run(
                                 *e = (r.attempt, HashSet::new());
                             }
                             if e.0 == r.attempt {
-                                e.1.insert(r.service);
+                                e.1.insert((r.service, r.instance.clone()));
                             }
                             continue;
                         }
                         _ => continue,
                     };
+                    // Only from the instance the run's assignment names for that service.
+                    if let Some(a) = runs.assignment(&r.run) {
+                        if a.instance_of(r.service) != r.instance {
+                            bus.reject(&raw.key, &super::not_assigned(&raw.key, a));
+                            continue;
+                        }
+                    }
                     if let Some(first) = l.handle_ready(r.service) {
                         bus.publish(first)?;
                     }

@@ -46,7 +46,7 @@ pub async fn run(
         let (_c, mut control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
         let (_cc, mut condition_control) = bus.subscribe(&keys::all_condition_control()).await?;
         let mut steps = Vec::new();
-        for topic in [Topic::Obs, Topic::Feedback] {
+        for topic in [Topic::Obs, Topic::Feedback, Topic::Person] {
             let (b, st, timers) = (bus.clone(), state.clone(), timers.clone());
             steps.push(
                 bus.subscribe_with(&keys::all_runs(topic), move |raw| {
@@ -95,7 +95,11 @@ pub async fn run(
                     match runs.take_control(&bus, &raw, Service::Learner) {
                         ControlEvent::Begin(spec, assignment) => match LearnerSession::resume(&spec, assignment.resume.as_deref()) {
                             Ok(session) => {
-                                bus.follow(&spec.run, &[Topic::Obs, Topic::Feedback])?;
+                                bus.follow(&spec.run, &[
+                                    (Topic::Obs, &assignment.environment),
+                                    (Topic::Feedback, &assignment.teacher),
+                                    (Topic::Person, ""),
+                                ])?;
                                 live.insert(spec.run.clone(), Live {
                                     session,
                                     experiment: spec.experiment.clone(),

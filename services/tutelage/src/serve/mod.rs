@@ -33,6 +33,9 @@ pub struct Runs {
     finished: HashSet<RunId>,
     /// The attempt of each run this instance plays or played.
     attempts: HashMap<RunId, u32>,
+    /// Who plays each run this instance plays (the `Start`'s assignment, without its resume):
+    /// a message of the run is taken only from the instance named for what it carries.
+    assigned: HashMap<RunId, Assignment>,
     /// Every run heard of, oldest first: beyond [`MAX_RUNS_KNOWN`] the oldest is forgotten, so
     /// that a flood of `Start`s (for instances that do not exist, say) costs bounded memory.
     order: std::collections::VecDeque<RunId>,
@@ -71,20 +74,7 @@ impl Runs {
         service: Service,
         instance: &str,
     ) -> Started {
-        let who: &str = match service {
-            Service::Environment => &assignment.environment,
-            Service::Learner => &assignment.learner,
-            Service::Teacher => &assignment.teacher,
-            Service::Recorder => &assignment.recorder,
-            // A worker plays the three; a run split among services is not a worker's.
-            Service::Worker
-                if assignment.learner == assignment.environment
-                    && assignment.teacher == assignment.environment =>
-            {
-                &assignment.environment
-            }
-            Service::Worker => "",
-        };
+        let who = assignment.instance_of(service);
         self.remember(run);
         let known = self.attempts.get(run).copied();
         if known.is_some_and(|a| a > assignment.attempt) {
@@ -97,11 +87,19 @@ impl Runs {
         if who == instance {
             self.others.remove(run);
             self.attempts.insert(run.clone(), assignment.attempt);
+            self.assigned.insert(
+                run.clone(),
+                Assignment {
+                    resume: None,
+                    ..assignment.clone()
+                },
+            );
             Started::Begin
         } else {
             // An attempt played elsewhere: whatever this instance had of the run is over.
             self.others.insert(run.clone());
             self.attempts.remove(run);
+            self.assigned.remove(run);
             Started::NotMine
         }
     }
@@ -120,6 +118,7 @@ impl Runs {
             self.others.remove(&old);
             self.finished.remove(&old);
             self.attempts.remove(&old);
+            self.assigned.remove(&old);
         }
     }
 
@@ -140,6 +139,11 @@ impl Runs {
         self.attempts.get(run).copied()
     }
 
+    /// Who plays `run`, for a run this instance plays.
+    pub fn assignment(&self, run: &RunId) -> Option<&Assignment> {
+        self.assigned.get(run)
+    }
+
     /// Whether another instance plays this run.
     pub fn is_other(&self, run: &RunId) -> bool {
         self.others.contains(run)
@@ -150,10 +154,18 @@ impl Runs {
     }
 
     /// Whether a message about `run` is for this instance (it is among `live`, the runs it
-    /// plays); a message for a run nobody started is rejected (counted and logged) on the way.
+    /// plays) and came from the instance the run's assignment names for it; a message for a
+    /// run nobody started, or from another instance, is rejected (counted and logged) on the
+    /// way.
     pub fn admit<V>(&self, bus: &Bus, key: &str, run: &RunId, live: &HashMap<RunId, V>) -> bool {
         match self.whose(run, live.contains_key(run)) {
-            Whose::Mine => true,
+            Whose::Mine => match (self.assigned.get(run), keys::parse_run_key(key)) {
+                (Some(a), Some(k)) if !k.from_assigned(a) => {
+                    bus.reject(key, &not_assigned(key, a));
+                    false
+                }
+                _ => true,
+            },
             Whose::NotMine => false,
             Whose::Unknown => {
                 bus.reject(key, &unknown(run));
@@ -170,6 +182,17 @@ impl Runs {
         } else {
             Whose::Unknown
         }
+    }
+}
+
+/// The refusal of a message from an instance the run's assignment does not name.
+pub fn not_assigned(key: &str, a: &Assignment) -> Invalid {
+    Invalid::NotAssigned {
+        key: key.to_owned(),
+        assigned: format!(
+            "environment {}, learner {}, teacher {}, recorder {}",
+            a.environment, a.learner, a.teacher, a.recorder
+        ),
     }
 }
 
@@ -193,7 +216,7 @@ pub fn say_ready(
         service,
         instance: bus.instance.clone(),
     };
-    let key = keys::run_from(run, Topic::Ready, service);
+    let key = keys::run_from(run, Topic::Ready, service, &bus.instance);
     bus.put(&key, &ready)?;
     let bus = bus.clone();
     let again = tokio::spawn(async move {

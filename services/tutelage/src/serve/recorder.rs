@@ -185,7 +185,7 @@ async fn announce(
                 }
                 _ => {}
             }
-            bus.put(&keys::run(&s.run, Topic::Status), &s)?;
+            bus.put(&keys::run_by(&s.run, Topic::Status, &bus.instance), &s)?;
             let _ = committed.send(s.run);
         }
     }
@@ -357,9 +357,8 @@ pub async fn run(
                         .ok_or(Invalid::Empty)
                         .and_then(|p| codec::decode::<ParticipantRecord>(&p.to_bytes()))
                         .and_then(|rec| {
-                            let key = q.key_expr().as_str();
-                            let run = key.rsplit('/').next().unwrap_or_default();
-                            tutelage_schemas::validate::on_key(run, None, rec)
+                            let run = keys::parse_participant_query(q.key_expr().as_str());
+                            tutelage_schemas::validate::of_run(run.unwrap_or_default(), rec)
                         });
                     match decoded {
                         Ok(record) => {
@@ -457,8 +456,8 @@ impl Recorder {
         let runs: Vec<&str> = taken
             .iter()
             .filter_map(|raw| keys::parse_run_key(&raw.key))
-            .filter(|(_, topic)| *topic == Topic::Control)
-            .map(|(run, _)| run)
+            .filter(|k| k.topic == Topic::Control)
+            .map(|k| k.run)
             .collect();
         if runs.is_empty() {
             return;
@@ -503,10 +502,11 @@ impl Recorder {
     /// message becomes a `Rejected` row). A `Start` for this instance is answered with `Ready`.
     async fn take(&mut self, raw: &Raw, rows: &mut Vec<Row>) -> Result<(), BusError> {
         let bus = &self.bus;
-        let Some((run, topic)) = keys::parse_run_key(&raw.key) else {
+        let Some(key) = keys::parse_run_key(&raw.key) else {
             return Ok(());
         };
-        let Ok(run) = RunId::new(run) else {
+        let topic = key.topic;
+        let Ok(run) = RunId::new(key.run) else {
             return Ok(());
         };
         let now = raw.received_us;
@@ -565,6 +565,17 @@ impl Recorder {
             }
             return Ok(());
         }
+        // Who said it: a log only from the instances the run's assignment names (the router
+        // keeps each key to its instance's user), so a batch from anyone else is refused and
+        // its refusal recorded.
+        if let Some(a) = self.runs.assignment(&run) {
+            if !key.from_assigned(a) {
+                let why = super::not_assigned(&raw.key, a);
+                bus.reject(&raw.key, &why);
+                self.refused(raw, &why.to_string(), rows);
+                return Ok(());
+            }
+        }
         match topic {
             Topic::Log => {
                 let batch = match bus.try_decode::<LogBatch>(raw) {
@@ -591,7 +602,7 @@ impl Recorder {
                     self.core.log_ended(&run, batch.service, published);
                 }
             }
-            Topic::Feedback => match bus.try_decode_feedback(raw) {
+            Topic::Person => match bus.try_decode_feedback(raw) {
                 Ok(f) => rows.extend(self.core.feedback(&f, now)),
                 Err(why) => self.refused(raw, &why.to_string(), rows),
             },
@@ -634,8 +645,10 @@ impl Recorder {
                     info!(run = %spec.run, recorded_attempt, state = status.state.as_str(), "already recorded: not recorded again");
                     self.runs.finish(&spec.run);
                     self.core.recorded(status.clone());
-                    self.bus
-                        .put(&keys::run(&spec.run, Topic::Status), &status)?;
+                    self.bus.put(
+                        &keys::run_by(&spec.run, Topic::Status, &self.bus.instance),
+                        &status,
+                    )?;
                     return Ok(());
                 }
             }
@@ -646,7 +659,7 @@ impl Recorder {
                 rows.extend(started);
                 // A person's feedback comes straight from the page, not in a log.
                 if spec.taught_by_a_person() {
-                    let key = keys::run(&spec.run, Topic::Feedback);
+                    let key = keys::run(&spec.run, Topic::Person);
                     let sub = bus.subscribe_into(&key, self.inbound.clone()).await?;
                     self.people.insert(spec.run.clone(), sub);
                     // A session carried on: every message the person sent is in its resume,
@@ -680,7 +693,10 @@ impl Recorder {
                 let status = self.core.status(&spec.run);
                 if matches!(status.state, RunState::Refused { .. }) {
                     self.runs.finish(&spec.run);
-                    bus.put(&keys::run(&spec.run, Topic::Status), &status)?;
+                    bus.put(
+                        &keys::run_by(&spec.run, Topic::Status, &bus.instance),
+                        &status,
+                    )?;
                 }
             }
         }

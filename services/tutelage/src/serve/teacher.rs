@@ -75,7 +75,7 @@ pub async fn run(
                     };
                     match TeacherCore::new(&spec) {
                         Ok(core) => {
-                            bus.follow(&spec.run, &[Topic::Obs])?;
+                            bus.follow(&spec.run, &[(Topic::Obs, &assignment.environment)])?;
                             st.live.insert(spec.run.clone(), (core, spec.protocol.pacing));
                             super::say_ready(&bus, &spec.run, assignment.attempt, Service::Teacher)?;
                         }

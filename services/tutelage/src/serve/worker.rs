@@ -81,10 +81,18 @@ pub async fn run(
                 Some(raw) = ready.recv() => {
                     let Some(r) = bus.decode::<Ready>(&raw) else { continue };
                     if r.service == Service::Recorder {
+                        let mut st = state.lock().await;
+                        if let Some(a) = st.runs.assignment(&r.run) {
+                            if a.recorder != r.instance {
+                                bus.reject(&raw.key, &super::not_assigned(&raw.key, a));
+                                continue;
+                            }
+                        }
                         // Kept even before this worker has the run's `Start` (the recorder may
                         // have taken it first), within a bound; a recorder says it again a
                         // few times, so one forgotten comes back.
-                        state.lock().await.note_recorded(r.run, r.attempt);
+                        st.note_recorded(r.run, r.attempt);
+                        drop(st);
                         recorder_ready.notify_waiters();
                     }
                 }
