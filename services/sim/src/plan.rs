@@ -29,6 +29,9 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             reason: "a human teacher needs real-time pacing: set [session] wait_ms".into(),
         });
     }
+    // The credit rule, here rather than in the learner: a misspelt rule used to be planned,
+    // then refused by the learner of every run, each of which stalled and was played again.
+    tutelage_learner::make_credit(&e.protocol.credit).map_err(at(e.lines.credit))?;
     let teachers = if e.teacher_model == HUMAN {
         if let Some(name) = e.population.keys().next() {
             return Err(ExperimentError {
@@ -98,4 +101,24 @@ pub fn load(text: &str) -> Result<(Experiment, Vec<RunSpec>), ExperimentError> {
     let e = Experiment::parse(text)?;
     let runs = plan(&e)?;
     Ok((e, runs))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_misspelt_credit_rule_is_refused_with_its_line() {
+        let text = super::TABLE1.replacen("[session]", "[session]\ncredit = \"delay-windw\"", 1);
+        let line = text
+            .lines()
+            .position(|l| l.contains("delay-windw"))
+            .unwrap()
+            + 1;
+        let err = super::load(&text).unwrap_err();
+        assert_eq!(err.line, line, "{err:?}");
+        assert!(
+            err.reason.contains("delay-windw") && err.reason.contains("delay-window"),
+            "{err:?}"
+        );
+        assert!(super::load(super::TABLE1).is_ok());
+    }
 }
