@@ -26,7 +26,8 @@ fn long_experiment(name: &str) -> String {
 /// experiment finishes with every run `complete`, and the steps and feedback tables equal the
 /// in-memory runner's for the same file. The environment's experiment is a Gymnasium task (a
 /// slippery FrozenLake, stepped by Python in the killed process): its runs played again from
-/// their seeds slip as they did. A killed environment, learner or teacher ends its
+/// their seeds slip as they did; the learner's is a learner written in Python
+/// (`deploy/python/qlearner.py`), which chooses again as it did. A killed environment, learner or teacher ends its
 /// runs' attempts as `aborted` (in `attempts`) and they are played again as attempt 2; a killed
 /// recorder is not a reason to play again: its runs are handed to the new recorder, which gets
 /// what it lacks from the services' kept logs. The database passes `PRAGMA integrity_check`.
@@ -49,6 +50,20 @@ async fn a_service_killed_mid_experiment_is_replaced_and_every_run_is_recorded_a
                 "[environment]\nname = \"gymnasium\"\nparams = { id = \"FrozenLake-v1\", actions = \"left, down, right, up\", undo = \"left:right, up:down\" }",
             );
             assert!(text.contains("FrozenLake"));
+        }
+        if service == "learner" {
+            // A learner written in Python, its runs played again from their seeds.
+            let class = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../deploy/python/qlearner.py")
+                .canonicalize()
+                .unwrap();
+            text = text.replace(
+                "[teacher]",
+                &format!(
+                    "[learner]\nname = \"python\"\nparams = {{ class = \"{}:QLearner\" }}\n\n[teacher]",
+                    class.display()
+                ),
+            );
         }
         let file = write(&dir, &format!("{name}.toml"), &text);
         let decisions = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));

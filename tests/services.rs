@@ -219,7 +219,45 @@ async fn bad_messages_are_counted_and_change_nothing() {
 /// value function had been reset.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_strategy_swapped_mid_run_is_recorded_and_keeps_q() {
-    let dir = scratch("hot-swap");
+    swapped_mid_run("hot-swap", "").await;
+}
+
+/// A learner written in Python (`deploy/python/qlearner.py`, NumPy) learns the kitchen from the
+/// native simulated teachers across the four services, is switched from symmetric to UNDO
+/// while it plays, and is recorded exactly as the native one is: the switch in
+/// `strategy_changes`, UNDO choices after it, each session equal to the in-memory one swapped
+/// at the same step. It learns: every session reaches the goal in training.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_python_learner_learns_the_kitchen_and_is_swapped_mid_run() {
+    tutelage_python::register();
+    let class = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../deploy/python/qlearner.py")
+        .canonicalize()
+        .unwrap();
+    let learner = format!(
+        "[learner]\nname = \"python\"\nparams = {{ class = \"{}:QLearner\", alpha = 0.3, gamma = 0.75, temperature = 0.1 }}\n",
+        class.display()
+    );
+    let db = swapped_mid_run("python-swap", &learner).await;
+    let mut conn = open_db(&db).await;
+    let (runs, goals): (i64, i64) = sqlx::query_as(
+        "SELECT COUNT(*), SUM(EXISTS (SELECT 1 FROM steps s WHERE s.run_id = r.run_id \
+         AND s.phase = 'training' AND s.outcome = 'goal')) FROM runs r WHERE r.status = 'complete'",
+    )
+    .fetch_one(&mut conn)
+    .await
+    .unwrap();
+    assert_eq!(
+        (runs, goals),
+        (24, 24),
+        "sessions, and those that reached the goal"
+    );
+}
+
+/// The hot-swap test for the learner `learner` (an experiment file's `[learner]` table, or
+/// nothing for the default): returns the database.
+async fn swapped_mid_run(name: &str, learner: &str) -> std::path::PathBuf {
+    let dir = scratch(name);
     let text = r#"name = "swap"
 seed = 5
 teachers = 24
@@ -238,8 +276,9 @@ max_test_actions = 50
 [[condition]]
 name = "flip"
 strategy = "symmetric"
-"#;
-    let file = write(&dir, "swap.toml", text);
+"#
+    .replace("[teacher]", &format!("{learner}[teacher]"));
+    let file = write(&dir, "swap.toml", &text);
     let db = dir.join("swap.db");
     let (mut up, hub) = start_up(&db);
     let mut exp = experiment_at(&file, &hub, &["--window", "4"]);
@@ -261,7 +300,7 @@ strategy = "symmetric"
     let ok = exp.wait(Duration::from_secs(180)).success();
     assert!(ok, "{}\n{}", exp.log(), up.log());
     // A change for a run that is over, or that nobody started, is refused: nothing is sent.
-    let (_, runs) = plan::load(text).unwrap();
+    let (_, runs) = plan::load(&text).unwrap();
     for (run, why) in [
         (runs[0].run.as_str(), "it is over and recorded"),
         ("swap.undo.t999.r0", "no recorder on the bus knows it"),
@@ -319,6 +358,7 @@ strategy = "symmetric"
         );
     }
     assert!(undos_after > 0, "no switched run ever chose UNDO");
+    db
 }
 
 /// A second learner joining the bus takes a share of the runs, and the record is the same.
@@ -1276,7 +1316,12 @@ fn every_shipped_experiment_file_is_accepted() {
     for entry in std::fs::read_dir(dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
-            let text = std::fs::read_to_string(&path).unwrap();
+            // Paths in a file are the working directory's, which is the repository's root
+            // for the commands the docs give, and this package's folder for its tests.
+            let text = std::fs::read_to_string(&path).unwrap().replace(
+                "\"deploy/",
+                &format!("\"{}/../../deploy/", env!("CARGO_MANIFEST_DIR")),
+            );
             // A calibration file is `tutelage calibrate`'s, not an experiment.
             if text.contains("[[candidate]]") {
                 continue;
@@ -1389,14 +1434,49 @@ async fn a_python_environment_that_raises_aborts_its_run_with_the_reason_and_the
         "[environment]\nname = \"kitchen\"",
         "[environment]\nname = \"gymnasium\"\nparams = { id = \"collapsing:Collapsing-v0\", length = 8, actions = \"back, forward\", undo = \"back:forward\" }",
     );
-    let file = write(&dir, "raising.toml", &text);
+    raising_plugin_aborts_its_runs(&dir, &text, "ValueError: the floor gave way at step 17").await;
+}
+
+/// A Python learner that raises when asked for step 17 of some runs
+/// (`tests/data/fragile_learner.py`): as for an environment, each such run ends `aborted` with
+/// the exception's last line after three attempts, the others are `complete` and equal to the
+/// in-memory record, and `simulate --db` records the same.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_python_learner_that_raises_aborts_its_run_with_the_reason_and_the_rest_complete() {
+    tutelage_python::register();
+    let dir = scratch("raising-learner");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    for from in ["deploy/python/qlearner.py", "tests/data/fragile_learner.py"] {
+        let from = root.join(from);
+        std::fs::copy(&from, dir.join(from.file_name().unwrap())).unwrap();
+    }
+    let class = dir.join("fragile_learner.py");
+    let text = small_experiment("fragile", 4, "").replace(
+        "[teacher]",
+        &format!(
+            "[learner]\nname = \"python\"\nparams = {{ class = \"{}:Fragile\" }}\n\n[teacher]",
+            class.display()
+        ),
+    );
+    raising_plugin_aborts_its_runs(
+        &dir,
+        &text,
+        "RuntimeError: the learner lost its table at step 17",
+    )
+    .await;
+}
+
+/// Plays `text` (whose Python plugin raises in some runs, with a reason ending in `reason`)
+/// across the services in `dir`, then checks the record run by run against the in-memory one.
+async fn raising_plugin_aborts_its_runs(dir: &std::path::Path, text: &str, reason_end: &str) {
+    let file = write(dir, "raising.toml", text);
     let db = dir.join("raising.db");
-    let mut p = experiment_in(&dir, &file, &db);
+    let mut p = experiment_in(dir, &file, &db);
     let status = p.wait(Duration::from_secs(180));
     let log = p.log();
     assert!(!status.success(), "{log}");
-    assert!(log.contains("the floor gave way at step 17"), "{log}");
-    let (_, runs) = plan::load(&text).unwrap();
+    assert!(log.contains(reason_end), "{log}");
+    let (_, runs) = plan::load(text).unwrap();
     let mut conn = open_db(&db).await;
     let (mut failed, mut whole) = (0, 0);
     for spec in &runs {
@@ -1412,10 +1492,7 @@ async fn a_python_environment_that_raises_aborts_its_run_with_the_reason_and_the
                 assert_eq!(state, "aborted", "{}", spec.run);
                 let reason = reason.unwrap_or_default();
                 assert_eq!(reason, why, "{}", spec.run);
-                assert!(
-                    reason.ends_with("ValueError: the floor gave way at step 17"),
-                    "{reason}"
-                );
+                assert!(reason.ends_with(reason_end), "{reason}");
                 let attempts: Vec<String> = sqlx::query_scalar(
                     "SELECT status FROM attempts WHERE run_id = ? ORDER BY attempt",
                 )
@@ -1436,7 +1513,7 @@ async fn a_python_environment_that_raises_aborts_its_run_with_the_reason_and_the
     assert!(failed > 0 && whole > 0, "{failed} failed, {whole} whole");
     // `simulate --db` records the same: the failing runs `aborted` with the same reasons, and
     // it fails too.
-    let (code, mem, err) = simulate_in(&dir, &file);
+    let (code, mem, err) = simulate_in(dir, &file);
     assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("did not end complete"), "{err}");
     let sql = "SELECT run_id, status, reason FROM runs ORDER BY run_id";

@@ -8,8 +8,8 @@
 
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::{
-    ActionId, Command, Credit, Decision, Feedback, ObjectId, Observation, Phase, RunId, RunSpec,
-    SessionStatus, StrategyChanged,
+    ActionId, Command, Credit, Decision, Failed, Feedback, ObjectId, Observation, Phase, RunId,
+    RunSpec, Service, SessionStatus, StrategyChanged,
 };
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -24,6 +24,11 @@ pub enum LearnerError {
         "the {0} learner cannot be replayed: it learns from a dialog, not from actions and rewards"
     )]
     CannotReplay(&'static str),
+    /// The plugin itself failed (a Python learner raised, or answered with something that is
+    /// not a choice): the session cannot go on, and its attempt ends `aborted` with this
+    /// reason ([`Learner::fail`]).
+    #[error("{0}")]
+    Failed(String),
 }
 
 /// A feedback message as the learner received it.
@@ -46,8 +51,8 @@ pub struct Learned {
 /// A learner plugin: a value function or a hypothesis set, and its feedback strategy.
 pub trait Agent: Send {
     /// Learns from an observation (the outcome of the previous action) and the feedback
-    /// received for it.
-    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Learned;
+    /// received for it. Only a plugin that can fail ([`LearnerError::Failed`]) returns an error.
+    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Result<Learned, LearnerError>;
     /// Chooses the next command of a running session, given the teacher's latest guidance.
     /// Ending training is the shell's (the teacher said so); the agent acts or asks.
     fn choose(
@@ -64,12 +69,12 @@ pub trait Agent: Send {
         action: ActionId,
         now_us: u64,
     ) -> Result<(), LearnerError>;
-    /// The active strategy's registry name.
+    /// The active strategy's name (the registry's, or a Python learner's own, interned).
     fn strategy_name(&self) -> &'static str;
     /// The active strategy's name and parameters, with defaults filled in.
     fn strategy_spec(&self) -> PluginSpec;
     /// Builds `spec` as this learner's strategy and makes it the active one.
-    fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), ParamError>;
+    fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError>;
     /// What the agent believes the task is, with its confidence (Leo's best hypothesis).
     fn belief(&self) -> Option<(String, f64)> {
         None
@@ -80,7 +85,7 @@ pub trait Agent: Send {
 /// the plugin's own tests, `dyn Agent` everywhere else).
 pub struct Learner<A: Agent + ?Sized = dyn Agent> {
     run: RunId,
-    learner: String,
+    learner: PluginSpec,
     agent: Box<A>,
     check: StrategyCheck,
     /// A strategy change waiting for the next step boundary (already checked).
@@ -90,10 +95,10 @@ pub struct Learner<A: Agent + ?Sized = dyn Agent> {
     next_step: u64,
 }
 
-/// Whether a learner (by name) understands a strategy: the registry's
-/// `check_strategy` (`registry.rs`), handed to the shell by whoever builds it, so the shell
-/// needs no registry of its own.
-pub type StrategyCheck = fn(&str, &PluginSpec) -> Result<(), ParamError>;
+/// Whether a learner (its name and parameters: a Python learner's class says which strategies
+/// it has) understands a strategy: the registry's `check_strategy` (`registry.rs`), handed to
+/// the shell by whoever builds it, so the shell needs no registry of its own.
+pub type StrategyCheck = fn(&PluginSpec, &PluginSpec) -> Result<(), ParamError>;
 
 impl<A: Agent + ?Sized> Learner<A> {
     /// The shell around an agent already built for `spec`; `check` refuses a strategy change
@@ -101,7 +106,7 @@ impl<A: Agent + ?Sized> Learner<A> {
     pub fn from_agent(spec: &RunSpec, agent: Box<A>, check: StrategyCheck) -> Self {
         Learner {
             run: spec.run.clone(),
-            learner: spec.learner.name.clone(),
+            learner: spec.learner.clone(),
             agent,
             check,
             pending: None,
@@ -121,6 +126,18 @@ impl<A: Agent + ?Sized> Learner<A> {
 
     pub fn strategy_name(&self) -> &'static str {
         self.agent.strategy_name()
+    }
+
+    /// The message that ends the session because the plugin failed (`reason`), numbered after
+    /// the last decision: the recorder ends the attempt `aborted` with it.
+    pub fn fail(&mut self, reason: String) -> Failed {
+        self.seq += 1;
+        Failed {
+            run: self.run.clone(),
+            seq: self.seq,
+            service: Service::Learner,
+            reason,
+        }
     }
 
     /// Queues a strategy change for the next decision. The spec is checked now against this
@@ -148,7 +165,7 @@ impl<A: Agent + ?Sized> Learner<A> {
             });
         }
         self.next_step += 1;
-        let learned = self.agent.learn(obs, feedback);
+        let learned = self.agent.learn(obs, feedback)?;
         if matches!(obs.status, SessionStatus::Finished { .. }) {
             return Ok((None, None));
         }

@@ -105,7 +105,7 @@ impl CoachLearner {
 }
 
 impl Agent for CoachLearner {
-    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Learned {
+    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Result<Learned, LearnerError> {
         let mut credits = Vec::new();
         let mut f = None;
         // The feedback since the latest training action is about it (and, through the trace,
@@ -131,10 +131,10 @@ impl Agent for CoachLearner {
             // A new episode: the trace does not reach across the reset.
             self.trace.clear();
         }
-        Learned {
+        Ok(Learned {
             credited: f,
             credits,
-        }
+        })
     }
 
     fn choose(

@@ -9,7 +9,13 @@
 //! arrived (TAMER: 0.2–0.8 s). Each falls back to the latest action when the one it names is
 //! no longer among the recent ones.
 
+use crate::agent::Inbound;
+use std::collections::VecDeque;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::Credit;
+
+/// How many past training actions a reward can still be credited to.
+pub const HISTORY: usize = 64;
 
 pub trait CreditAssignment: Send {
     fn name(&self) -> &'static str;
@@ -94,6 +100,90 @@ pub fn make_credit(spec: &PluginSpec) -> Result<Box<dyn CreditAssignment>, Param
     };
     r.finish()?;
     Ok(rule)
+}
+
+/// A learner's memory for crediting rewards: its recent training actions and, for each, what
+/// it needs to learn from that action again (`T`: the Q-learner's stored update, a Python
+/// learner's transition). The Q-learner and the Python learner share it; the rule is the run's.
+pub struct Crediting<T> {
+    rule: Box<dyn CreditAssignment>,
+    /// Recent training actions: (step, taken at µs), oldest first.
+    recent: VecDeque<(u64, u64)>,
+    /// What each recent training action led to, by step, oldest first.
+    kept: VecDeque<(u64, T)>,
+}
+
+/// Where each teacher reward of a batch went ([`Crediting::assign`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Assigned<T> {
+    /// The sum of the rewards credited to the latest action, if any was.
+    pub latest: Option<f64>,
+    /// Each reward credited to an older action, with what that action led to, in order.
+    pub older: Vec<(T, f64)>,
+    /// Every reward credited, for the decision's record.
+    pub credits: Vec<Credit>,
+}
+
+impl<T: Copy> Crediting<T> {
+    pub fn new(spec: &PluginSpec) -> Result<Self, ParamError> {
+        Ok(Crediting {
+            rule: make_credit(spec)?,
+            recent: VecDeque::new(),
+            kept: VecDeque::new(),
+        })
+    }
+
+    /// A training action was taken at `step`, at `at_us`.
+    pub fn took(&mut self, step: u64, at_us: u64) {
+        self.recent.push_back((step, at_us));
+        if self.recent.len() > HISTORY {
+            self.recent.pop_front();
+        }
+    }
+
+    /// What training action `step` led to, for a reward about it that comes later.
+    pub fn keep(&mut self, step: u64, t: T) {
+        self.kept.push_back((step, t));
+        if self.kept.len() > HISTORY {
+            self.kept.pop_front();
+        }
+    }
+
+    /// Credits each teacher reward of `feedback` to the step the rule names: to `latest` (the
+    /// action whose outcome this observation is), summed, or to an older action still kept. A
+    /// reward before any action, or about an action no longer kept, is credited to nothing.
+    pub fn assign(&mut self, feedback: &[Inbound], latest: Option<u64>) -> Assigned<T> {
+        let mut out = Assigned {
+            latest: None,
+            older: Vec::new(),
+            credits: Vec::new(),
+        };
+        for f in feedback {
+            let Some(r) = f.feedback.reward else { continue };
+            if self.recent.is_empty() {
+                continue;
+            }
+            let step = self.rule.assign(
+                f.feedback.step,
+                f.received_us,
+                self.recent.make_contiguous(),
+            );
+            if Some(step) == latest {
+                out.latest = Some(out.latest.unwrap_or(0.0) + r);
+            } else if let Some((_, t)) = self.kept.iter().find(|(k, _)| *k == step) {
+                out.older.push((*t, r));
+            } else {
+                continue;
+            }
+            out.credits.push(Credit {
+                source: f.feedback.source,
+                feedback_seq: f.feedback.seq,
+                step,
+                reward: r,
+            });
+        }
+        out
+    }
 }
 
 #[cfg(test)]

@@ -18,8 +18,7 @@ use tutelage_schemas::{
     ActionId, ChosenBy, FeedbackSource, ObjectId, Observation, Phase, StateIndex,
 };
 
-/// How many past actions a reward can still be credited to.
-pub(crate) const HISTORY: usize = 64;
+use crate::credit::HISTORY;
 
 /// A training action as the learner took it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -115,8 +114,8 @@ macro_rules! one_reading {
         fn replace_strategy(
             &mut self,
             spec: &tutelage_schemas::spec::PluginSpec,
-        ) -> Result<(), tutelage_schemas::spec::ParamError> {
-            $crate::feedback_learners::one_strategy(Self::NAME, spec)
+        ) -> Result<(), $crate::agent::LearnerError> {
+            Ok($crate::feedback_learners::one_strategy(Self::NAME, spec)?)
         }
     };
 }

@@ -82,7 +82,7 @@ impl Agent for GoalAgent {
         PluginSpec::named(self.strategy_name())
     }
 
-    fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), ParamError> {
+    fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError> {
         self.refinement = goal_strategy(spec)?;
         Ok(())
     }
@@ -91,7 +91,7 @@ impl Agent for GoalAgent {
         self.learner.best().map(|(h, p)| (describe(&h), p))
     }
 
-    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Learned {
+    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Result<Learned, LearnerError> {
         if obs.phase == Phase::Training
             && feedback
                 .iter()
@@ -121,7 +121,7 @@ impl Agent for GoalAgent {
             self.negative = false;
             self.attempted = None;
         }
-        Learned::default()
+        Ok(Learned::default())
     }
 
     fn take(

@@ -26,10 +26,11 @@ pub mod strategy;
 pub mod tamer;
 
 pub use agent::{Agent, Inbound, Learned, Learner, LearnerError};
-pub use credit::{make_credit, CreditAssignment, CREDIT_RULES};
+pub use credit::{make_credit, Assigned, CreditAssignment, Crediting, CREDIT_RULES};
 pub use qtable::{QParams, QTable, Update};
 pub use registry::{
-    check_learner, check_strategy, check_strategy_for_any, make_agent, strategies_for, LEARNERS,
+    check_learner, check_strategy, check_strategy_for_any, make_agent, register, strategies_for,
+    Registered, LEARNERS,
 };
 pub use session::{LearnerSession, Output, Refused};
 pub use strategy::{make_strategy, Choice, Cycle, FeedbackStrategy, STRATEGIES};

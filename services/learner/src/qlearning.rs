@@ -9,33 +9,24 @@
 //! policy, with no learning. The shell around it ([`crate::Learner`]) does the rest.
 
 use crate::agent::{Agent, Inbound, Learned, LearnerError};
-use crate::credit::{make_credit, CreditAssignment};
+use crate::credit::Crediting;
 use crate::qtable::{QParams, QTable, Update};
 use crate::strategy::{make_strategy, Choice, Cycle, FeedbackStrategy};
-use std::collections::VecDeque;
-use tutelage_schemas::spec::{ParamError, PluginSpec};
-use tutelage_schemas::{
-    ActionId, ChosenBy, Command, Credit, ObjectId, Observation, Phase, RunSpec,
-};
-
-/// How many past actions a late reward can still be credited to.
-const HISTORY: usize = 64;
+use tutelage_schemas::spec::PluginSpec;
+use tutelage_schemas::{ActionId, ChosenBy, Command, ObjectId, Observation, Phase, RunSpec};
 
 pub struct QLearner {
     params: QParams,
     q: QTable,
     strategy: Box<dyn FeedbackStrategy>,
-    credit: Box<dyn CreditAssignment>,
+    /// The run's credit rule, with the recent training actions and their transitions.
+    crediting: Crediting<Update>,
     rng: crate::agent::LearnerRng,
     /// The previous decision's action and its objects, when it was one (until the next
     /// observation is learned).
     last_action: Option<(ActionId, u32)>,
     /// What the latest observation taught, for the choice that follows it.
     cycle: (Option<f64>, Option<(ActionId, u32)>),
-    /// Recent actions: (step, taken at µs), oldest first.
-    recent: VecDeque<(u64, u64)>,
-    /// Transitions of recent training actions, for rewards credited late.
-    transitions: VecDeque<(u64, Update)>,
     /// The actions on offer, or those guidance points at (kept to reuse the allocation).
     ids: Vec<ActionId>,
 }
@@ -48,12 +39,10 @@ impl QLearner {
             params: QParams::from_spec(&spec.learner)?,
             q: QTable::default(),
             strategy: make_strategy(&spec.strategy)?,
-            credit: make_credit(&spec.protocol.credit)?,
+            crediting: Crediting::new(&spec.protocol.credit)?,
             rng: crate::agent::LearnerRng::new(spec.seed),
             last_action: None,
             cycle: (None, None),
-            recent: VecDeque::new(),
-            transitions: VecDeque::new(),
             ids: Vec::new(),
         })
     }
@@ -72,49 +61,29 @@ impl Agent for QLearner {
         self.strategy.spec()
     }
 
-    fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), ParamError> {
+    fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError> {
         self.strategy = make_strategy(spec)?;
         Ok(())
     }
 
-    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Learned {
+    fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Result<Learned, LearnerError> {
         for f in feedback {
             self.strategy.on_feedback(&f.feedback);
         }
         let training = obs.transition.filter(|t| t.phase == Phase::Training);
         let latest = training.map(|_| obs.step - 1);
-        let mut credits = Vec::new();
-        let mut teacher: Option<f64> = None;
-        for f in feedback {
-            let Some(r) = f.feedback.reward else { continue };
-            if self.recent.is_empty() {
-                continue;
-            }
-            let step = self.credit.assign(
-                f.feedback.step,
-                f.received_us,
-                self.recent.make_contiguous(),
-            );
-            if Some(step) == latest {
-                teacher = Some(teacher.unwrap_or(0.0) + r);
-            } else if let Some((_, u)) = self.transitions.iter().find(|(k, _)| *k == step) {
-                let u = Update {
-                    reward: r,
-                    teacher_reward: Some(r),
-                    env_reward: None,
-                    ..*u
-                };
-                self.strategy.update(&mut self.q, &u, &self.params);
-            } else {
-                continue;
-            }
-            credits.push(Credit {
-                source: f.feedback.source,
-                feedback_seq: f.feedback.seq,
-                step,
-                reward: r,
-            });
+        let assigned = self.crediting.assign(feedback, latest);
+        // A reward about an older action: an update of its own, on that action's transition.
+        for (u, r) in &assigned.older {
+            let u = Update {
+                reward: *r,
+                teacher_reward: Some(*r),
+                env_reward: None,
+                ..*u
+            };
+            self.strategy.update(&mut self.q, &u, &self.params);
         }
+        let teacher = assigned.latest;
         let mut credited = None;
         if let (Some(t), Some(k)) = (training, latest) {
             let reward = (t.env_reward + teacher.unwrap_or(0.0)).clamp(-1.0, 1.0);
@@ -131,19 +100,21 @@ impl Agent for QLearner {
                 terminal: t.outcome.terminated(),
             };
             self.strategy.update(&mut self.q, &u, &self.params);
-            let stored = Update {
-                reward: 0.0,
-                teacher_reward: None,
-                ..u
-            };
-            self.transitions.push_back((k, stored));
-            if self.transitions.len() > HISTORY {
-                self.transitions.pop_front();
-            }
+            self.crediting.keep(
+                k,
+                Update {
+                    reward: 0.0,
+                    teacher_reward: None,
+                    ..u
+                },
+            );
             credited = Some(reward);
         }
         self.cycle = (credited, self.last_action.take());
-        Learned { credited, credits }
+        Ok(Learned {
+            credited,
+            credits: assigned.credits,
+        })
     }
 
     fn choose(
@@ -239,10 +210,7 @@ impl QLearner {
             .map_or(0, |a| a.objects);
         self.last_action = Some((action, objects));
         if obs.phase == Phase::Training {
-            self.recent.push_back((obs.step, now_us));
-            if self.recent.len() > HISTORY {
-                self.recent.pop_front();
-            }
+            self.crediting.took(obs.step, now_us);
         }
     }
 }

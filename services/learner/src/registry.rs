@@ -2,7 +2,10 @@
 //!
 //! The one place that maps a run's `learner` and `strategy` names to implementations; the
 //! planner and the command line ask it whether a strategy suits a learner, instead of keeping
-//! lists of their own.
+//! lists of their own. The native learners are listed here; a learner whose code lives outside
+//! this crate (a Python learner, which needs an embedded interpreter) is [`register`]ed by the
+//! binary at start, so every caller finds it the same way. Its strategies are its own (a
+//! Python class names them), so its checks take the learner's parameters too.
 
 use crate::agent::{Agent, Learner, LearnerError};
 use crate::coach::{CoachLearner, CoachParams};
@@ -11,8 +14,34 @@ use crate::qlearning::QLearner;
 use crate::sabl::{SablLearner, SablParams};
 use crate::strategy::STRATEGIES;
 use crate::tamer::{Tamer, TamerParams};
+use std::sync::RwLock;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::RunSpec;
+
+/// A learner made outside this crate: how to make it and check it.
+#[derive(Clone, Copy)]
+pub struct Registered {
+    pub name: &'static str,
+    pub make: fn(&RunSpec) -> Result<Box<dyn Agent>, LearnerError>,
+    /// Whether the learner (its name and parameters) can be made.
+    pub check_learner: fn(&PluginSpec) -> Result<(), ParamError>,
+    /// Whether this learner, with these parameters, understands the strategy.
+    pub check_strategy: fn(&PluginSpec, &PluginSpec) -> Result<(), ParamError>,
+}
+
+static REGISTERED: RwLock<Vec<Registered>> = RwLock::new(Vec::new());
+
+/// Adds a learner made outside this crate; registering a name again replaces it.
+pub fn register(learner: Registered) {
+    let mut r = REGISTERED.write().unwrap_or_else(|e| e.into_inner());
+    r.retain(|l| l.name != learner.name);
+    r.push(learner);
+}
+
+fn registered(name: &str) -> Option<Registered> {
+    let r = REGISTERED.read().unwrap_or_else(|e| e.into_inner());
+    r.iter().find(|l| l.name == name).copied()
+}
 
 /// The learner plugins, each with the strategies it understands.
 pub const LEARNERS: &[(&str, &[&str])] = &[
@@ -30,6 +59,13 @@ fn unknown(name: &str) -> ParamError {
         known: LEARNERS
             .iter()
             .map(|(n, _)| *n)
+            .chain(
+                REGISTERED
+                    .read()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .iter()
+                    .map(|l| l.name),
+            )
             .collect::<Vec<_>>()
             .join(", "),
     }
@@ -43,7 +79,10 @@ pub fn make_agent(spec: &RunSpec) -> Result<Box<dyn Agent>, LearnerError> {
         Tamer::NAME => Box::new(Tamer::new(spec)?),
         CoachLearner::NAME => Box::new(CoachLearner::new(spec)?),
         SablLearner::NAME => Box::new(SablLearner::new(spec)?),
-        other => return Err(unknown(other).into()),
+        other => match registered(other) {
+            Some(l) => (l.make)(spec)?,
+            None => return Err(unknown(other).into()),
+        },
     })
 }
 
@@ -61,11 +100,14 @@ pub fn check_learner(learner: &PluginSpec) -> Result<(), ParamError> {
         Tamer::NAME => TamerParams::from_spec(learner).map(drop),
         CoachLearner::NAME => CoachParams::from_spec(learner).map(drop),
         SablLearner::NAME => SablParams::from_spec(learner).map(drop),
-        other => Err(unknown(other)),
+        other => match registered(other) {
+            Some(l) => (l.check_learner)(learner),
+            None => Err(unknown(other)),
+        },
     }
 }
 
-/// The strategies a learner understands.
+/// The strategies a native learner understands (a registered one names its own).
 pub fn strategies_for(learner: &str) -> Result<&'static [&'static str], ParamError> {
     LEARNERS
         .iter()
@@ -75,7 +117,11 @@ pub fn strategies_for(learner: &str) -> Result<&'static [&'static str], ParamErr
 }
 
 /// Whether `strategy` (its name and parameters) is one that `learner` understands.
-pub fn check_strategy(learner: &str, strategy: &PluginSpec) -> Result<(), ParamError> {
+pub fn check_strategy(learner: &PluginSpec, strategy: &PluginSpec) -> Result<(), ParamError> {
+    if let Some(l) = registered(&learner.name) {
+        return (l.check_strategy)(learner, strategy);
+    }
+    let learner = learner.name.as_str();
     let own = strategies_for(learner)?;
     if !own.contains(&strategy.name.as_str()) {
         if let Some((owner, _)) = LEARNERS
@@ -105,7 +151,7 @@ pub fn check_strategy(learner: &str, strategy: &PluginSpec) -> Result<(), ParamE
 pub fn check_strategy_for_any(strategy: &PluginSpec) -> Result<(), ParamError> {
     for (learner, names) in LEARNERS {
         if names.contains(&strategy.name.as_str()) {
-            return check_strategy(learner, strategy);
+            return check_strategy(&PluginSpec::named(learner), strategy);
         }
     }
     let mut known: Vec<&str> = LEARNERS
@@ -127,6 +173,7 @@ mod tests {
 
     #[test]
     fn each_learner_knows_its_own_strategies_and_refuses_the_others() {
+        let check_strategy = |l: &str, s: &PluginSpec| check_strategy(&PluginSpec::named(l), s);
         assert!(check_strategy("q-learning", &PluginSpec::named("undo")).is_ok());
         assert!(check_strategy("q-learning", &PluginSpec::named("mark-wrong")).is_err());
         assert!(check_strategy("goal-hypothesis", &PluginSpec::named("mark-wrong")).is_ok());

@@ -162,10 +162,10 @@ impl SablLearner {
 }
 
 impl Agent for SablLearner {
-    fn learn(&mut self, _obs: &Observation, feedback: &[Inbound]) -> Learned {
+    fn learn(&mut self, _obs: &Observation, feedback: &[Inbound]) -> Result<Learned, LearnerError> {
         // Each training action is told once: by the observation that follows it.
         let Some(t) = self.pending.take() else {
-            return Learned::default();
+            return Ok(Learned::default());
         };
         let mut credits = Vec::new();
         let mut total = None;
@@ -182,10 +182,10 @@ impl Agent for SablLearner {
         if self.params.infer && self.actions_taken % self.params.infer_every == 0 {
             self.infer();
         }
-        Learned {
+        Ok(Learned {
             credited: total,
             credits,
-        }
+        })
     }
 
     fn choose(
@@ -259,8 +259,8 @@ mod tests {
         // Through learn: the observation after the action tells it once (silence here).
         let mut s = fixed(0.1, 0.9);
         s.choose(&o, None, 0).unwrap();
-        s.learn(&obs(1), &[reward(None, 1)]);
-        s.learn(&obs(2), &[]);
+        s.learn(&obs(1), &[reward(None, 1)]).unwrap();
+        s.learn(&obs(2), &[]).unwrap();
         let told: u32 = s.told[&S]
             .values()
             .map(|t| t.plus + t.minus + t.silent)

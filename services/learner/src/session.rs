@@ -15,7 +15,7 @@ use crate::agent::{Inbound, Learner, LearnerError};
 use std::collections::VecDeque;
 use tutelage_schemas::spec::PluginSpec;
 use tutelage_schemas::{
-    Decision, Feedback, FeedbackSource, Observation, Pacing, Phase, Resume, RunSpec,
+    Decision, Failed, Feedback, FeedbackSource, Observation, Pacing, Phase, Resume, RunSpec,
     StrategyChanged,
 };
 
@@ -28,6 +28,9 @@ pub enum Output {
     Finished,
     /// The learner refused an observation (its log line); the session waits.
     Refused(LearnerError),
+    /// The learner's plugin failed ([`LearnerError::Failed`]): the session is over, and this
+    /// message in the run's log says why (the recorder ends the attempt `aborted` with it).
+    Failed(Failed),
 }
 
 /// A message the session turned away (the driver counts and logs it).
@@ -314,6 +317,12 @@ impl LearnerSession {
                             self.out.push_back(Output::Finished);
                         }
                     }
+                }
+                Err(LearnerError::Failed(why)) => {
+                    self.finished = true;
+                    self.observations.clear();
+                    self.feedback.clear();
+                    self.out.push_back(Output::Failed(self.learner.fail(why)));
                 }
                 Err(e) => {
                     self.out.push_back(Output::Refused(e));

@@ -120,7 +120,7 @@ impl Tamer {
 }
 
 impl Agent for Tamer {
-    fn learn(&mut self, _obs: &Observation, feedback: &[Inbound]) -> Learned {
+    fn learn(&mut self, _obs: &Observation, feedback: &[Inbound]) -> Result<Learned, LearnerError> {
         let mut credits = Vec::new();
         let mut total = None;
         let latest = self.recent.latest().map(|t| t.step);
@@ -139,10 +139,10 @@ impl Agent for Tamer {
                 }
             }
         }
-        Learned {
+        Ok(Learned {
             credited: total,
             credits,
-        }
+        })
     }
 
     fn choose(

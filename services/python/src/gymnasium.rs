@@ -22,7 +22,7 @@
 //! limit is truncated; anything else goes on (CliffWalking's cliff, −100 and back to the
 //! start, does not end an episode in Gymnasium and is not a disaster here).
 
-use crate::interpreter::{describe, last_line, with_python};
+use crate::interpreter::{describe, kwargs_dict, last_line, with_python};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyModule, PyTuple};
 use std::collections::HashMap;
@@ -125,18 +125,7 @@ fn make_env<'py>(
     kwargs: &[(String, Param)],
 ) -> PyResult<Bound<'py, PyAny>> {
     let gym = py.import("gymnasium")?;
-    let kw = PyDict::new(py);
-    for (k, v) in kwargs {
-        match v {
-            Param::Number(x) if x.fract() == 0.0 && x.abs() < 9.0e15 => {
-                kw.set_item(k, *x as i64)?
-            }
-            Param::Number(x) => kw.set_item(k, *x)?,
-            Param::Text(t) => kw.set_item(k, t)?,
-            Param::Flag(b) => kw.set_item(k, *b)?,
-        }
-    }
-    gym.call_method("make", (id,), Some(&kw))
+    gym.call_method("make", (id,), Some(&kwargs_dict(py, kwargs)?))
 }
 
 impl GymModel {

@@ -12,8 +12,10 @@
 //! as usual.
 
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 use std::path::PathBuf;
 use std::sync::OnceLock;
+use tutelage_schemas::spec::Param;
 
 /// The virtual environment whose packages the interpreter sees, if one was found.
 pub fn environment() -> Option<PathBuf> {
@@ -92,4 +94,24 @@ pub fn describe(package: &str) -> String {
 pub fn last_line(e: &PyErr) -> String {
     let text = e.to_string();
     text.lines().last().unwrap_or("").trim().to_owned()
+}
+
+/// An experiment file's parameters as Python keyword arguments: a whole number as an `int`
+/// (Gymnasium's sizes and a learner's counts are ints), text as `str`, yes/no as `bool`.
+pub fn kwargs_dict<'py>(
+    py: Python<'py>,
+    params: &[(String, Param)],
+) -> PyResult<Bound<'py, PyDict>> {
+    let kw = PyDict::new(py);
+    for (k, v) in params {
+        match v {
+            Param::Number(x) if x.fract() == 0.0 && x.abs() < 9.0e15 => {
+                kw.set_item(k, *x as i64)?
+            }
+            Param::Number(x) => kw.set_item(k, *x)?,
+            Param::Text(t) => kw.set_item(k, t)?,
+            Param::Flag(b) => kw.set_item(k, *b)?,
+        }
+    }
+    Ok(kw)
 }

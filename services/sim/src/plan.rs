@@ -78,7 +78,7 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
             e.lines.learner
         };
         tutelage_learner::check_learner(&spec.learner).map_err(at(learner_line))?;
-        tutelage_learner::check_strategy(&spec.learner.name, &spec.strategy).map_err(|err| {
+        tutelage_learner::check_strategy(&spec.learner, &spec.strategy).map_err(|err| {
             let line = if matches!(err, ParamError::UnknownPlugin { .. }) {
                 c.strategy_line
             } else {

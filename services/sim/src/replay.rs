@@ -142,7 +142,7 @@ pub fn replay(
             k.checked_sub(1).map(|i| &steps[i]),
             Phase::Training,
         );
-        agent.learn(&obs, &delivered[k]);
+        agent.learn(&obs, &delivered[k])?;
         agent.take(&obs, s.action, s.decided_us)?;
     }
     let last = &steps[n - 1];
@@ -154,7 +154,7 @@ pub fn replay(
     agent.learn(
         &observe(n, after, Some(last), Phase::Training),
         &delivered[n],
-    );
+    )?;
     // The test: the new learner alone, greedy, from the start.
     let (mut state, mut test_actions, mut test_success) =
         (model.initial_state(spec.seed), 0, false);

@@ -273,6 +273,10 @@ impl Session<'_> {
                     self.observation(obs);
                 }
                 Output::Refused(e) => return Err(Failure::Learner(e)),
+                // The learner's plugin failed: recorded as far as it went, then `aborted`.
+                Output::Failed(f) => {
+                    self.publish(Logged::Failed(f));
+                }
                 Output::Finished => {}
             }
         }

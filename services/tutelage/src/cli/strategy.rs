@@ -26,6 +26,10 @@ enum What {
         #[arg(long, requires = "experiment")]
         condition: Option<String>,
         strategy: String,
+        /// The strategy is a Python learner's own (its class names it): sent without the
+        /// native learners' check; the learner checks it, and its log says if it refused.
+        #[arg(long)]
+        python: bool,
         /// A strategy parameter, name=value (repeatable).
         #[arg(long = "param", value_parser = parse_param)]
         params: Vec<(String, f64)>,
@@ -46,6 +50,7 @@ impl Execute for Strategy {
             experiment,
             condition,
             strategy,
+            python,
             params,
             hub,
         } = self.what;
@@ -53,7 +58,11 @@ impl Execute for Strategy {
         for (k, v) in params {
             spec = spec.with(&k, v);
         }
-        tutelage_learner::check_strategy_for_any(&spec).context("the strategy is refused")?;
+        if !python {
+            tutelage_learner::check_strategy_for_any(&spec).context(
+                "the strategy is refused (a Python learner's own strategy: add --python)",
+            )?;
+        }
         let target = match (run, experiment, condition) {
             (Some(r), _, _) => StrategyTarget::Run(RunId::new(r)?),
             (None, Some(experiment), Some(condition)) => StrategyTarget::Condition {
