@@ -1081,6 +1081,18 @@ async fn compare_leaves_out_a_participant_who_did_not_finish_the_flow() {
         curves.contains("undo (n = 3)"),
         "the plot counts the unfinished run"
     );
+    // Each figure in both formats: a PNG at 307 dots to the inch of its 3.5 or 7 inches.
+    for (name, width) in [
+        ("learning_curves", 1075),
+        ("measures", 2150),
+        ("feedback_q1", 2150),
+    ] {
+        let png = std::fs::read(out.join(format!("{name}.png"))).unwrap();
+        assert_eq!(&png[1..4], b"PNG", "{name}.png is not a PNG");
+        let w = u32::from_be_bytes(png[16..20].try_into().unwrap());
+        assert_eq!(w, width, "{name}.png's width");
+        assert!(out.join(format!("{name}.svg")).exists());
+    }
     let out = dir.join("export");
     let (code, _, err) = tutelage_in(
         None,

@@ -1,16 +1,32 @@
-//! `tutelage plot`: the figures of a comparison, as SVG files drawn here (no system libraries).
+//! `tutelage plot`: the figures of a comparison, drawn with `plotters`, each written as SVG (for
+//! the paper: vector, scales without loss) and as PNG (for slides and review systems).
 //!
-//! - `learning_curves.svg`: cumulative failures against training actions, per condition: the
-//!   mean over sessions with a 95% confidence band (a session that has ended keeps its total).
-//! - `measures.svg`: the distribution of each Table I measure per condition (box and points).
-//! - `feedback_q1.svg`: per teacher, the counts of negative and positive rewards in the first
-//!   quarter of training, as the paper's Fig. 3 shows them.
+//! - `learning_curves`: cumulative failures against training actions, per condition: the mean
+//!   over sessions with its 95% confidence band (a session that has ended keeps its total).
+//! - `measures`: each Table I measure per condition, as a Tukey box (quartiles, whiskers to the
+//!   furthest session within 1.5 interquartile ranges, the sessions beyond drawn as points).
+//! - `feedback_q1`: per teacher, the negative and positive rewards in the first quarter of
+//!   training, as the paper's Fig. 3 shows them.
+//!
+//! Publication sizes: a one-column figure is 3.5 in wide, a two-column one 7 in, drawn at 192
+//! pixels to the inch, so that the text prints at 7.5–8.5 pt at that width; the PNG is the same
+//! drawing at 1.6 times (307 dots to the inch). Colours are Okabe and Ito's palette, which people
+//! with the common colour-vision deficiencies tell apart; every range is fitted to the data.
+//! Figures are separated from their data ([`Curves`], [`Measures`], [`Feedback`], read with SQL
+//! from the record's views), so that each is drawn the same on both backends.
+//!
+//! The text is DejaVu Sans, built into the binary (the `dejavu` crate): plotters lays out both
+//! backends with its metrics, so a figure is the same on every machine, whatever fonts it has.
 
 use crate::compare::FOLLOWED_THE_FLOW;
+use plotters::coord::types::RangedCoordf64;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use sqlx::{Row, SqliteConnection};
 use std::collections::BTreeMap;
-use std::fmt::Write;
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
@@ -18,167 +34,338 @@ pub enum PlotError {
     Sql(#[from] sqlx::Error),
     #[error("writing {0}: {1}")]
     Io(PathBuf, std::io::Error),
+    #[error("drawing {0}: {1}")]
+    Draw(String, String),
     #[error("experiment {0} has no complete session")]
     Empty(String),
 }
 
-const COLORS: &[&str] = &[
-    "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b",
+/// Okabe & Ito (2008), "Color Universal Design": blue, vermillion, bluish green, reddish
+/// purple, orange, sky blue, then black.
+const PALETTE: &[RGBColor] = &[
+    RGBColor(0x00, 0x72, 0xB2),
+    RGBColor(0xD5, 0x5E, 0x00),
+    RGBColor(0x00, 0x9E, 0x73),
+    RGBColor(0xCC, 0x79, 0xA7),
+    RGBColor(0xE6, 0x9F, 0x00),
+    RGBColor(0x56, 0xB4, 0xE9),
+    RGBColor(0x00, 0x00, 0x00),
 ];
 
-/// A minimal SVG document.
-struct Svg {
-    w: f64,
-    h: f64,
-    body: String,
+/// Pixels to the inch of the SVG drawing.
+const PX_PER_IN: f64 = 192.0;
+/// How much larger the PNG is drawn than the SVG (192 × 1.6 = 307 dots to the inch).
+const PNG_SCALE: f64 = 1.6;
+const FONT: &str = "sans-serif";
+
+/// A figure's size and drawing, the same on every backend; `s` scales every length.
+trait Figure {
+    /// Width and height, in inches.
+    fn inches(&self) -> (f64, f64);
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>, s: f64)
+        -> Result<(), String>;
 }
 
-impl Svg {
-    fn new(w: f64, h: f64) -> Self {
-        Svg {
-            w,
-            h,
-            body: String::new(),
-        }
+fn err<E: std::fmt::Debug>(e: E) -> String {
+    format!("{e:?}")
+}
+
+fn px(v: f64, s: f64) -> u32 {
+    (v * s).round().max(1.0) as u32
+}
+
+/// A range from 0 (counts are never negative) to a little above `max`.
+fn upto(max: f64) -> std::ops::Range<f64> {
+    0.0..if max > 0.0 { max * 1.05 } else { 1.0 }
+}
+
+/// A chart of numbers against numbers.
+type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A chart over `x` and `y`, each a range, its title and about how many ticks, with its axes
+/// drawn (whole numbers on both: every figure here counts things).
+fn axes<'a, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, Shift>,
+    (x, x_desc, x_ticks): (std::ops::Range<f64>, &str, usize),
+    (y, y_desc, y_ticks): (std::ops::Range<f64>, &str, usize),
+    s: f64,
+) -> Result<Chart<'a, DB>, String> {
+    let mut chart = ChartBuilder::on(root)
+        .margin(px(14.0, s))
+        .x_label_area_size(px(64.0, s))
+        .y_label_area_size(px(78.0, s))
+        .build_cartesian_2d(x, y)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .x_labels(x_ticks)
+        .y_labels(y_ticks)
+        .label_style((FONT, 20.0 * s))
+        .axis_desc_style((FONT, 22.0 * s))
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .y_label_formatter(&|v| format!("{v:.0}"))
+        .draw()
+        .map_err(err)?;
+    Ok(chart)
+}
+
+/// The series' names, in a box at `at`.
+fn legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut Chart<'a, DB>,
+    at: SeriesLabelPosition,
+    s: f64,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .position(at)
+        .margin(px(10.0, s))
+        .legend_area_size(px(36.0, s))
+        .label_font((FONT, 20.0 * s))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.4))
+        .draw()
+        .map_err(err)
+}
+
+/// The measured curves: per condition, its number of sessions and the mean of cumulative
+/// failures at each x with its 95% half-width.
+pub struct Curves {
+    pub curves: Vec<(String, usize, Vec<(f64, f64, f64)>)>,
+    /// The most training actions of any session: the x axis ends there.
+    pub max_actions: f64,
+}
+
+impl Figure for Curves {
+    fn inches(&self) -> (f64, f64) {
+        (3.5, 2.6)
     }
-    fn text(&mut self, x: f64, y: f64, size: f64, anchor: &str, s: &str) {
-        let s = s.replace('&', "&amp;").replace('<', "&lt;");
-        let _ = writeln!(
-            self.body,
-            r#"<text x="{x:.1}" y="{y:.1}" font-size="{size}" text-anchor="{anchor}" font-family="sans-serif">{s}</text>"#
-        );
-    }
-    fn line(&mut self, x1: f64, y1: f64, x2: f64, y2: f64, stroke: &str, width: f64) {
-        let _ = writeln!(
-            self.body,
-            r#"<line x1="{x1:.1}" y1="{y1:.1}" x2="{x2:.1}" y2="{y2:.1}" stroke="{stroke}" stroke-width="{width}"/>"#
-        );
-    }
-    fn rect(&mut self, x: f64, y: f64, w: f64, h: f64, fill: &str, opacity: f64) {
-        let _ = writeln!(
-            self.body,
-            r#"<rect x="{x:.1}" y="{y:.1}" width="{w:.1}" height="{h:.1}" fill="{fill}" fill-opacity="{opacity}" stroke="{fill}"/>"#
-        );
-    }
-    fn circle(&mut self, x: f64, y: f64, r: f64, fill: &str) {
-        let _ = writeln!(
-            self.body,
-            r#"<circle cx="{x:.1}" cy="{y:.1}" r="{r}" fill="{fill}" fill-opacity="0.5"/>"#
-        );
-    }
-    fn path(&mut self, points: &[(f64, f64)], stroke: &str, fill: Option<&str>) {
-        let d: Vec<String> = points
+
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        s: f64,
+    ) -> Result<(), String> {
+        let ymax = self
+            .curves
             .iter()
-            .map(|(x, y)| format!("{x:.1},{y:.1}"))
-            .collect();
-        match fill {
-            Some(f) => {
-                let _ = writeln!(
-                    self.body,
-                    r#"<polygon points="{}" fill="{f}" fill-opacity="0.2" stroke="none"/>"#,
-                    d.join(" ")
-                );
-            }
-            None => {
-                let _ = writeln!(
-                    self.body,
-                    r#"<polyline points="{}" fill="none" stroke="{stroke}" stroke-width="2"/>"#,
-                    d.join(" ")
-                );
+            .flat_map(|(_, _, p)| p.iter().map(|(_, m, h)| m + h))
+            .fold(0.0, f64::max);
+        let mut chart = axes(
+            root,
+            (0.0..self.max_actions.max(1.0), "training actions", 6),
+            (upto(ymax), "cumulative failures", 6),
+            s,
+        )?;
+        for (i, (c, n, pts)) in self.curves.iter().enumerate() {
+            let color = PALETTE[i % PALETTE.len()];
+            let mut band: Vec<(f64, f64)> = pts.iter().map(|(x, m, h)| (*x, m + h)).collect();
+            band.extend(pts.iter().rev().map(|(x, m, h)| (*x, (m - h).max(0.0))));
+            chart
+                .draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))
+                .map_err(err)?;
+            let width = px(3.0, s);
+            chart
+                .draw_series(LineSeries::new(
+                    pts.iter().map(|(x, m, _)| (*x, *m)),
+                    color.stroke_width(width),
+                ))
+                .map_err(err)?
+                .label(format!("{c} (n = {n})"))
+                .legend(move |(x, y)| {
+                    PathElement::new(
+                        vec![(x, y), (x + (28.0 * s) as i32, y)],
+                        color.stroke_width(width),
+                    )
+                });
+        }
+        legend(&mut chart, SeriesLabelPosition::UpperLeft, s)
+    }
+}
+
+/// One measure's values per condition, in the conditions' order.
+pub struct Panel {
+    pub label: String,
+    pub unit: &'static str,
+    pub by_condition: Vec<(String, Vec<f64>)>,
+}
+
+pub struct Measures {
+    pub panels: Vec<Panel>,
+}
+
+impl Measures {
+    /// Three panels a row.
+    fn rows(&self) -> usize {
+        self.panels.len().div_ceil(3).max(1)
+    }
+}
+
+/// The `p`-quantile of sorted `v`, interpolated between its neighbours.
+fn quantile(v: &[f64], p: f64) -> f64 {
+    let at = (v.len() - 1) as f64 * p;
+    let (lo, hi) = (at.floor() as usize, at.ceil() as usize);
+    v[lo] + (v[hi] - v[lo]) * (at - lo as f64)
+}
+
+/// A Tukey box: the quartiles, the whiskers' ends (the furthest values within 1.5 IQR of the
+/// box) and the values beyond them.
+fn tukey(values: &[f64]) -> ([f64; 5], Vec<f64>) {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let (q1, q2, q3) = (quantile(&v, 0.25), quantile(&v, 0.5), quantile(&v, 0.75));
+    let (lo, hi) = (q1 - 1.5 * (q3 - q1), q3 + 1.5 * (q3 - q1));
+    let inside = |x: &&f64| **x >= lo && **x <= hi;
+    let low = v.iter().find(inside).copied().unwrap_or(q1);
+    let high = v.iter().rev().find(inside).copied().unwrap_or(q3);
+    let beyond = v.iter().copied().filter(|x| *x < lo || *x > hi).collect();
+    ([low, q1, q2, q3, high], beyond)
+}
+
+impl Figure for Measures {
+    fn inches(&self) -> (f64, f64) {
+        (7.0, 2.2 * self.rows() as f64)
+    }
+
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        s: f64,
+    ) -> Result<(), String> {
+        let cells = root.split_evenly((self.rows(), 3));
+        for (panel, area) in self.panels.iter().zip(cells.iter()) {
+            let k = panel.by_condition.len().max(1) as f64;
+            let (lo, hi) = panel
+                .by_condition
+                .iter()
+                .flat_map(|(_, v)| v.iter().copied())
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+                    (a.min(x), b.max(x))
+                });
+            let pad = ((hi - lo) * 0.06).max(0.5);
+            let y = (lo - pad).max(0.0)..hi + pad;
+            let mut chart = ChartBuilder::on(area)
+                .margin(px(10.0, s))
+                .caption(&panel.label, (FONT, 22.0 * s))
+                .x_label_area_size(px(40.0, s))
+                .y_label_area_size(px(76.0, s))
+                .build_cartesian_2d(-0.5..k - 0.5, y.clone())
+                .map_err(err)?;
+            chart
+                .configure_mesh()
+                .disable_mesh()
+                .disable_x_axis()
+                .y_desc(panel.unit)
+                .y_labels(5)
+                .label_style((FONT, 19.0 * s))
+                .axis_desc_style((FONT, 20.0 * s))
+                .y_label_formatter(&|v| format!("{v:.0}"))
+                .draw()
+                .map_err(err)?;
+            let half = 0.28;
+            for (i, (cond, values)) in panel.by_condition.iter().enumerate() {
+                if values.is_empty() {
+                    continue;
+                }
+                let color = PALETTE[i % PALETTE.len()];
+                let x = i as f64;
+                let ([low, q1, q2, q3, high], beyond) = tukey(values);
+                let line = color.stroke_width(px(2.0, s));
+                chart
+                    .draw_series([
+                        Rectangle::new([(x - half, q1), (x + half, q3)], color.mix(0.25).filled()),
+                        Rectangle::new([(x - half, q1), (x + half, q3)], line),
+                    ])
+                    .map_err(err)?;
+                let w = half / 2.0;
+                chart
+                    .draw_series([
+                        PathElement::new(
+                            vec![(x - half, q2), (x + half, q2)],
+                            color.stroke_width(px(4.0, s)),
+                        ),
+                        PathElement::new(vec![(x, q3), (x, high)], line),
+                        PathElement::new(vec![(x, q1), (x, low)], line),
+                        PathElement::new(vec![(x - w, high), (x + w, high)], line),
+                        PathElement::new(vec![(x - w, low), (x + w, low)], line),
+                    ])
+                    .map_err(err)?;
+                chart
+                    .draw_series(
+                        beyond.iter().map(|v| {
+                            Circle::new((x, *v), px(4.0, s), color.stroke_width(px(2.0, s)))
+                        }),
+                    )
+                    .map_err(err)?;
+                // The condition's name under its box (the x axis has no numbers of its own),
+                // placed in the backend's coordinates, which are the root's.
+                let (bx, by) = chart.backend_coord(&(x, y.start));
+                root.draw(&Text::new(
+                    format!("{cond} ({})", values.len()),
+                    (bx, by + px(8.0, s) as i32),
+                    (FONT, 19.0 * s)
+                        .into_font()
+                        .color(&BLACK)
+                        .pos(Pos::new(HPos::Center, VPos::Top)),
+                ))
+                .map_err(err)?;
             }
         }
-    }
-    fn finish(self) -> String {
-        format!(
-            "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{}\" height=\"{}\" viewBox=\"0 0 {} {}\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n{}</svg>\n",
-            self.w, self.h, self.w, self.h, self.body
-        )
+        Ok(())
     }
 }
 
-/// An axis frame: maps data to pixels inside (x0, y0)–(x1, y1), and draws ticks.
-struct Frame {
-    x0: f64,
-    y0: f64,
-    x1: f64,
-    y1: f64,
-    xmax: f64,
-    ymax: f64,
+/// Per teacher of one condition: its index and its negative and positive rewards in the first
+/// quarter of training.
+pub struct Feedback {
+    pub condition: String,
+    pub teachers: Vec<(i64, i64, i64)>,
 }
 
-impl Frame {
-    fn px(&self, x: f64) -> f64 {
-        self.x0 + (x / self.xmax) * (self.x1 - self.x0)
+impl Figure for Feedback {
+    fn inches(&self) -> (f64, f64) {
+        (7.0, 2.8)
     }
-    fn py(&self, y: f64) -> f64 {
-        self.y1 - (y / self.ymax) * (self.y1 - self.y0)
-    }
-    fn draw(&self, svg: &mut Svg, xlabel: &str, ylabel: &str) {
-        svg.line(self.x0, self.y1, self.x1, self.y1, "black", 1.0);
-        svg.line(self.x0, self.y0, self.x0, self.y1, "black", 1.0);
-        for i in 0..=4 {
-            let (fx, fy) = (self.xmax * i as f64 / 4.0, self.ymax * i as f64 / 4.0);
-            svg.line(
-                self.px(fx),
-                self.y1,
-                self.px(fx),
-                self.y1 + 4.0,
-                "black",
-                1.0,
-            );
-            svg.text(
-                self.px(fx),
-                self.y1 + 16.0,
-                11.0,
-                "middle",
-                &format!("{fx:.0}"),
-            );
-            svg.line(
-                self.x0 - 4.0,
-                self.py(fy),
-                self.x0,
-                self.py(fy),
-                "black",
-                1.0,
-            );
-            svg.text(
-                self.x0 - 6.0,
-                self.py(fy) + 4.0,
-                11.0,
-                "end",
-                &format!("{fy:.1}"),
-            );
+
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        s: f64,
+    ) -> Result<(), String> {
+        let n = self.teachers.len().max(1) as f64;
+        let ymax = self
+            .teachers
+            .iter()
+            .map(|(_, a, b)| *a.max(b))
+            .max()
+            .unwrap_or(1) as f64;
+        let x = format!("teacher ({}; first quarter of training)", self.condition);
+        let mut chart = axes(root, (0.0..n, &x, 10), (upto(ymax), "rewards", 5), s)?;
+        let (neg, pos) = (PALETTE[1], PALETTE[0]);
+        for (label, color, left, pick) in [
+            ("negative", neg, 0.08, 1usize),
+            ("positive", pos, 0.50, 2usize),
+        ] {
+            chart
+                .draw_series(self.teachers.iter().enumerate().map(|(i, t)| {
+                    let v = if pick == 1 { t.1 } else { t.2 } as f64;
+                    let x = i as f64 + left;
+                    Rectangle::new([(x, 0.0), (x + 0.42, v)], color.filled())
+                }))
+                .map_err(err)?
+                .label(label)
+                .legend(move |(x, y)| {
+                    let h = (7.0 * s) as i32;
+                    Rectangle::new([(x, y - h), (x + 2 * h, y + h)], color.filled())
+                });
         }
-        svg.text(
-            (self.x0 + self.x1) / 2.0,
-            self.y1 + 32.0,
-            12.0,
-            "middle",
-            xlabel,
-        );
-        svg.text(
-            self.x0 - 40.0,
-            (self.y0 + self.y1) / 2.0,
-            12.0,
-            "middle",
-            ylabel,
-        );
+        legend(&mut chart, SeriesLabelPosition::UpperRight, s)
     }
 }
 
-fn nice_max(v: f64) -> f64 {
-    if v <= 0.0 {
-        return 1.0;
-    }
-    let p = 10f64.powf(v.log10().floor());
-    [1.0, 2.0, 2.5, 5.0, 10.0]
-        .iter()
-        .map(|m| m * p)
-        .find(|m| *m >= v)
-        .unwrap_or(10.0 * p)
-}
-
-async fn learning_curves(db: &mut SqliteConnection, experiment: &str) -> Result<String, PlotError> {
+async fn curves(db: &mut SqliteConnection, experiment: &str) -> Result<Curves, PlotError> {
     let sessions = sqlx::query(&format!("SELECT run_id, condition, actions FROM session_measures WHERE experiment = ? AND {FOLLOWED_THE_FLOW} ORDER BY condition, run_id"))
         .bind(experiment)
         .fetch_all(&mut *db)
@@ -207,9 +394,8 @@ async fn learning_curves(db: &mut SqliteConnection, experiment: &str) -> Result<
         .map(|(_, a)| *a)
         .max()
         .unwrap_or(1) as f64;
-    let xs: Vec<f64> = (0..=50).map(|i| max_actions * i as f64 / 50.0).collect();
+    let xs: Vec<f64> = (0..=100).map(|i| max_actions * i as f64 / 100.0).collect();
     let mut curves = Vec::new();
-    let mut ymax: f64 = 1.0;
     for (c, runs) in &conditions {
         let mut pts = Vec::new();
         for &x in &xs {
@@ -229,56 +415,28 @@ async fn learning_curves(db: &mut SqliteConnection, experiment: &str) -> Result<
             } else {
                 0.0
             };
-            let half = 1.96 * sd / n.sqrt();
-            ymax = ymax.max(m + half);
-            pts.push((x, m, half));
+            pts.push((x, m, 1.96 * sd / n.sqrt()));
         }
         curves.push((c.clone(), runs.len(), pts));
     }
-    let mut svg = Svg::new(720.0, 440.0);
-    let f = Frame {
-        x0: 80.0,
-        y0: 50.0,
-        x1: 560.0,
-        y1: 370.0,
-        xmax: nice_max(max_actions),
-        ymax: nice_max(ymax),
-    };
-    svg.text(
-        360.0,
-        28.0,
-        15.0,
-        "middle",
-        &format!("{experiment}: cumulative failures during training (mean, 95% CI)"),
-    );
-    for (i, (c, n, pts)) in curves.iter().enumerate() {
-        let color = COLORS[i % COLORS.len()];
-        let mut band: Vec<(f64, f64)> = pts
-            .iter()
-            .map(|(x, m, h)| (f.px(*x), f.py(m + h)))
-            .collect();
-        band.extend(
-            pts.iter()
-                .rev()
-                .map(|(x, m, h)| (f.px(*x), f.py((m - h).max(0.0)))),
-        );
-        svg.path(&band, color, Some(color));
-        let line: Vec<(f64, f64)> = pts.iter().map(|(x, m, _)| (f.px(*x), f.py(*m))).collect();
-        svg.path(&line, color, None);
-        svg.rect(580.0, 60.0 + 22.0 * i as f64, 14.0, 14.0, color, 0.8);
-        svg.text(
-            600.0,
-            72.0 + 22.0 * i as f64,
-            12.0,
-            "start",
-            &format!("{c} (n = {n})"),
-        );
-    }
-    f.draw(&mut svg, "training actions", "failures");
-    Ok(svg.finish())
+    Ok(Curves {
+        curves,
+        max_actions,
+    })
 }
 
-async fn distributions(db: &mut SqliteConnection, experiment: &str) -> Result<String, PlotError> {
+/// What each measure counts, for its panel's axis.
+fn unit(measure: &str) -> &'static str {
+    match measure {
+        "unique_states" => "states",
+        "failures" | "failures_before_goal" => "failures",
+        "demonstrations" => "demonstrations",
+        "turns" => "turns",
+        _ => "actions",
+    }
+}
+
+async fn measures(db: &mut SqliteConnection, experiment: &str) -> Result<Measures, PlotError> {
     let rows = sqlx::query(&format!("SELECT condition, measure, CAST(value AS REAL) FROM measure_values WHERE experiment = ? AND {FOLLOWED_THE_FLOW} ORDER BY condition, run_id"))
         .bind(experiment)
         .fetch_all(&mut *db)
@@ -291,74 +449,20 @@ async fn distributions(db: &mut SqliteConnection, experiment: &str) -> Result<St
             .or_default()
             .push(r.get(2));
     }
-    let (pw, ph) = (300.0, 250.0);
-    let mut svg = Svg::new(3.0 * pw, 2.0 * ph + 40.0);
-    svg.text(
-        1.5 * pw,
-        24.0,
-        15.0,
-        "middle",
-        &format!(
-            "{experiment}: the measures of Table I per condition (box: quartiles; whiskers: range)"
-        ),
-    );
-    for (k, (measure, label)) in crate::compare::MEASURES.iter().enumerate() {
-        let Some(by_cond) = data.get(*measure) else {
-            continue;
-        };
-        let (ox, oy) = ((k % 3) as f64 * pw, 40.0 + (k / 3) as f64 * ph);
-        let ymax = nice_max(by_cond.values().flatten().copied().fold(0.0, f64::max));
-        let f = Frame {
-            x0: ox + 60.0,
-            y0: oy + 25.0,
-            x1: ox + pw - 15.0,
-            y1: oy + ph - 45.0,
-            xmax: by_cond.len() as f64,
-            ymax,
-        };
-        svg.text(ox + pw / 2.0, oy + 16.0, 13.0, "middle", label);
-        svg.line(f.x0, f.y1, f.x1, f.y1, "black", 1.0);
-        svg.line(f.x0, f.y0, f.x0, f.y1, "black", 1.0);
-        for i in 0..=4 {
-            let v = ymax * i as f64 / 4.0;
-            svg.text(f.x0 - 5.0, f.py(v) + 4.0, 10.0, "end", &format!("{v:.0}"));
-        }
-        for (i, (cond, vals)) in by_cond.iter().enumerate() {
-            let color = COLORS[i % COLORS.len()];
-            let mut v = vals.clone();
-            v.sort_by(f64::total_cmp);
-            let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
-            let cx = f.px(i as f64 + 0.5);
-            svg.line(cx, f.py(v[0]), cx, f.py(*v.last().unwrap()), color, 1.0);
-            svg.rect(
-                cx - 18.0,
-                f.py(q(0.75)),
-                36.0,
-                (f.py(q(0.25)) - f.py(q(0.75))).max(1.0),
-                color,
-                0.25,
-            );
-            svg.line(cx - 18.0, f.py(q(0.5)), cx + 18.0, f.py(q(0.5)), color, 2.5);
-            for (j, x) in vals.iter().enumerate() {
-                let jitter = ((j * 37) % 29) as f64 - 14.0;
-                svg.circle(cx + jitter, f.py(*x), 1.8, color);
-            }
-            svg.text(
-                cx,
-                f.y1 + 15.0,
-                11.0,
-                "middle",
-                &format!("{cond} (n={})", vals.len()),
-            );
-        }
-    }
-    Ok(svg.finish())
+    let panels = crate::compare::MEASURES
+        .iter()
+        .filter_map(|(measure, label)| {
+            data.remove(*measure).map(|by| Panel {
+                label: (*label).to_owned(),
+                unit: unit(measure),
+                by_condition: by.into_iter().collect(),
+            })
+        })
+        .collect();
+    Ok(Measures { panels })
 }
 
-async fn feedback_histograms(
-    db: &mut SqliteConnection,
-    experiment: &str,
-) -> Result<String, PlotError> {
+async fn feedback(db: &mut SqliteConnection, experiment: &str) -> Result<Feedback, PlotError> {
     let rows = sqlx::query(&format!(
         "SELECT teacher_index, condition, negative_q1, positive_q1 FROM session_measures WHERE experiment = ? \
          AND {FOLLOWED_THE_FLOW} AND condition = (SELECT MIN(condition) FROM session_measures WHERE experiment = ?) ORDER BY teacher_index",
@@ -367,65 +471,55 @@ async fn feedback_histograms(
     .bind(experiment)
     .fetch_all(&mut *db)
     .await?;
-    let cols = 10usize;
-    let (cw, ch) = (88.0, 90.0);
-    let nrows = rows.len().div_ceil(cols).max(1);
-    let mut svg = Svg::new(cols as f64 * cw + 20.0, nrows as f64 * ch + 60.0);
-    let cond: String = rows.first().map(|r| r.get(1)).unwrap_or_default();
-    svg.text(
-        svg.w / 2.0,
-        22.0,
-        14.0,
-        "middle",
-        &format!("{experiment} ({cond}): rewards in the first quarter of training, per teacher"),
-    );
-    svg.text(
-        svg.w / 2.0,
-        40.0,
-        11.0,
-        "middle",
-        "left bar: negative rewards (red); right bar: positive rewards (green)",
-    );
-    let ymax = nice_max(
-        rows.iter()
-            .map(|r| r.get::<i64, _>(2).max(r.get::<i64, _>(3)))
-            .max()
-            .unwrap_or(1) as f64,
-    );
-    for (i, r) in rows.iter().enumerate() {
-        let (ox, oy) = (10.0 + (i % cols) as f64 * cw, 50.0 + (i / cols) as f64 * ch);
-        let (neg, pos): (i64, i64) = (r.get(2), r.get(3));
-        let base = oy + ch - 20.0;
-        let hmax = ch - 35.0;
-        svg.line(ox + 8.0, base, ox + cw - 8.0, base, "black", 1.0);
-        svg.rect(
-            ox + 18.0,
-            base - hmax * neg as f64 / ymax,
-            22.0,
-            hmax * neg as f64 / ymax,
-            "#d62728",
-            0.8,
-        );
-        svg.rect(
-            ox + 48.0,
-            base - hmax * pos as f64 / ymax,
-            22.0,
-            hmax * pos as f64 / ymax,
-            "#2ca02c",
-            0.8,
-        );
-        svg.text(
-            ox + cw / 2.0,
-            base + 13.0,
-            10.0,
-            "middle",
-            &format!("t{} ({neg}/{pos})", r.get::<i64, _>(0)),
-        );
-    }
-    Ok(svg.finish())
+    Ok(Feedback {
+        condition: rows.first().map(|r| r.get(1)).unwrap_or_default(),
+        teachers: rows
+            .iter()
+            .map(|r| (r.get(0), r.get(2), r.get(3)))
+            .collect(),
+    })
 }
 
-/// Writes the three figures of `experiment` into `dir`.
+/// The figures' one font, DejaVu Sans (built in: plotters measures text with it for the
+/// layout of both backends, and draws the PNGs' with it), registered once.
+fn register_font() -> Result<(), PlotError> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok()
+    });
+    ok.then_some(())
+        .ok_or_else(|| PlotError::Draw("figures".into(), "the built-in font did not load".into()))
+}
+
+fn write_figure(dir: &Path, name: &str, f: &impl Figure) -> Result<Vec<PathBuf>, PlotError> {
+    let (w, h) = f.inches();
+    let size = |scale: f64| {
+        (
+            (w * PX_PER_IN * scale) as u32,
+            (h * PX_PER_IN * scale) as u32,
+        )
+    };
+    let drawn = |e: String| PlotError::Draw(name.to_owned(), e);
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size(1.0)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| drawn(err(e)))?;
+        f.draw(&root, 1.0).map_err(drawn)?;
+        root.present().map_err(|e| drawn(err(e)))?;
+    }
+    let path = dir.join(format!("{name}.svg"));
+    std::fs::write(&path, svg).map_err(|e| PlotError::Io(path.clone(), e))?;
+    let png = dir.join(format!("{name}.png"));
+    {
+        let root = BitMapBackend::new(&png, size(PNG_SCALE)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| drawn(err(e)))?;
+        f.draw(&root, PNG_SCALE).map_err(drawn)?;
+        root.present().map_err(|e| drawn(err(e)))?;
+    }
+    Ok(vec![path, png])
+}
+
+/// Writes the three figures of `experiment` into `dir`, each as SVG and PNG.
 pub async fn plot(
     db: &mut SqliteConnection,
     experiment: &str,
@@ -441,22 +535,122 @@ pub async fn plot(
         return Err(PlotError::Empty(experiment.into()));
     }
     std::fs::create_dir_all(dir).map_err(|e| PlotError::Io(dir.to_owned(), e))?;
-    let figures = [
-        (
-            "learning_curves.svg",
-            learning_curves(db, experiment).await?,
-        ),
-        ("measures.svg", distributions(db, experiment).await?),
-        (
-            "feedback_q1.svg",
-            feedback_histograms(db, experiment).await?,
-        ),
-    ];
-    let mut out = Vec::new();
-    for (name, svg) in figures {
-        let p = dir.join(name);
-        std::fs::write(&p, svg).map_err(|e| PlotError::Io(p.clone(), e))?;
-        out.push(p);
+    register_font()?;
+    let mut files = write_figure(dir, "learning_curves", &curves(db, experiment).await?)?;
+    files.extend(write_figure(
+        dir,
+        "measures",
+        &measures(db, experiment).await?,
+    )?);
+    files.extend(write_figure(
+        dir,
+        "feedback_q1",
+        &feedback(db, experiment).await?,
+    )?);
+    Ok(files)
+}
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn svg(f: &impl Figure) -> String {
+        register_font().unwrap();
+        let (w, h) = f.inches();
+        let mut out = String::new();
+        {
+            let size = ((w * PX_PER_IN) as u32, (h * PX_PER_IN) as u32);
+            let root = SVGBackend::with_string(&mut out, size).into_drawing_area();
+            f.draw(&root, 1.0).unwrap();
+            root.present().unwrap();
+        }
+        out
     }
-    Ok(out)
+
+    /// The texts of an SVG, in order.
+    fn texts(svg: &str) -> Vec<String> {
+        svg.split("<text")
+            .skip(1)
+            .filter_map(|t| {
+                Some(
+                    t.split_once('>')?
+                        .1
+                        .split_once("</text>")?
+                        .0
+                        .trim()
+                        .to_owned(),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_learning_curve_ends_where_the_data_end_and_names_its_axes() {
+        let pts = |k: f64| {
+            (0..=10)
+                .map(|i| (73.0 * i as f64, k * i as f64, 0.5))
+                .collect()
+        };
+        let f = Curves {
+            curves: vec![
+                ("baseline".into(), 97, pts(0.7)),
+                ("undo".into(), 97, pts(0.4)),
+            ],
+            max_actions: 730.0,
+        };
+        let t = texts(&svg(&f));
+        for label in [
+            "training actions",
+            "cumulative failures",
+            "baseline (n = 97)",
+            "undo (n = 97)",
+        ] {
+            assert!(t.iter().any(|x| x == label), "{label} missing from {t:?}");
+        }
+        // The ticks stay within the data: nothing past 730 actions, nothing far past 7.5 failures.
+        let numbers: Vec<f64> = t.iter().filter_map(|x| x.parse().ok()).collect();
+        assert!(numbers.iter().any(|n| *n >= 600.0), "{numbers:?}");
+        assert!(numbers.iter().all(|n| *n <= 730.0), "{numbers:?}");
+        // Tick labels and axis titles are separate texts (no "failures5.0").
+        assert!(
+            t.iter().all(|x| x.parse::<f64>().is_ok()
+                || !x.chars().any(|c| c.is_ascii_digit())
+                || x.contains('(')),
+            "{t:?}"
+        );
+    }
+
+    #[test]
+    fn each_measure_panel_has_its_unit_and_each_box_its_condition() {
+        let f = Measures {
+            panels: vec![Panel {
+                label: "# F".into(),
+                unit: "failures",
+                by_condition: vec![
+                    ("baseline".into(), vec![3.0, 5.0, 9.0]),
+                    ("undo".into(), vec![1.0, 2.0, 4.0]),
+                ],
+            }],
+        };
+        let t = texts(&svg(&f));
+        for label in ["# F", "failures", "baseline (3)", "undo (3)"] {
+            assert!(t.iter().any(|x| x == label), "{label} missing from {t:?}");
+        }
+        let f = Feedback {
+            condition: "baseline".into(),
+            teachers: vec![(0, 3, 9), (1, 5, 2)],
+        };
+        let t = texts(&svg(&f));
+        for label in ["rewards", "negative", "positive"] {
+            assert!(t.iter().any(|x| x == label), "{label} missing from {t:?}");
+        }
+    }
+
+    #[test]
+    fn a_tukey_box_ends_its_whiskers_at_sessions_and_shows_the_rest_as_points() {
+        let (b, beyond) = tukey(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 40.0]);
+        assert_eq!(b, [1.0, 3.0, 5.0, 7.0, 8.0]);
+        assert_eq!(beyond, [40.0]);
+        let (b, beyond) = tukey(&[5.0]);
+        assert_eq!((b, beyond.len()), ([5.0; 5], 0));
+    }
 }
