@@ -1133,6 +1133,47 @@ async fn compare_leaves_out_a_participant_who_did_not_finish_the_flow() {
         answers,
         "run_id,question,answer,answered_us\nflow.undo.t000.r0,strategy,\"I rewarded, then \"\"waited\"\"\r\nand undid\",2\n"
     );
+    // Beside each CSV, the same table as Parquet, its columns typed: the counts as whole
+    // numbers, the shares as reals, the names and the answer (line break and all) as text.
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::record::RowAccessor;
+    let open = |name: &str| {
+        SerializedFileReader::new(std::fs::File::open(out.join(name)).unwrap()).unwrap()
+    };
+    let sessions = open("sessions.parquet");
+    assert_eq!(sessions.metadata().file_metadata().num_rows(), 8);
+    let schema = sessions.metadata().file_metadata().schema_descr();
+    let physical = |name: &str| {
+        schema
+            .columns()
+            .iter()
+            .find(|c| c.name() == name)
+            .map(|c| c.physical_type())
+            .unwrap_or_else(|| panic!("no column {name}"))
+    };
+    use parquet::basic::Type as P;
+    assert_eq!(physical("run_id"), P::BYTE_ARRAY);
+    assert_eq!(physical("failures"), P::INT64);
+    assert_eq!(physical("positive_share"), P::DOUBLE);
+    assert_eq!(physical("compared"), P::INT64);
+    let answers = open("answers.parquet");
+    let row = answers.get_row_iter(None).unwrap().next().unwrap().unwrap();
+    assert_eq!(
+        row.get_string(2).unwrap(),
+        "I rewarded, then \"waited\"\r\nand undid"
+    );
+    assert_eq!(row.get_long(3).unwrap(), 2);
+    // An empty table is a valid file with its columns.
+    let changes = open("strategy_changes.parquet");
+    assert_eq!(changes.metadata().file_metadata().num_rows(), 0);
+    assert!(
+        changes
+            .metadata()
+            .file_metadata()
+            .schema_descr()
+            .num_columns()
+            > 3
+    );
 }
 
 /// Plays `file` (under `deploy/experiments`) in memory with `teachers` teachers into `db`, and
