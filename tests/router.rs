@@ -387,36 +387,6 @@ async fn the_router_lets_a_teacher_publish_its_own_feedback_and_nothing_else() {
     );
 }
 
-/// The router's configuration with a second remote teacher, `teacher-p001`, for `run_b`, made
-/// as `deploy/README.md` tells a lab to: the four `teacher-p000-*` rules, its policy and its
-/// subject copied for the new user and run.
-fn with_second_teacher(conf: &str, run_b: &str) -> String {
-    let first_rule = conf.find("id: \"teacher-p000-feedback\"").unwrap();
-    let start = conf[..first_rule].rfind("      {").unwrap();
-    let end = conf.find("    ],\n    subjects: [").unwrap();
-    let rules = &conf[start..end];
-    let policy_at = conf
-        .find("        rules: [\"teacher-p000-feedback\"")
-        .unwrap();
-    let policy_start = conf[..policy_at].rfind("      {").unwrap();
-    let policy_end = policy_at + conf[policy_at..].find("      },\n").unwrap() + "      },\n".len();
-    let policy = &conf[policy_start..policy_end];
-    let subject = "      { id: \"teacher-p000\", usernames: [\"teacher-p000\"] },\n";
-    assert!(conf.contains(subject));
-    let run_a = RUN;
-    let second = |s: &str| {
-        s.replace("teacher-p000", "teacher-p001")
-            .replace(run_a, run_b)
-    };
-    let mut out = String::new();
-    out.push_str(&conf[..end]);
-    out.push_str(&second(rules));
-    out.push_str(&conf[end..policy_end]);
-    out.push_str(&second(policy));
-    out.push_str(&conf[policy_end..]);
-    out.replace(subject, &format!("{subject}{}", second(subject)))
-}
-
 /// The remote path end to end, from the deployment's own files: two runs a person teaches
 /// through the router, one from the teaching page in a real browser (`tutelage teach` with the
 /// teacher's credentials), one from the Python teacher with a second teacher's user. Every
@@ -427,17 +397,36 @@ fn with_second_teacher(conf: &str, run_b: &str) -> String {
 async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs_only() {
     browser_dir();
     let dir = scratch("router-remote");
-    deployment(
-        &dir,
-        |conf| with_second_teacher(&conf, OTHER),
-        "teacher-p001:t3st-secret-teacher-p001\n",
-    );
-    let teacher = own(deploy("teacher.json5"));
-    private(&write(
-        &dir,
-        "teacher-p001.json5",
-        &teacher.replace("teacher-p000", "teacher-p001"),
-    ));
+    deployment(&dir, |conf| conf, "");
+    // The second teacher is let in as deploy/README.md tells a lab to: `tutelage grant` writes
+    // its rules, its password and its client configuration.
+    let grant = |out: &str| {
+        tutelage_in(
+            Some(&dir),
+            &[
+                "grant",
+                "--config",
+                "router.json5",
+                "--run",
+                OTHER,
+                "--user",
+                "teacher-p001",
+                "--out",
+                out,
+            ],
+        )
+    };
+    let (code, _, err) = grant("teacher-p001.json5");
+    assert_eq!(code, Some(0), "{err}");
+    assert!(err.contains("restart the router"), "{err}");
+    // Asked again, it refuses and changes nothing.
+    let before = std::fs::read_to_string(dir.join("router.json5")).unwrap();
+    let (code, _, err) = grant("again.json5");
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("already has a user `teacher-p001`"), "{err}");
+    let after = std::fs::read_to_string(dir.join("router.json5")).unwrap();
+    assert_eq!(after, before);
+    assert!(!dir.join("again.json5").exists());
     write(&dir, "acl.toml", &acl_experiment(500, 40));
     let (r, router, procs) = router_and_services(&dir);
     // The teacher's page, joined through the router with the teacher's own user.

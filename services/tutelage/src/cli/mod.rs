@@ -7,6 +7,7 @@ mod bench;
 mod bus_args;
 mod calibrate;
 mod experiment;
+mod grant;
 mod kitchen;
 mod replay;
 mod router;
@@ -45,6 +46,7 @@ enum Command {
     Worker(services::Worker),
     Up(up::Up),
     Router(router::Router),
+    Grant(grant::Grant),
     Experiment(experiment::ExperimentCmd),
     Study(study::Study),
     Teach(study::Teach),
@@ -88,6 +90,7 @@ pub fn main() -> Result<()> {
         Command::Worker(c) => c.execute(),
         Command::Up(c) => c.execute(),
         Command::Router(c) => c.execute(),
+        Command::Grant(c) => c.execute(),
         Command::Experiment(c) => c.execute(),
         Command::Study(c) => c.execute(),
         Command::Teach(c) => c.execute(),
