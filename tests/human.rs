@@ -206,6 +206,20 @@ async fn a_participant_goes_through_the_study_in_a_real_browser_on_a_desktop_and
             serde_json::json!([]),
             "{device}: names drawn over the shelf's planks: {seen}"
         );
+        let ring = &seen["ring"];
+        assert!(
+            ring["text"].as_str().unwrap_or("").contains("ring")
+                && ring["px"].as_f64().unwrap() >= 12.0
+                && ring["overlaps"] == 0
+                && ring["inside"] == true,
+            "{device}: the kitchen's ring is not drawn where it reads, clear of everything: {seen}"
+        );
+        if device == "desktop" {
+            assert!(
+                seen["buttons_bottom"].as_f64().unwrap() <= 800.0,
+                "Good, Bad and Test Sophie are not all on a 1280x800 screen: {seen}"
+            );
+        }
         if device == "phone" {
             assert!(
                 seen["scroll_width"].as_f64().unwrap() <= 375.0,

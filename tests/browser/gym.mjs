@@ -10,7 +10,7 @@ const phone = device === 'phone';
 const browser = await launch();
 const context = await browser.newContext(phone
   ? { viewport: { width: 375, height: 667 }, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
-  : { viewport: { width: 1050, height: 760 } });
+  : { viewport: { width: 1280, height: 800 } });
 const page = await context.newPage();
 const shot = name => page.screenshot({ path: `${outdir}/${device}-gym-${name}.png` });
 const seen = { device };

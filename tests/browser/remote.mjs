@@ -5,7 +5,7 @@ import { launch } from './launch.mjs';
 
 const [url] = process.argv.slice(2);
 const browser = await launch();
-const page = await browser.newPage({ viewport: { width: 1050, height: 760 } });
+const page = await browser.newPage({ viewport: { width: 1280, height: 800 } });
 const seen = {};
 try {
   await page.goto(url);

@@ -12,7 +12,7 @@ const phone = device === 'phone';
 const browser = await launch();
 const context = await browser.newContext(phone
   ? { viewport: { width: 375, height: 740 }, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
-  : { viewport: { width: 1050, height: 760 } });
+  : { viewport: { width: 1280, height: 800 } });
 const page = await context.newPage();
 // The whole page; or, during a drag, what is on screen: a full-page shot lays the page out again at
 // its full height, which moves the bar under a held finger (a reward held on a phone then read
@@ -73,6 +73,17 @@ try {
   // and whether any is drawn over a shelf's plank.
   seen.smallest_label = await page.evaluate(() => Math.min(...[...document.querySelectorAll('#kitchen .object > text')]
     .map(t => parseFloat(getComputedStyle(t).fontSize) * t.getScreenCTM().a)));
+  // The ring the stations make: drawn, readable, inside the drawing and over nothing else.
+  seen.ring = await page.evaluate(() => {
+    const t = document.querySelector('#ring > text');
+    if (!t) return null;
+    const box = e => e.getBoundingClientRect(), m = t.getScreenCTM(), r = box(t);
+    const others = [...document.querySelectorAll('#kitchen .object, #sophie, #kitchen > g:not(#ring) > text')].map(box);
+    const k = box(document.getElementById('kitchen'));
+    return { text: t.textContent, px: parseFloat(getComputedStyle(t).fontSize) * Math.hypot(m.a, m.b),
+      overlaps: others.filter(o => r.left < o.right && o.left < r.right && r.top < o.bottom && o.top < r.bottom).length,
+      inside: r.left >= k.left - 1 && r.right <= k.right + 1 && r.top >= k.top - 1 && r.bottom <= k.bottom + 1 };
+  });
   seen.labels_over_planks = await page.evaluate(() => {
     const box = e => e.getBoundingClientRect();
     const planks = [...document.querySelectorAll('#kitchen rect[fill="#8a6a40"]')].map(box);

@@ -10,16 +10,26 @@ const STATION = { shelf: { x: 0, w: 270 }, table: { x: 0, w: 270 }, oven: { x: 0
 const TOP = { shelf: 10, table: 180, oven: 125 };
 function layout(svg) {
   const portrait = svg.clientWidth > 0 && svg.clientWidth < 520;
-  if (!portrait) return { portrait, view: '0 0 900 430',
+  // The ring (GO left from the shelf reaches the oven) is an arc over the stations, joining the
+  // shelf's outer side to the oven's, with its sentence above it.
+  if (!portrait) return { portrait, view: '0 -40 900 470',
     station: i => `translate(${20 + i * 295}, 0)`,
-    sophie: i => `translate(${155 + i * 295}, 288)` };
+    sophie: i => `translate(${155 + i * 295}, 288)`,
+    ring: { d: 'M 12 80 C 12 -38, 888 -38, 888 150', text: { x: 450, y: -16, rotate: 0, size: 16 },
+      say: 'The kitchen is a ring: GO left from the shelf reaches the oven, GO right from the oven the shelf' } };
   // On a phone, one station above the other, each as tall as its drawing, Sophie beside hers.
   const k = 0.85, at = [];
   let y = 5;
   for (const s of STATIONS) { at.push([y, (300 - TOP[s]) * k]); y += (300 - TOP[s]) * k + 20; }
+  // The ring: an arc in the free column between the stations and Sophie, from the shelf's side to
+  // the oven's, its sentence along it.
+  const mid = i => at[i][0] + at[i][1] / 2, top = mid(0), bottom = mid(2);
   return { portrait, view: `0 0 400 ${Math.ceil(y)}`,
     station: i => `translate(5, ${at[i][0] - TOP[STATIONS[i]] * k}) scale(${k})`,
-    sophie: i => `translate(320, ${at[i][0] + Math.max(0, at[i][1] - 125) / 2}) scale(0.9)` };
+    sophie: i => `translate(320, ${at[i][0] + Math.max(0, at[i][1] - 125) / 2}) scale(0.9)`,
+    ring: { d: `M 240 ${top} C 292 ${top}, 292 ${bottom}, 240 ${bottom}`,
+      text: { x: 244, y: (top + bottom) / 2, rotate: 90, size: 17 },
+      say: 'a ring: left of the shelf is the oven' } };
 }
 const SURFACE = { shelf: 150, table: 205, oven: 150 };
 const FILL = { empty: 'none', flour: '#f3ead7', eggs: '#ffd966', 'flour and eggs': '#f5dfa0', batter: '#e8c07a', 'a baked cake': '#9c5a2c' };
@@ -100,10 +110,25 @@ function object(state, name, i, x, y, at, label) {
   return g;
 }
 
+// The ring the stations make, as `L.ring` places it (arrowheads at both ends).
+function ring(L) {
+  const g = el('g', { id: 'ring', 'aria-label': L.ring.say, role: 'img' });
+  const defs = el('defs', {});
+  const head = el('marker', { id: 'ring-head', viewBox: '0 0 10 10', refX: 8, refY: 5, markerWidth: 7, markerHeight: 7, orient: 'auto-start-reverse' });
+  head.append(el('path', { d: 'M 0 0 L 10 5 L 0 10 z', fill: '#666' }));
+  defs.append(head);
+  g.append(defs);
+  g.append(el('path', { d: L.ring.d, fill: 'none', stroke: '#666', 'stroke-width': 2, 'stroke-dasharray': '6 5', 'marker-start': 'url(#ring-head)', 'marker-end': 'url(#ring-head)' }));
+  const t = L.ring.text;
+  g.append(el('text', { x: t.x, y: t.y, 'text-anchor': 'middle', 'font-size': t.size, fill: '#444', transform: `rotate(${t.rotate} ${t.x} ${t.y})` }, L.ring.say));
+  return g;
+}
+
 function drawKitchen(svg, state) {
   const L = layout(svg);
   svg.setAttribute('viewBox', L.view);
   svg.replaceChildren();
+  svg.append(ring(L));
   const groups = {};
   STATIONS.forEach((s, i) => {
     groups[s] = station(s);
