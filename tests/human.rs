@@ -206,6 +206,16 @@ async fn a_participant_goes_through_the_study_in_a_real_browser_on_a_desktop_and
             serde_json::json!([]),
             "{device}: names drawn over the shelf's planks: {seen}"
         );
+        // Every page of the flow: no visible button or link that does nothing.
+        let pages = seen["dead"].as_object().unwrap();
+        assert!(pages.len() >= 5, "{device}: pages checked: {seen}");
+        for (page, dead) in pages {
+            assert_eq!(
+                dead,
+                &serde_json::json!([]),
+                "{device}: on {page}, controls that do nothing: {seen}"
+            );
+        }
         let ring = &seen["ring"];
         assert!(
             ring["text"].as_str().unwrap_or("").contains("ring")

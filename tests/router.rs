@@ -480,6 +480,11 @@ async fn the_page_and_the_python_teacher_through_the_router_reach_their_own_runs
     let mut wrong_run = python(RUN, "teacher-p001.json5");
     let seen = browse("remote.mjs", &[&url], &page.log());
     assert_eq!(seen["sent"], 3, "{seen}");
+    assert_eq!(
+        seen["end_dead"],
+        serde_json::json!([]),
+        "the remote teacher's end screen shows controls that do nothing: {seen}"
+    );
     let ok = exp.wait(Duration::from_secs(120)).success();
     let logs: String = procs.iter().map(|p| p.log()).collect::<Vec<_>>().join("\n");
     assert!(ok, "{}\n{logs}", exp.log());

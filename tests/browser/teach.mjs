@@ -6,6 +6,7 @@
 // Usage: node teach.mjs BASE_URL OUTDIR desktop|phone PARTICIPANT_ID
 // Prints one JSON line of what it saw.
 import { launch } from './launch.mjs';
+import { dead } from './controls.mjs';
 
 const [base, outdir, device, participant] = process.argv.slice(2);
 const phone = device === 'phone';
@@ -17,9 +18,12 @@ const page = await context.newPage();
 // The whole page; or, during a drag, what is on screen: a full-page shot lays the page out again at
 // its full height, which moves the bar under a held finger (a reward held on a phone then read
 // as -1).
-const shot = (name, fullPage = true) =>
-  page.screenshot({ path: `${outdir}/${device}-${name}.png`, fullPage });
-const seen = { device };
+// Each page of the flow is also checked for controls that do nothing (`controls.mjs`).
+const seen = { device, dead: {} };
+const shot = async (name, fullPage = true) => {
+  await page.screenshot({ path: `${outdir}/${device}-${name}.png`, fullPage });
+  if (fullPage) seen.dead[name] = await dead(page);
+};
 const cdp = phone ? await context.newCDPSession(page) : null;
 
 // A drag from (x, y) by dy pixels, held for `holdMs` before the release: a finger on a phone,
@@ -105,6 +109,7 @@ try {
   seen.buttons_bottom = await page.evaluate(() => Math.max(...['good', 'bad', 'test'].map(id =>
     document.getElementById(id).getBoundingClientRect().bottom + window.scrollY)));
   seen.kitchen_width = (await page.locator('#kitchen').boundingBox()).width;
+  seen.dead['3-teaching'] = await dead(page);
   // The reward bar where it is once the page has settled (Sophie's first actions re-render it):
   // on screen, its box read just before the drag.
   await page.waitForTimeout(300);
