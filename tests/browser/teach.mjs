@@ -12,7 +12,7 @@ const [base, outdir, device, participant] = process.argv.slice(2);
 const phone = device === 'phone';
 const browser = await launch();
 const context = await browser.newContext(phone
-  ? { viewport: { width: 375, height: 740 }, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
+  ? { viewport: { width: 375, height: 667 }, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
   : { viewport: { width: 1280, height: 800 } });
 const page = await context.newPage();
 // The whole page; or, during a drag, what is on screen: a full-page shot lays the page out again at
