@@ -1359,6 +1359,99 @@ async fn gymnasium_tasks_run_across_processes_as_in_one() {
     }
 }
 
+/// A simulated teacher written in Python (`deploy/python/value_teacher.py`: it judges by the
+/// Q-function of value iteration over FrozenLake's own table, each teacher with its own values
+/// drawn from the population ranges) teaches FrozenLake across the four services: every run
+/// `complete` and equal, step by step, to the in-memory run of the same file; the native
+/// learner learns from it; and its teachers differ as their drawn values say.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_python_teacher_teaches_frozenlake_across_processes_as_in_one() {
+    tutelage_python::register();
+    let dir = scratch("python-teacher");
+    let class = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../deploy/python/value_teacher.py")
+        .canonicalize()
+        .unwrap();
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../deploy/experiments/frozenlake-python-teacher.toml"),
+    )
+    .unwrap()
+    .replace(
+        "deploy/python/value_teacher.py",
+        &class.display().to_string(),
+    )
+    .replace("teachers = 24", "teachers = 4");
+    let (mut p, db) = experiment_alone(&dir, "pyteacher", &text);
+    assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
+    assert!(p.log().contains("8/8 sessions ended"), "{}", p.log());
+    let (_, runs) = plan::load(&text).unwrap();
+    let mut conn = open_db(&db).await;
+    let mut goals = 0;
+    for spec in &runs {
+        goals += assert_recorded_as_in_memory(&mut conn, spec)
+            .await
+            .measures
+            .goals;
+    }
+    assert!(
+        goals >= runs.len() as u32,
+        "{goals} goals in {} sessions",
+        runs.len()
+    );
+    // Each teacher answers about as often as its drawn probability says.
+    let rows: Vec<(String, f64)> = sqlx::query_as(
+        "SELECT r.run_id, CAST(COUNT(f.reward) AS REAL) / COUNT(*) FROM runs r \
+         JOIN feedback f USING (run_id) WHERE r.condition = 'baseline' GROUP BY r.run_id",
+    )
+    .fetch_all(&mut conn)
+    .await
+    .unwrap();
+    for (run, share) in &rows {
+        let spec = runs.iter().find(|r| r.run.as_str() == run).unwrap();
+        let drawn = spec.teacher.params.0["feedback_probability"]
+            .number()
+            .unwrap();
+        assert!(
+            (share - drawn).abs() < 0.1,
+            "{run}: answered {share}, drew {drawn}"
+        );
+    }
+}
+
+/// A Python teacher that raises when asked about step 17 of some runs
+/// (`tests/data/fragile_teacher.py`): as for an environment and a learner, each such run ends
+/// `aborted` with the exception's last line, the others `complete` and equal to the in-memory
+/// record.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_python_teacher_that_raises_aborts_its_run_with_the_reason_and_the_rest_complete() {
+    tutelage_python::register();
+    let dir = scratch("raising-teacher");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    for from in [
+        "deploy/python/value_teacher.py",
+        "tests/data/fragile_teacher.py",
+    ] {
+        let from = root.join(from);
+        std::fs::copy(&from, dir.join(from.file_name().unwrap())).unwrap();
+    }
+    let class = dir.join("fragile_teacher.py");
+    let text =
+        std::fs::read_to_string(root.join("deploy/experiments/frozenlake-python-teacher.toml"))
+            .unwrap()
+            .replace(
+                "deploy/python/value_teacher.py:ValueTeacher",
+                &format!("{}:Fragile", class.display()),
+            )
+            .replace("teachers = 24", "teachers = 4");
+    raising_plugin_aborts_its_runs(
+        &dir,
+        &text,
+        "ZeroDivisionError: the teacher lost count at step 17",
+    )
+    .await;
+}
+
 /// Every experiment file the repository ships is planned without a complaint (a file the docs
 /// tell people to run must run), the Gymnasium ones with the worlds the binary registers.
 #[test]

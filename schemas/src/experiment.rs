@@ -53,6 +53,9 @@ pub struct Experiment {
     pub teacher_model: String,
     /// Ranges of the teacher model's parameters that override the default population.
     pub population: BTreeMap<String, (f64, f64)>,
+    /// The teacher model's parameters that every teacher shares (`[teacher] params`: a Python
+    /// teacher's class); part of each drawn teacher's spec, so of the plan's fingerprint.
+    pub teacher_params: crate::spec::Params,
     pub protocol: SessionProtocol,
     pub conditions: Vec<Condition>,
     /// What a participant of a study goes through, around the teaching (`[study]`).
@@ -165,6 +168,10 @@ struct RawTeacher {
     model: Spanned<String>,
     #[serde(default)]
     population: BTreeMap<String, Spanned<(f64, f64)>>,
+    /// The same for every teacher (a Python teacher's class); each teacher's own values are
+    /// drawn from `population`.
+    #[serde(default)]
+    params: BTreeMap<String, crate::spec::Param>,
 }
 
 fn oracle() -> Spanned<String> {
@@ -546,6 +553,12 @@ impl Experiment {
                 .unwrap_or_else(|| PluginSpec::named("q-learning")),
             teacher_model,
             population,
+            teacher_params: crate::spec::Params(
+                raw.teacher
+                    .as_ref()
+                    .map(|t| t.params.clone())
+                    .unwrap_or_default(),
+            ),
             protocol,
             conditions,
             lines: Lines {

@@ -27,11 +27,11 @@
 //! that is not an action ends the run's attempt `aborted` with what went wrong
 //! ([`LearnerError::Failed`]); no row is written from it.
 
-use crate::interpreter::{describe, kwargs_dict, last_line, with_python};
+use crate::class::{instance, ClassSpec};
+use crate::interpreter::{kwargs_dict, last_line, with_python};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-use std::collections::HashMap;
-use std::sync::{Mutex, OnceLock};
+use std::sync::Mutex;
 use tutelage_learner::{Agent, Crediting, Inbound, Learned, LearnerError, Registered};
 use tutelage_schemas::spec::{Param, ParamError, PluginSpec};
 use tutelage_schemas::{
@@ -51,114 +51,22 @@ pub fn registered() -> Registered {
     }
 }
 
-/// A learner's class and its keyword arguments, read from the `[learner]` table.
-struct ClassSpec {
-    class: String,
-    kwargs: Vec<(String, Param)>,
-}
+/// The strategies the class has (its `strategies`).
+/// The methods a learner's class has.
+const METHODS: &[&str] = &["set_strategy", "learn", "act"];
 
 fn read(spec: &PluginSpec) -> Result<ClassSpec, ParamError> {
-    let mut r = spec.params.reader(NAME);
-    let Some(class) = r.take_text("class")? else {
-        return Err(r.refuse(
-            "needs the learner's class, as in params = { class = \"qlearner.py:QLearner\" } \
-             (a module or a .py file, a colon, the class)",
-        ));
-    };
-    let kwargs = r.take_rest();
-    r.finish()?;
-    if kwargs.iter().any(|(k, _)| k == "seed") {
-        return Err(spec.params.reader(NAME).refuse(
-            "`seed` is the run's, given to the class by Tutelage: remove it from the parameters",
-        ));
-    }
-    Ok(ClassSpec { class, kwargs })
+    crate::class::read(NAME, spec, "the learner's", "qlearner.py:QLearner")
+}
+
+fn load_class(py: Python<'_>, path: &str) -> Result<Py<PyAny>, String> {
+    crate::class::load(py, path, METHODS, "a learner")
 }
 
 fn refused(why: impl Into<String>) -> ParamError {
-    ParamError::Refused {
-        plugin: NAME.to_owned(),
-        why: why.into(),
-    }
+    crate::class::refused(NAME, why)
 }
 
-/// The class `path` names, imported once per process.
-fn load_class(py: Python<'_>, path: &str) -> Result<Py<PyAny>, String> {
-    static CLASSES: OnceLock<Mutex<HashMap<String, Py<PyAny>>>> = OnceLock::new();
-    let cache = CLASSES.get_or_init(Default::default);
-    if let Some(c) = cache.lock().unwrap_or_else(|e| e.into_inner()).get(path) {
-        return Ok(c.clone_ref(py));
-    }
-    let Some((module, class)) = path.rsplit_once(':') else {
-        return Err(format!(
-            "class = {path:?} names no class: write the module or file, a colon, and the class, \
-             as in \"qlearner.py:QLearner\""
-        ));
-    };
-    let named = module;
-    let module = if module.ends_with(".py") {
-        let file = std::path::Path::new(module);
-        if !file.is_file() {
-            let here = std::env::current_dir().unwrap_or_default();
-            return Err(format!(
-                "there is no file {module} (looked for it from {})",
-                here.display()
-            ));
-        }
-        let name = file
-            .file_stem()
-            .and_then(|s| s.to_str())
-            .unwrap_or("learner");
-        let util = py.import("importlib.util").map_err(|e| last_line(&e))?;
-        let loaded: PyResult<Bound<'_, PyAny>> = (|| {
-            let sys = py.import("sys")?;
-            // The file's own modules beside it are found, as when it is run as a script.
-            let dir = file.parent().map(|d| d.to_string_lossy().into_owned());
-            let path = sys.getattr("path")?;
-            if let Some(dir) = dir.filter(|d| !d.is_empty()) {
-                if !path.contains(&dir)? {
-                    path.call_method1("append", (dir,))?;
-                }
-            }
-            let spec = util.call_method1("spec_from_file_location", (name, module))?;
-            let m = util.call_method1("module_from_spec", (&spec,))?;
-            sys.getattr("modules")?.set_item(name, &m)?;
-            spec.getattr("loader")?.call_method1("exec_module", (&m,))?;
-            Ok(m)
-        })();
-        loaded.map_err(|e| format!("{module}: {}", last_line(&e)))?
-    } else {
-        py.import(module)
-            .map_err(
-                |e| match e.is_instance_of::<pyo3::exceptions::PyModuleNotFoundError>(py) {
-                    true => format!(
-                        "there is no Python module {module:?} in {} or the working directory",
-                        describe(module)
-                    ),
-                    false => format!("{module}: {}", last_line(&e)),
-                },
-            )?
-            .into_any()
-    };
-    let c = module
-        .getattr(class)
-        .map_err(|_| format!("{named} has no class {class:?}"))?;
-    for method in ["set_strategy", "learn", "act"] {
-        if !c.hasattr(method).unwrap_or(false) {
-            return Err(format!(
-                "{path} has no method `{method}` (a learner has set_strategy, learn and act)"
-            ));
-        }
-    }
-    let c = c.unbind();
-    cache
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .insert(path.to_owned(), c.clone_ref(py));
-    Ok(c)
-}
-
-/// The strategies the class has (its `strategies`).
 fn strategies(class: &Bound<'_, PyAny>, path: &str) -> Result<Vec<String>, String> {
     class
         .getattr("strategies")
@@ -200,21 +108,6 @@ fn check_strategy(learner: &PluginSpec, strategy: &PluginSpec) -> Result<(), Par
         let made = instance(py, &class, &c, 0).map_err(refused)?;
         set_strategy(py, made.bind(py), strategy).map_err(refused)
     })
-}
-
-fn instance(
-    py: Python<'_>,
-    class: &Py<PyAny>,
-    c: &ClassSpec,
-    seed: u64,
-) -> Result<Py<PyAny>, String> {
-    let kw = kwargs_dict(py, &c.kwargs).map_err(|e| last_line(&e))?;
-    kw.set_item("seed", seed).map_err(|e| last_line(&e))?;
-    class
-        .bind(py)
-        .call((), Some(&kw))
-        .map(Bound::unbind)
-        .map_err(|e| format!("{}(…): {}", c.class, last_line(&e)))
 }
 
 fn set_strategy(py: Python<'_>, learner: &Bound<'_, PyAny>, s: &PluginSpec) -> Result<(), String> {
@@ -311,17 +204,10 @@ impl PyLearner {
         obs: &Observation,
         pointed: &[ActionId],
     ) -> PyResult<Bound<'py, PyDict>> {
-        let d = PyDict::new(py);
-        d.set_item("state", obs.state.0)?;
-        d.set_item(
-            "actions",
-            PyList::new(py, obs.actions.iter().map(|a| a.id.0))?,
-        )?;
+        let d = crate::class::observation(py, obs)?;
         d.set_item("undo", obs.undo.map(|u| u.0))?;
         d.set_item("pointed", PyList::new(py, pointed.iter().map(|a| a.0))?)?;
         d.set_item("test", obs.phase == Phase::Test)?;
-        d.set_item("step", obs.step)?;
-        d.set_item("episode", obs.episode)?;
         Ok(d)
     }
 }

@@ -154,7 +154,7 @@ impl Cores {
         let mut handled = 0;
         if let Ok(mut o) = codec::decode::<Observation>(bytes) {
             o.run = run.clone();
-            let _ = self.teacher.on_observation(&o);
+            let _ = self.teacher.on_observation(&o).ok();
             let _ = self.recorder.observation(&o, now_us);
             let _ = self.learner.handle_observation(o, now_us);
             handled += 1;

@@ -43,8 +43,14 @@ pub fn plan(e: &Experiment) -> Result<Vec<RunSpec>, ExperimentError> {
         }
         vec![PluginSpec::named(HUMAN); e.teachers as usize]
     } else {
-        tutelage_teacher::population(&e.teacher_model, &e.population, e.teachers, e.seed)
-            .map_err(at(e.lines.teacher))?
+        tutelage_teacher::population(
+            &e.teacher_model,
+            &e.teacher_params,
+            &e.population,
+            e.teachers,
+            e.seed,
+        )
+        .map_err(at(e.lines.teacher))?
     };
     let plan = if e.teacher_model == HUMAN {
         e.plan_hash(&[])

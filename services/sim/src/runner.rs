@@ -108,6 +108,7 @@ pub fn play(spec: &RunSpec, hooks: Hooks<'_>) -> Result<RunResult, RunError> {
         later: BTreeMap::new(),
         sent: 0,
         hooks,
+        stopped: false,
     };
     s.play().map_err(|e| e.of(run()))?;
     if let Some(reason) = s.record.failed.take() {
@@ -136,6 +137,8 @@ struct Session<'a> {
     later: BTreeMap<(u64, u64), Delivery>,
     sent: u64,
     hooks: Hooks<'a>,
+    /// A plugin failed and logged so: the session plays no further.
+    stopped: bool,
 }
 
 /// A session's failure, before it is told which run it was.
@@ -163,6 +166,9 @@ impl Session<'_> {
         };
         self.observation(first);
         loop {
+            if self.stopped {
+                return Ok(());
+            }
             match self.due.pop_front() {
                 Some(d) => self.deliver(d)?,
                 None => {
@@ -197,6 +203,7 @@ impl Session<'_> {
     fn failed(&mut self, e: EnvError) -> Result<(), Failure> {
         let f = self.env.fail_on(e).map_err(Failure::Environment)?;
         self.publish(Logged::Failed(f));
+        self.stopped = true;
         Ok(())
     }
 
@@ -215,7 +222,16 @@ impl Session<'_> {
         let Logged::Observation(obs) = self.publish(Logged::Observation(obs)) else {
             unreachable!()
         };
-        let answer = self.teacher.on_observation(&obs);
+        let answer = match self.teacher.on_observation(&obs) {
+            Ok(a) => a,
+            // The teacher's model failed: recorded as far as it went, then `aborted`; the
+            // session stops here (the learner waits for an answer that will not come).
+            Err(f) => {
+                self.publish(Logged::Failed(f));
+                self.stopped = true;
+                return;
+            }
+        };
         self.due.push_back(Delivery::Observation(obs));
         if let Some(answer) = answer {
             let mut f = answer.feedback;
@@ -276,6 +292,7 @@ impl Session<'_> {
                 // The learner's plugin failed: recorded as far as it went, then `aborted`.
                 Output::Failed(f) => {
                     self.publish(Logged::Failed(f));
+                    self.stopped = true;
                 }
                 Output::Finished => {}
             }

@@ -9,7 +9,7 @@ use crate::registry::make_teacher;
 use crate::teacher::TeacherModel;
 use std::time::Duration;
 use tutelage_schemas::spec::ParamError;
-use tutelage_schemas::{Feedback, FeedbackSource, Observation, RunId, RunSpec};
+use tutelage_schemas::{Failed, Feedback, FeedbackSource, Observation, RunId, RunSpec, Service};
 
 /// A feedback message and, for real-time pacing, how long after the observation to send it.
 #[derive(Debug, Clone, PartialEq)]
@@ -25,6 +25,8 @@ pub struct TeacherCore {
     /// The step of the last observation answered: an observation again (a duplicate, a
     /// replay) or an older one gets no second answer.
     answered: Option<u64>,
+    /// The model failed: nothing more is answered.
+    failed: bool,
 }
 
 impl TeacherCore {
@@ -34,19 +36,33 @@ impl TeacherCore {
             model: make_teacher(spec)?,
             seq: 0,
             answered: None,
+            failed: false,
         })
     }
 
     /// The answer to `obs`, or `None` when it needs none (test phase, session over) or was
-    /// answered already (an observation is answered once, in step order).
-    pub fn on_observation(&mut self, obs: &Observation) -> Option<Answer> {
-        if !obs.expects_feedback() || self.answered.is_some_and(|s| obs.step <= s) {
-            return None;
+    /// answered already (an observation is answered once, in step order). `Err` when the
+    /// model failed (a Python teacher raised): the message that ends the run's log, numbered
+    /// after the last answer; the session gets no more answers.
+    pub fn on_observation(&mut self, obs: &Observation) -> Result<Option<Answer>, Failed> {
+        if self.failed || !obs.expects_feedback() || self.answered.is_some_and(|s| obs.step <= s) {
+            return Ok(None);
         }
         self.answered = Some(obs.step);
-        let r = self.model.answer(obs);
         self.seq += 1;
-        Some(Answer {
+        let r = match self.model.answer(obs) {
+            Ok(r) => r,
+            Err(reason) => {
+                self.failed = true;
+                return Err(Failed {
+                    run: self.run.clone(),
+                    seq: self.seq,
+                    service: Service::Teacher,
+                    reason,
+                });
+            }
+        };
+        Ok(Some(Answer {
             feedback: Feedback {
                 run: self.run.clone(),
                 seq: self.seq,
@@ -58,7 +74,7 @@ impl TeacherCore {
                 sent_at_us: 0,
             },
             delay: r.delay,
-        })
+        }))
     }
 }
 
@@ -80,14 +96,12 @@ mod tests {
         );
         let msgs = two_observations(&spec);
         let mut core = TeacherCore::new(&spec).unwrap();
-        let first = core.on_observation(&msgs[0]).expect("answered");
-        assert!(core.on_observation(&msgs[0]).is_none(), "answered twice");
-        let second = core.on_observation(&msgs[1]).expect("the next is answered");
+        let mut answer = |o| core.on_observation(o).unwrap();
+        let first = answer(&msgs[0]).expect("answered");
+        assert!(answer(&msgs[0]).is_none(), "answered twice");
+        let second = answer(&msgs[1]).expect("the next is answered");
         assert_eq!(second.feedback.seq, first.feedback.seq + 1);
-        assert!(
-            core.on_observation(&msgs[0]).is_none(),
-            "an older one answered"
-        );
+        assert!(answer(&msgs[0]).is_none(), "an older one answered");
     }
 
     /// Two training observations of a kitchen session, from its environment core.

@@ -21,5 +21,5 @@ pub mod workspace;
 pub use crate::core::{Answer, TeacherCore};
 pub use model::{Oracle, OracleTeacher, TeacherParams};
 pub use population::Population;
-pub use registry::{make_teacher, population, TEACHERS};
+pub use registry::{make_teacher, population, register, Registered, TEACHERS};
 pub use teacher::{Reply, TeacherModel};

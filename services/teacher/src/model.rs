@@ -319,29 +319,31 @@ impl Oracle {
 }
 
 impl crate::teacher::TeacherModel for Oracle {
-    fn answer(&mut self, obs: &Observation) -> crate::teacher::Reply {
-        let reward = obs
-            .transition
-            .filter(|t| t.phase == tutelage_schemas::Phase::Training)
-            .and_then(|t| {
-                if t.outcome == Outcome::Goal {
-                    self.goals += 1;
-                }
-                self.teacher.reward(&t, &mut self.rng)
-            });
-        let end_training = self.goals >= self.teacher.params.goals_to_finish;
-        let guidance = if end_training {
-            None
-        } else {
-            self.teacher.guidance(obs, &mut self.rng)
-        };
-        let delay = self.teacher.delay(&mut self.rng);
-        crate::teacher::Reply {
-            reward,
-            guidance,
-            end_training,
-            delay,
-        }
+    fn answer(&mut self, obs: &Observation) -> Result<crate::teacher::Reply, String> {
+        Ok({
+            let reward = obs
+                .transition
+                .filter(|t| t.phase == tutelage_schemas::Phase::Training)
+                .and_then(|t| {
+                    if t.outcome == Outcome::Goal {
+                        self.goals += 1;
+                    }
+                    self.teacher.reward(&t, &mut self.rng)
+                });
+            let end_training = self.goals >= self.teacher.params.goals_to_finish;
+            let guidance = if end_training {
+                None
+            } else {
+                self.teacher.guidance(obs, &mut self.rng)
+            };
+            let delay = self.teacher.delay(&mut self.rng);
+            crate::teacher::Reply {
+                reward,
+                guidance,
+                end_training,
+                delay,
+            }
+        })
     }
 }
 

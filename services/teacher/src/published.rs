@@ -135,16 +135,18 @@ impl Griffith {
 }
 
 impl TeacherModel for Griffith {
-    fn answer(&mut self, obs: &Observation) -> Reply {
-        let reward = self.session.saw(obs).and_then(|t| {
-            let s = &mut self.session;
-            if !s.rng.gen_bool(self.params.likelihood) {
-                return None;
-            }
-            let right = s.rng.gen_bool(self.params.consistency);
-            Some(if s.optimal(&t) == right { 1.0 } else { -1.0 })
-        });
-        self.session.reply(reward)
+    fn answer(&mut self, obs: &Observation) -> Result<Reply, String> {
+        Ok({
+            let reward = self.session.saw(obs).and_then(|t| {
+                let s = &mut self.session;
+                if !s.rng.gen_bool(self.params.likelihood) {
+                    return None;
+                }
+                let right = s.rng.gen_bool(self.params.consistency);
+                Some(if s.optimal(&t) == right { 1.0 } else { -1.0 })
+            });
+            self.session.reply(reward)
+        })
     }
 }
 
@@ -219,19 +221,21 @@ impl Sabl {
 }
 
 impl TeacherModel for Sabl {
-    fn answer(&mut self, obs: &Observation) -> Reply {
-        let reward = self.session.saw(obs).and_then(|t| {
-            let right = self.session.optimal(&t);
-            // The judgment errs with ε; then the strategy's silence.
-            let s = &mut self.session;
-            let says_right = right != s.rng.gen_bool(self.params.epsilon);
-            if says_right {
-                (!s.rng.gen_bool(self.params.mu_plus)).then_some(1.0)
-            } else {
-                (!s.rng.gen_bool(self.params.mu_minus)).then_some(-1.0)
-            }
-        });
-        self.session.reply(reward)
+    fn answer(&mut self, obs: &Observation) -> Result<Reply, String> {
+        Ok({
+            let reward = self.session.saw(obs).and_then(|t| {
+                let right = self.session.optimal(&t);
+                // The judgment errs with ε; then the strategy's silence.
+                let s = &mut self.session;
+                let says_right = right != s.rng.gen_bool(self.params.epsilon);
+                if says_right {
+                    (!s.rng.gen_bool(self.params.mu_plus)).then_some(1.0)
+                } else {
+                    (!s.rng.gen_bool(self.params.mu_minus)).then_some(-1.0)
+                }
+            });
+            self.session.reply(reward)
+        })
     }
 }
 
@@ -336,18 +340,20 @@ impl Coach {
 }
 
 impl TeacherModel for Coach {
-    fn answer(&mut self, obs: &Observation) -> Reply {
-        let reward = self.session.saw(obs).and_then(|t| {
-            let adv = self.advantage(t.from, t.action);
-            self.count(t.from, t.action);
-            if !self.session.rng.gen_bool(self.params.feedback_probability)
-                || adv.abs() < self.params.threshold
-            {
-                return None;
-            }
-            Some(adv.clamp(-1.0, 1.0))
-        });
-        self.session.reply(reward)
+    fn answer(&mut self, obs: &Observation) -> Result<Reply, String> {
+        Ok({
+            let reward = self.session.saw(obs).and_then(|t| {
+                let adv = self.advantage(t.from, t.action);
+                self.count(t.from, t.action);
+                if !self.session.rng.gen_bool(self.params.feedback_probability)
+                    || adv.abs() < self.params.threshold
+                {
+                    return None;
+                }
+                Some(adv.clamp(-1.0, 1.0))
+            });
+            self.session.reply(reward)
+        })
     }
 }
 
@@ -399,13 +405,17 @@ mod tests {
         let mut g = Griffith::new(&spec(t)).unwrap();
         for _ in 0..1000 {
             assert_eq!(
-                g.answer(&after(s0(), KitchenAction::PickUp(FLOUR))).reward,
+                g.answer(&after(s0(), KitchenAction::PickUp(FLOUR)))
+                    .unwrap()
+                    .reward,
                 Some(1.0)
             );
             // The tray first: 15 actions remain either way, but picking up an ingredient
             // leaves 14, so the tray is not optimal.
             assert_eq!(
-                g.answer(&after(s0(), KitchenAction::PickUp(TRAY))).reward,
+                g.answer(&after(s0(), KitchenAction::PickUp(TRAY)))
+                    .unwrap()
+                    .reward,
                 Some(-1.0)
             );
         }
@@ -419,7 +429,11 @@ mod tests {
         let mut g = Griffith::new(&spec(t)).unwrap();
         let n = 20_000;
         let rs: Vec<f64> = (0..n)
-            .filter_map(|_| g.answer(&after(s0(), KitchenAction::PickUp(FLOUR))).reward)
+            .filter_map(|_| {
+                g.answer(&after(s0(), KitchenAction::PickUp(FLOUR)))
+                    .unwrap()
+                    .reward
+            })
             .collect();
         let given = rs.len() as f64 / n as f64;
         let right = rs.iter().filter(|r| **r > 0.0).count() as f64 / rs.len() as f64;
@@ -444,8 +458,9 @@ mod tests {
                 (KitchenAction::PickUp(SPOON), false),
             ] {
                 let (p, m) = s.probabilities(right);
-                let rs: Vec<Option<f64>> =
-                    (0..n).map(|_| s.answer(&after(s0(), a)).reward).collect();
+                let rs: Vec<Option<f64>> = (0..n)
+                    .map(|_| s.answer(&after(s0(), a)).unwrap().reward)
+                    .collect();
                 let share = |v: f64| rs.iter().filter(|r| **r == Some(v)).count() as f64 / n as f64;
                 assert!(
                     (share(1.0) - p).abs() < 0.015 && (share(-1.0) - m).abs() < 0.015,
@@ -476,14 +491,14 @@ mod tests {
         // Against a uniform prior the best action has a positive advantage, a poor one negative.
         assert!(c.advantage(s0(), right.id()) > 0.0);
         assert!(c.advantage(s0(), wrong.id()) < 0.0);
-        let first = c.answer(&after(s0(), right)).reward.unwrap();
+        let first = c.answer(&after(s0(), right)).unwrap().reward.unwrap();
         assert!(first > 0.0);
         // Diminishing returns: as picking up the flour becomes the learner's habit, the praise
         // for it shrinks to silence.
         let mut last = first;
         let mut silent_after = None;
         for i in 0..200 {
-            match c.answer(&after(s0(), right)).reward {
+            match c.answer(&after(s0(), right)).unwrap().reward {
                 Some(r) => {
                     assert!(
                         r > 0.0 && r <= last + 1e-12,
@@ -501,6 +516,7 @@ mod tests {
         // Against that habit, any other action is a lapse.
         assert!(
             c.answer(&after(s0(), KitchenAction::PickUp(TRAY)))
+                .unwrap()
                 .reward
                 .unwrap()
                 < 0.0

@@ -6,8 +6,10 @@ use tutelage_schemas::{ObjectId, Observation};
 
 /// A simulated teacher: it answers the observations that expect feedback.
 pub trait TeacherModel: Send {
-    /// The answer to a training observation of a running session.
-    fn answer(&mut self, obs: &Observation) -> Reply;
+    /// The answer to a training observation of a running session. Only a model that can fail
+    /// (a teacher written in Python) returns an error, its reason: the session ends there, and
+    /// the attempt is `aborted` with it.
+    fn answer(&mut self, obs: &Observation) -> Result<Reply, String>;
 }
 
 /// A teacher's answer to one observation.

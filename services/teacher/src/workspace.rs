@@ -63,42 +63,47 @@ impl Dialog {
 }
 
 impl crate::teacher::TeacherModel for Dialog {
-    fn answer(&mut self, obs: &tutelage_schemas::Observation) -> crate::teacher::Reply {
-        let mut reward = None;
-        if obs
-            .transition
-            .is_some_and(|t| t.outcome == tutelage_schemas::Outcome::Goal)
-        {
-            reward = Some(1.0);
-            self.unaided = if self.led_this_episode {
-                0
-            } else {
-                self.unaided + 1
-            };
-            self.leading = false;
-            self.led_this_episode = false;
-        }
-        if obs.asking && !self.leading {
-            if self.demonstrated {
-                reward = Some(-1.0);
+    fn answer(
+        &mut self,
+        obs: &tutelage_schemas::Observation,
+    ) -> Result<crate::teacher::Reply, String> {
+        Ok({
+            let mut reward = None;
+            if obs
+                .transition
+                .is_some_and(|t| t.outcome == tutelage_schemas::Outcome::Goal)
+            {
+                reward = Some(1.0);
+                self.unaided = if self.led_this_episode {
+                    0
+                } else {
+                    self.unaided + 1
+                };
+                self.leading = false;
+                self.led_this_episode = false;
             }
-            self.demonstrated = true;
-            self.leading = true;
-        }
-        let guidance = if self.leading {
-            self.led_this_episode = true;
-            self.teacher
-                .steps(obs.state)
-                .first()
-                .map(|a| tutelage_schemas::ObjectId(a.0 as u8))
-        } else {
-            None
-        };
-        crate::teacher::Reply {
-            reward,
-            guidance,
-            end_training: self.unaided >= self.goals_to_finish,
-            delay: self.delay,
-        }
+            if obs.asking && !self.leading {
+                if self.demonstrated {
+                    reward = Some(-1.0);
+                }
+                self.demonstrated = true;
+                self.leading = true;
+            }
+            let guidance = if self.leading {
+                self.led_this_episode = true;
+                self.teacher
+                    .steps(obs.state)
+                    .first()
+                    .map(|a| tutelage_schemas::ObjectId(a.0 as u8))
+            } else {
+                None
+            };
+            crate::teacher::Reply {
+                reward,
+                guidance,
+                end_training: self.unaided >= self.goals_to_finish,
+                delay: self.delay,
+            }
+        })
     }
 }
