@@ -1583,6 +1583,32 @@ async fn a_python_environment_that_raises_aborts_its_run_with_the_reason_and_the
     raising_plugin_aborts_its_runs(&dir, &text, "ValueError: the floor gave way at step 17").await;
 }
 
+/// A Python environment whose 17th step never returns in some runs (`tests/data/stuck.py`):
+/// its `time_limit_s` interrupts the call, and each such run ends `aborted` saying so, after
+/// three attempts, never a hung experiment; the others are `complete`, as in memory.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_python_environment_that_hangs_is_interrupted_and_its_run_aborted() {
+    tutelage_python::register();
+    let dir = scratch("stuck");
+    for module in ["corridor.py", "collapsing.py", "stuck.py"] {
+        let from = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/data")
+            .join(module);
+        std::fs::copy(from, dir.join(module)).unwrap();
+    }
+    tutelage_python::interpreter::add_to_path(&dir).unwrap();
+    let text = small_experiment("stuck", 4, "").replace(
+        "[environment]\nname = \"kitchen\"",
+        "[environment]\nname = \"gymnasium\"\nparams = { id = \"stuck:Stuck-v0\", length = 8, actions = \"back, forward\", undo = \"back:forward\", time_limit_s = 0.5 }",
+    );
+    raising_plugin_aborts_its_runs(
+        &dir,
+        &text,
+        "it took longer than 0.5 s and was interrupted (the plugin's time_limit_s)",
+    )
+    .await;
+}
+
 /// A Python learner that raises when asked for step 17 of some runs
 /// (`tests/data/fragile_learner.py`): as for an environment, each such run ends `aborted` with
 /// the exception's last line after three attempts, the others are `complete` and equal to the

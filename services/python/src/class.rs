@@ -1,6 +1,7 @@
 //! A lab's Python class as a plugin: named in an experiment file (`class = "module:Class"` or
 //! `"path/file.py:Class"`), imported once per process, made once per run with the run's seed
-//! and the table's other parameters as keyword arguments. The learner ([`crate::learner`]) and
+//! and the table's other parameters as keyword arguments (all but `time_limit_s`, how long one
+//! call into it may take: `crate::interpreter::limited`). The learner ([`crate::learner`]) and
 //! the teacher ([`crate::teacher`]) plugins are both made this way.
 
 use crate::interpreter::{describe, kwargs_dict, last_line};
@@ -15,6 +16,8 @@ use tutelage_schemas::Observation;
 pub struct ClassSpec {
     pub class: String,
     pub kwargs: Vec<(String, Param)>,
+    /// How long one call into it may take (`time_limit_s`, Tutelage's, not passed on).
+    pub time_limit: std::time::Duration,
 }
 
 /// The class and keyword arguments of `plugin`'s table; `what` names it in the refusal (`the
@@ -32,6 +35,7 @@ pub fn read(
              file, a colon, the class)"
         )));
     };
+    let time_limit = crate::interpreter::take_time_limit(&mut r)?;
     let kwargs = r.take_rest();
     r.finish()?;
     if kwargs.iter().any(|(k, _)| k == "seed") {
@@ -39,7 +43,11 @@ pub fn read(
             "`seed` is the run's, given to the class by Tutelage: remove it from the parameters",
         ));
     }
-    Ok(ClassSpec { class, kwargs })
+    Ok(ClassSpec {
+        class,
+        kwargs,
+        time_limit,
+    })
 }
 
 /// The class `path` names, imported once per process, with every method of `methods` (`kind`

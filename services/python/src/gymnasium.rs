@@ -11,7 +11,8 @@
 //!
 //! Parameters: `id` (required), `actions` (names, comma-separated, one per action; default
 //! the action's index), `undo` (pairs of names that reverse each other, `"left:right,
-//! up:down"`); every other parameter is passed to `gymnasium.make` as a keyword argument (a
+//! up:down"`), `time_limit_s` (how long one `reset` or `step` may take before it is interrupted,
+//! default 30); every other parameter is passed to `gymnasium.make` as a keyword argument (a
 //! whole number as an `int`). Discrete action and observation spaces only; an environment
 //! without a transition table is refused for now (a state index for other observations, and
 //! an oracle without a table, are the next step).
@@ -22,7 +23,7 @@
 //! limit is truncated; anything else goes on (CliffWalking's cliff, −100 and back to the
 //! start, does not end an episode in Gymnasium and is not a disaster here).
 
-use crate::interpreter::{describe, kwargs_dict, last_line, with_python};
+use crate::interpreter::{describe, kwargs_dict, last_line, limited, with_python};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyModule, PyTuple};
 use std::collections::HashMap;
@@ -57,6 +58,8 @@ pub struct GymModel {
     /// An explored task's states by their hash (`env.unwrapped.hash()`): its engine knows
     /// a state by it, not by the observation.
     by_hash: Option<Arc<HashMap<String, u32>>>,
+    /// How long one `reset` or `step` may take (`time_limit_s`).
+    time_limit: std::time::Duration,
 }
 
 /// The registry's factory: the description of the environment `spec` names, read once per
@@ -129,6 +132,11 @@ fn make_env<'py>(
 }
 
 impl GymModel {
+    fn limited_to(mut self, time_limit: std::time::Duration) -> Self {
+        self.time_limit = time_limit;
+        self
+    }
+
     fn read(spec: &PluginSpec) -> Result<GymModel, ParamError> {
         let mut r = spec.params.reader(NAME);
         let refuse = |r: &tutelage_schemas::spec::ParamReader, why: String| r.refuse(why);
@@ -141,6 +149,7 @@ impl GymModel {
         };
         let names = r.take_text("actions")?;
         let undo = r.take_text("undo")?;
+        let time_limit = crate::interpreter::take_time_limit(&mut r)?;
         let kwargs = r.take_rest();
         r.finish()?;
         let reader = spec.params.reader(NAME);
@@ -190,7 +199,8 @@ impl GymModel {
                     reader.refuse(format!("{id} has no transition table (env.unwrapped.P), and exploring it by its state hash failed: {why}"))
                 })?;
                 let _ = env.call_method0("close");
-                return finish(reader, id, kwargs, names, undo, default_names, explored);
+                return finish(reader, id, kwargs, names, undo, default_names, explored)
+                    .map(|m| m.limited_to(time_limit));
             }
             let (n_states, obs_start) = space("observation_space")?;
             if !(1..=i64::from(u32::MAX >> 1)).contains(&n_states) {
@@ -271,6 +281,7 @@ impl GymModel {
                 frames,
             };
             finish(reader, id, kwargs, names, undo, default_names, table)
+                .map(|m| m.limited_to(time_limit))
         })
     }
 
@@ -369,6 +380,7 @@ fn finish(
         starts,
         frames,
         by_hash,
+        time_limit: std::time::Duration::from_secs_f64(crate::interpreter::DEFAULT_CALL_LIMIT_S),
     })
 }
 
@@ -613,6 +625,7 @@ struct ModelView {
     goal_reward: f64,
     /// An explored task's states by their hash, and its `unwrapped.hash` (bound).
     by_hash: Option<(Arc<HashMap<String, u32>>, Py<PyAny>)>,
+    time_limit: std::time::Duration,
 }
 
 impl GymEngine {
@@ -646,6 +659,7 @@ impl GymEngine {
                     actions: m.names.len() as u16,
                     goal_reward: m.goal_reward,
                     by_hash,
+                    time_limit: m.time_limit,
                 },
                 state: m.starts[0],
             })
@@ -680,11 +694,10 @@ impl Environment for GymEngine {
         let s = with_python(|py| -> Result<StateIndex, String> {
             let kw = PyDict::new(py);
             kw.set_item("seed", seed).map_err(|e| last_line(&e))?;
-            let out = self
-                .env
-                .bind(py)
-                .call_method("reset", (), Some(&kw))
-                .map_err(|e| last_line(&e))?;
+            let env = self.env.bind(py);
+            let out = limited(py, self.model.time_limit, || {
+                env.call_method("reset", (), Some(&kw))
+            })?;
             let obs = out.get_item(0).map_err(|e| last_line(&e))?;
             self.state_of(&obs)
         })
@@ -701,11 +714,8 @@ impl Environment for GymEngine {
             });
         }
         let (state, reward, terminated, truncated) = with_python(|py| -> Result<_, String> {
-            let out = self
-                .step
-                .bind(py)
-                .call1((a.0,))
-                .map_err(|e| last_line(&e))?;
+            let step = self.step.bind(py);
+            let out = limited(py, self.model.time_limit, || step.call1((a.0,)))?;
             let t = out
                 .cast::<PyTuple>()
                 .map_err(|_| format!("step returned {out}, not a tuple"))?;

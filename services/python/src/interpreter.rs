@@ -10,6 +10,10 @@
 //! directory comes last on the path, as for `python3 -c`: a lab's own module beside its
 //! experiment file is found (`id = "my_tasks:Corridor-v0"` imports it), and `PYTHONPATH` works
 //! as usual.
+//!
+//! Every call into a plugin runs under a time limit ([`limited`]): a watchdog thread raises a
+//! `TimeoutError` in a call past it, so a plugin that loops for ever ends its run's attempt
+//! instead of hanging its service.
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -114,4 +118,135 @@ pub fn kwargs_dict<'py>(
         }
     }
     Ok(kw)
+}
+
+/// How long one call into a plugin (a step, a learner's `act`, a teacher's `answer`) may take
+/// before it is interrupted, unless its table says otherwise (`time_limit_s`). A plugin's
+/// construction and imports are not limited (a PyTorch import takes seconds).
+pub const DEFAULT_CALL_LIMIT_S: f64 = 30.0;
+
+/// A plugin's `time_limit_s`, read from its table: seconds, from a millisecond to an hour.
+pub fn take_time_limit(
+    r: &mut tutelage_schemas::spec::ParamReader<'_>,
+) -> Result<std::time::Duration, tutelage_schemas::spec::ParamError> {
+    let s = r.take("time_limit_s", DEFAULT_CALL_LIMIT_S, 0.001, 3600.0)?;
+    Ok(std::time::Duration::from_secs_f64(s))
+}
+
+/// The calls into plugins under way: by call, the interpreter's id of its thread, when it must
+/// be over, and whether it was interrupted.
+type Calls = std::sync::Mutex<
+    std::collections::HashMap<u64, (std::os::raw::c_ulong, std::time::Instant, bool)>,
+>;
+
+fn calls() -> &'static Calls {
+    static CALLS: OnceLock<Calls> = OnceLock::new();
+    static WATCHDOG: OnceLock<()> = OnceLock::new();
+    WATCHDOG.get_or_init(|| {
+        std::thread::Builder::new()
+            .name("python-watchdog".into())
+            .spawn(watchdog)
+            .expect("a thread for the watchdog");
+    });
+    CALLS.get_or_init(Default::default)
+}
+
+/// Every 50 ms: a call past its time gets a `TimeoutError` raised in it (between two of its
+/// bytecodes; the interpreter lets go of its lock every few milliseconds, so the watchdog gets
+/// it even from a loop that never ends).
+fn watchdog() {
+    loop {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let now = std::time::Instant::now();
+        let late = calls()
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .values()
+            .any(|(_, by, fired)| !fired && *by <= now);
+        if !late {
+            continue;
+        }
+        Python::attach(|_py| {
+            // Under the interpreter's lock, so that no call ends between the check and the raise.
+            let mut c = calls().lock().unwrap_or_else(|e| e.into_inner());
+            for (thread, by, fired) in c.values_mut() {
+                if !*fired && *by <= now {
+                    *fired = true;
+                    // SAFETY: the lock is held; the thread id is one the interpreter gave.
+                    unsafe {
+                        pyo3::ffi::PyThreadState_SetAsyncExc(
+                            *thread as std::os::raw::c_long,
+                            pyo3::ffi::PyExc_TimeoutError,
+                        );
+                    }
+                }
+            }
+        });
+    }
+}
+
+/// Runs one call into a plugin under its time limit: its error as its last line, or, when it
+/// ran out of time, that it did (whatever it then returned).
+pub fn limited<T>(
+    py: Python<'_>,
+    limit: std::time::Duration,
+    f: impl FnOnce() -> PyResult<T>,
+) -> Result<T, String> {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let _ = py;
+    let id = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    // SAFETY: called with the interpreter attached (`py`).
+    let thread = unsafe { pyo3::ffi::PyThread_get_thread_ident() };
+    calls()
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .insert(id, (thread, std::time::Instant::now() + limit, false));
+    let out = f();
+    let fired = calls()
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .remove(&id)
+        .is_some_and(|(_, _, fired)| fired);
+    if fired {
+        // A raise that had not yet landed would land in whatever this thread runs next.
+        // SAFETY: the interpreter is attached; NULL clears this thread's pending exception.
+        unsafe {
+            pyo3::ffi::PyThreadState_SetAsyncExc(
+                thread as std::os::raw::c_long,
+                std::ptr::null_mut(),
+            );
+        }
+        return Err(format!(
+            "it took longer than {} s and was interrupted (the plugin's time_limit_s)",
+            limit.as_secs_f64()
+        ));
+    }
+    out.map_err(|e| last_line(&e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A call that never ends is interrupted at its limit, and the interpreter goes on: the
+    /// next call on the same thread runs, with nothing left pending from the interruption.
+    #[test]
+    fn a_call_past_its_limit_is_interrupted_and_the_next_one_runs() {
+        let limit = std::time::Duration::from_millis(300);
+        let started = std::time::Instant::now();
+        let e = with_python(|py| limited(py, limit, || py.run(c"while True: pass", None, None)))
+            .unwrap_err();
+        assert!(e.contains("longer than 0.3 s"), "{e}");
+        // Not a speed target: only that it did not run on (it would run forever).
+        assert!(started.elapsed() < std::time::Duration::from_secs(60));
+        let v: i64 = with_python(|py| {
+            limited(py, limit, || {
+                py.eval(c"sum(range(10))", None, None)?.extract()
+            })
+        })
+        .unwrap();
+        assert_eq!(v, 45);
+        let e = with_python(|py| limited(py, limit, || py.run(c"1 / 0", None, None))).unwrap_err();
+        assert_eq!(e, "ZeroDivisionError: division by zero");
+    }
 }

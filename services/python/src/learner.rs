@@ -28,7 +28,7 @@
 //! ([`LearnerError::Failed`]); no row is written from it.
 
 use crate::class::{instance, ClassSpec};
-use crate::interpreter::{kwargs_dict, last_line, with_python};
+use crate::interpreter::{kwargs_dict, last_line, limited, with_python};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use std::sync::Mutex;
@@ -175,6 +175,7 @@ impl PyLearner {
 
     fn learn_one(
         py: Python<'_>,
+        limit: std::time::Duration,
         o: &Bound<'_, PyAny>,
         t: &Transition,
         reward: f64,
@@ -194,9 +195,9 @@ impl PyLearner {
             Ok(d)
         })()
         .map_err(|e| last_line(&e))?;
-        o.call_method1("learn", (d,))
+        limited(py, limit, || o.call_method1("learn", (d,)))
             .map(drop)
-            .map_err(|e| format!("learn: {}", last_line(&e)))
+            .map_err(|e| format!("learn: {e}"))
     }
 
     fn obs_dict<'py>(
@@ -224,13 +225,14 @@ impl Agent for PyLearner {
         if let (Some(t), Some(k)) = (training, latest) {
             self.crediting.keep(k, t);
         }
+        let limit = self.class.time_limit;
         with_python(|py| {
             let o = self.object(py)?;
             for (t, r) in &assigned.older {
-                Self::learn_one(py, &o, t, 0.0, Some(*r), true)?;
+                Self::learn_one(py, limit, &o, t, 0.0, Some(*r), true)?;
             }
             if let Some(t) = &training {
-                Self::learn_one(py, &o, t, t.env_reward, assigned.latest, false)?;
+                Self::learn_one(py, limit, &o, t, t.env_reward, assigned.latest, false)?;
             }
             Ok(())
         })
@@ -264,9 +266,7 @@ impl Agent for PyLearner {
         let (action, chosen_by) = with_python(|py| -> Result<(ActionId, ChosenBy), String> {
             let o = self.object(py)?;
             let d = Self::obs_dict(py, obs, &pointed).map_err(|e| last_line(&e))?;
-            let answer = o
-                .call_method1("act", (d,))
-                .map_err(|e| format!("act: {}", last_line(&e)))?;
+            let answer = limited(py, self.class.time_limit, || o.call_method1("act", (d,))).map_err(|e| format!("act: {e}"))?;
             let (id, said) = match answer.extract::<(i64, String)>() {
                 Ok((id, by)) => (Some(id), Some(by)),
                 Err(_) => (answer.extract::<i64>().ok(), None),
@@ -318,8 +318,10 @@ impl Agent for PyLearner {
             let o = self.object(py)?;
             if o.hasattr("take").unwrap_or(false) {
                 let d = Self::obs_dict(py, obs, &[]).map_err(|e| last_line(&e))?;
-                o.call_method1("take", (d, action.0))
-                    .map_err(|e| format!("take: {}", last_line(&e)))?;
+                limited(py, self.class.time_limit, || {
+                    o.call_method1("take", (d, action.0))
+                })
+                .map_err(|e| format!("take: {e}"))?;
             }
             Ok(())
         })

@@ -19,7 +19,7 @@
 //! the run's attempt `aborted` with what went wrong; no feedback is sent from it.
 
 use crate::class::{instance, ClassSpec};
-use crate::interpreter::{last_line, with_python};
+use crate::interpreter::{last_line, limited, with_python};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::time::Duration;
@@ -185,9 +185,8 @@ impl TeacherModel for PyTeacher {
                 }
             };
             let d = obs_dict(py, obs).map_err(|e| last_line(&e))?;
-            let a = o
-                .call_method1("answer", (d,))
-                .map_err(|e| format!("answer: {}", last_line(&e)))?;
+            let a = limited(py, self.class.time_limit, || o.call_method1("answer", (d,)))
+                .map_err(|e| format!("answer: {e}"))?;
             reply(&a)
         })
     }
