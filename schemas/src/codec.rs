@@ -220,7 +220,7 @@ mod tests {
         let batch = crate::message::LogBatch {
             run: RunId::new("r1").unwrap(),
             attempt: 1,
-            service: crate::message::Service::Teacher,
+            service: crate::ids::Service::Teacher,
             instance: "i".into(),
             entries: Vec::new(),
             last: None,

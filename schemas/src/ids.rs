@@ -90,3 +90,40 @@ mod tests {
         }
     }
 }
+
+/// The four kinds of service, and the worker, which plays the environment, the learner and the
+/// teacher of a whole simulated run in one process (it is not one of [`Service::ALL`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Service {
+    Environment,
+    Learner,
+    Teacher,
+    Recorder,
+    Worker,
+}
+
+impl Service {
+    pub const ALL: [Service; 4] = [
+        Service::Environment,
+        Service::Learner,
+        Service::Teacher,
+        Service::Recorder,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Service::Environment => "environment",
+            Service::Learner => "learner",
+            Service::Teacher => "teacher",
+            Service::Recorder => "recorder",
+            Service::Worker => "worker",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Service> {
+        Service::ALL
+            .into_iter()
+            .chain([Service::Worker])
+            .find(|k| k.as_str() == s)
+    }
+}

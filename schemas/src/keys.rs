@@ -12,7 +12,8 @@
 //! lab's control messages on `…/control`. `docs/protocol.md` lists them all.
 
 use crate::ids::RunId;
-use crate::message::{Assignment, Service};
+use crate::ids::Service;
+use crate::message::Assignment;
 
 pub const ROOT: &str = "tutelage";
 

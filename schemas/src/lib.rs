@@ -15,6 +15,6 @@ pub mod seed;
 pub mod spec;
 pub mod validate;
 
-pub use ids::{ActionId, ObjectId, RunId, StateIndex};
+pub use ids::{ActionId, ObjectId, RunId, Service, StateIndex};
 pub use message::*;
 pub use spec::{Pacing, Params, PluginSpec, RunSpec, SessionProtocol};

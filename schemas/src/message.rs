@@ -7,7 +7,7 @@
 //! learner answers with a [`Decision`]; the environment steps and publishes the next
 //! observation, until one says the session is [`SessionStatus::Finished`].
 
-use crate::ids::{ActionId, ObjectId, RunId, StateIndex};
+use crate::ids::{ActionId, ObjectId, RunId, Service, StateIndex};
 use crate::spec::{PluginSpec, RunSpec};
 use serde::{Deserialize, Serialize};
 
@@ -430,43 +430,6 @@ pub struct LogBatch {
     /// a whole log from one whose tail never came. The recorder completes a run once every
     /// service's log has ended and every number up to each `n` is in.
     pub last: Option<u64>,
-}
-
-/// The four kinds of service, and the worker, which plays the environment, the learner and the
-/// teacher of a whole simulated run in one process (it is not one of [`Service::ALL`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub enum Service {
-    Environment,
-    Learner,
-    Teacher,
-    Recorder,
-    Worker,
-}
-
-impl Service {
-    pub const ALL: [Service; 4] = [
-        Service::Environment,
-        Service::Learner,
-        Service::Teacher,
-        Service::Recorder,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Service::Environment => "environment",
-            Service::Learner => "learner",
-            Service::Teacher => "teacher",
-            Service::Recorder => "recorder",
-            Service::Worker => "worker",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Service> {
-        Service::ALL
-            .into_iter()
-            .chain([Service::Worker])
-            .find(|k| k.as_str() == s)
-    }
 }
 
 /// A service has taken its part of a run and subscribed to its keys: the environment waits

@@ -436,8 +436,8 @@ impl RunSpec {
 
     /// The services that play this run: every one, except the teacher when a person teaches
     /// (a person may join late, and the agent does not wait for one).
-    pub fn participants(&self) -> &'static [crate::message::Service] {
-        use crate::message::Service::*;
+    pub fn participants(&self) -> &'static [crate::ids::Service] {
+        use crate::ids::Service::*;
         if self.taught_by_a_person() {
             &[Environment, Learner, Recorder]
         } else {

@@ -4,6 +4,7 @@
 //! these rules. Rules that need a service's state (is this run known here?) use the same
 //! error type, [`Invalid`], so every rejection is counted and logged the same way.
 
+use crate::ids::Service;
 use crate::message::*;
 use crate::spec::RunSpec;
 
