@@ -18,12 +18,19 @@
 //! The teaching page gets each observation pushed over a WebSocket (`/ws`) the moment it
 //! arrives, and sends with each reward the step it was showing, so that the reward goes to the
 //! action the person saw (credit rule `shown-action`).
+//!
+//! The files: this one holds the gateway's state, its watches and its handlers; [`seats`]
+//! judges when a participant has left or their time is up (no I/O, tested on made-up moments);
+//! [`flow`] the study's texts and pages; [`view`] what a page is shown of a run; [`lab`] the
+//! experimenter's view; [`listen`] the pages' server loop.
 
 pub mod flow;
 pub mod lab;
 pub mod listen;
+pub mod seats;
 pub mod view;
 pub use listen::{bind, PageListener, IDLE};
+pub use seats::Stage;
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Form, Query, State};
@@ -108,19 +115,6 @@ impl Study {
         self.next += 1;
         (pick, self.next - 1)
     }
-}
-
-/// Where a study's participant is in the flow.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Stage {
-    /// Consented; reading the instructions. No run yet.
-    Instructions,
-    /// Their run is playing.
-    Teaching,
-    /// The run is over; the questionnaire and the end page remain.
-    After,
-    /// Their part is over (completed or abandoned), and recorded so.
-    Done,
 }
 
 /// A study participant's seat: their run, who records it, where they are in the flow.
@@ -252,6 +246,10 @@ impl Gateway {
             .as_ref()
             .and_then(|t| t.flow.time_limit_s)
             .map(|s| Duration::from_secs(s.into()));
+        let watch = seats::Watch {
+            abandon_after: self.abandon_after,
+            time_limit,
+        };
         loop {
             tick.tick().await;
             let views: Vec<Arc<Mutex<RunView>>> =
@@ -259,35 +257,36 @@ impl Gateway {
             let mut due = Vec::new();
             for view in views {
                 let mut v = view.lock().unwrap();
-                let (seen, over, step) = (v.seen.elapsed(), v.is_over(), v.step());
-                let training = v.in_training();
+                let (since_heartbeat, session_over, step) =
+                    (v.seen.elapsed(), v.is_over(), v.step());
+                let (training, time_up) = (v.in_training(), v.time_up);
                 let run = v.run.clone();
                 let Some(seat) = v.seat.as_mut() else {
                     continue;
                 };
-                if seat.stage == Stage::Done {
-                    continue;
-                }
-                if let Some(limit) = self.abandon_after.filter(|l| seen >= *l) {
-                    let playing = (seat.stage == Stage::Teaching && !over).then_some(seat.attempt);
-                    seat.stage = Stage::Done;
-                    let reason = format!(
-                        "the participant's page sent no heartbeat for {} s (at step {step})",
-                        limit.as_secs()
-                    );
-                    v.ended = Some(reason.clone());
-                    v.changed();
-                    due.push(Due::Abandon(run, playing, reason));
-                } else if let (Some(limit), Some(began)) = (time_limit, seat.began) {
-                    if seat.stage == Stage::Teaching
-                        && training
-                        && !v.time_up
-                        && began.elapsed() >= limit
-                    {
+                let now = seats::SeatNow {
+                    stage: seat.stage,
+                    since_heartbeat,
+                    teaching_for: seat.began.map(|b| b.elapsed()),
+                    session_over,
+                    training,
+                    time_up,
+                    attempt: seat.attempt,
+                    step,
+                };
+                match watch.judge(&now) {
+                    Some(seats::Verdict::Abandoned { playing, reason }) => {
+                        seat.stage = Stage::Done;
+                        v.ended = Some(reason.clone());
+                        v.changed();
+                        due.push(Due::Abandon(run, playing, reason));
+                    }
+                    Some(seats::Verdict::TimeUp { step }) => {
                         v.time_up = true;
                         v.changed();
                         due.push(Due::TimeUp(run, step));
                     }
+                    None => {}
                 }
             }
             for d in due {
