@@ -14,6 +14,7 @@ use super::Execute;
 use anyhow::{bail, Context, Result};
 use rand::Rng;
 use std::path::{Path, PathBuf};
+use tutelage_schemas::keys;
 use tutelage_schemas::RunId;
 
 /// The user whose rules are the template.
@@ -60,12 +61,12 @@ pub fn with_teacher(conf: &str, user: &str, run: &str) -> Result<String> {
     let rules_end =
         last + conf[last..].find("      },\n").ok_or_else(missing)? + "      },\n".len();
     let rules = &conf[rules_start..rules_end];
-    // The template's run, from its feedback rule's key.
-    let key_at = rules
-        .find("key_exprs: [\"tutelage/run/")
-        .ok_or_else(missing)?
-        + "key_exprs: [\"tutelage/run/".len();
-    let template_run = &rules[key_at..key_at + rules[key_at..].find('/').ok_or_else(missing)?];
+    // The template's run, from its feedback rule's key (taken apart by the schemas' keys).
+    let key_at = rules.find("key_exprs: [\"").ok_or_else(missing)? + "key_exprs: [\"".len();
+    let key = &rules[key_at..key_at + rules[key_at..].find('"').ok_or_else(missing)?];
+    let template_run = keys::parse_run_key(key).ok_or_else(missing)?.run;
+    let template_run = RunId::new(template_run).map_err(|_| missing())?;
+    let run = RunId::new(run)?;
     let policy_at = conf
         .find(&format!("rules: [\"{TEMPLATE}-feedback\""))
         .ok_or_else(missing)?;
@@ -75,10 +76,8 @@ pub fn with_teacher(conf: &str, user: &str, run: &str) -> Result<String> {
     let subject = format!("      {{ id: \"{TEMPLATE}\", usernames: [\"{TEMPLATE}\"] }},\n");
     let subject_at = conf.find(&subject).ok_or_else(missing)?;
     let copy = |s: &str| {
-        s.replace(TEMPLATE, user).replace(
-            &format!("tutelage/run/{template_run}/"),
-            &format!("tutelage/run/{run}/"),
-        )
+        s.replace(TEMPLATE, user)
+            .replace(&keys::run_prefix(&template_run), &keys::run_prefix(&run))
     };
     // The three places, from the last to the first, so that each offset still holds.
     let mut out = conf.to_owned();
@@ -195,6 +194,7 @@ impl Execute for Grant {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tutelage_schemas::keys::Topic;
 
     const SHIPPED: &str = include_str!("../../../../deploy/zenoh/router.json5");
 
@@ -212,16 +212,11 @@ mod tests {
         }
         assert!(out.contains("{ id: \"teacher-ada\", usernames: [\"teacher-ada\"] }"));
         assert!(out.contains("\"teacher-ada-feedback\", \"teacher-ada-feedback-heard\""));
-        assert_eq!(
-            out.matches("tutelage/run/table1.undo.t003.r0/person")
-                .count(),
-            2
-        );
-        assert_eq!(
-            out.matches("tutelage/run/table1.undo.t003.r0/obs/*")
-                .count(),
-            2
-        );
+        let run = RunId::new("table1.undo.t003.r0").unwrap();
+        let person = keys::run(&run, Topic::Person);
+        assert_eq!(out.matches(person.as_str()).count(), 2, "{person}");
+        let obs = keys::run(&run, Topic::Obs);
+        assert_eq!(out.matches(obs.as_str()).count(), 2, "{obs}");
         // Nothing of the file was changed or lost: its lines are all there, in their order.
         let mut shipped = SHIPPED.lines().peekable();
         for line in out.lines() {
