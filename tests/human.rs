@@ -1433,6 +1433,19 @@ async fn a_participant_teaches_a_gymnasium_task_in_a_real_browser_on_a_desktop_a
         .await
         .unwrap();
         assert_eq!(rewards.len(), 2, "{device}: Good and Bad: {rewards:?}");
+        // Pointing is offered only where the world declares objects: a Gymnasium task has none.
+        assert_eq!(seen["pointed_text"], "", "{device}: {seen}");
+        let pointed: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM feedback WHERE run_id = ? AND guidance IS NOT NULL",
+        )
+        .bind(&run)
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+        assert_eq!(
+            pointed, 0,
+            "{device}: guidance sent in a world without objects"
+        );
         assert!(
             rewards[0].0 > 0.0 && rewards[1].0 < 0.0,
             "{device}: {rewards:?}"

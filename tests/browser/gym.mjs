@@ -46,6 +46,10 @@ try {
   };
   seen.frame_on_screen = await fits('#frame');
   seen.good_on_screen = await fits('#good');
+  // A key that points at an object in the kitchen points at nothing here: nothing is said or sent.
+  await page.keyboard.press('1');
+  await page.waitForTimeout(300);
+  seen.pointed_text = await page.textContent('#pointed');
   const s0 = await step();
   await press('#good');
   seen.good_step = s0;
