@@ -446,6 +446,41 @@ impl RunSpec {
     }
 }
 
+/// The plugins of one kind added to their registry from outside its crate (a Python world,
+/// learner or teacher, which needs the embedded interpreter the registry's crate does not
+/// link), by name: the binary adds them at start, and every registry finds them the same way.
+pub struct Added<T: Copy + 'static>(std::sync::RwLock<Vec<(&'static str, T)>>);
+
+impl<T: Copy + 'static> Added<T> {
+    pub const fn new() -> Self {
+        Added(std::sync::RwLock::new(Vec::new()))
+    }
+
+    /// Adds `plugin` as `name`; adding a name again replaces it.
+    pub fn add(&self, name: &'static str, plugin: T) {
+        let mut r = self.0.write().unwrap_or_else(|e| e.into_inner());
+        r.retain(|(n, _)| *n != name);
+        r.push((name, plugin));
+    }
+
+    pub fn get(&self, name: &str) -> Option<T> {
+        let r = self.0.read().unwrap_or_else(|e| e.into_inner());
+        r.iter().find(|(n, _)| *n == name).map(|(_, p)| *p)
+    }
+
+    /// The names added, in the order they were.
+    pub fn names(&self) -> Vec<&'static str> {
+        let r = self.0.read().unwrap_or_else(|e| e.into_inner());
+        r.iter().map(|(n, _)| *n).collect()
+    }
+}
+
+impl<T: Copy + 'static> Default for Added<T> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,8 +8,8 @@
 
 use crate::kitchen::Kitchen;
 use crate::model::Model;
-use std::sync::{Arc, RwLock};
-use tutelage_schemas::spec::{ParamError, PluginSpec};
+use std::sync::Arc;
+use tutelage_schemas::spec::{Added, ParamError, PluginSpec};
 
 /// The names of the native worlds.
 pub const MODELS: &[&str] = &["kitchen", "workspace"];
@@ -17,13 +17,11 @@ pub const MODELS: &[&str] = &["kitchen", "workspace"];
 /// Makes a registered world from its experiment file's `[environment]` table.
 pub type Factory = fn(&PluginSpec) -> Result<Arc<dyn Model>, ParamError>;
 
-static REGISTERED: RwLock<Vec<(&'static str, Factory)>> = RwLock::new(Vec::new());
+static REGISTERED: Added<Factory> = Added::new();
 
 /// Adds a world made outside this crate; registering a name again replaces its factory.
 pub fn register(name: &'static str, factory: Factory) {
-    let mut r = REGISTERED.write().unwrap_or_else(|e| e.into_inner());
-    r.retain(|(n, _)| *n != name);
-    r.push((name, factory));
+    REGISTERED.add(name, factory);
 }
 
 pub fn make_model(spec: &PluginSpec) -> Result<Arc<dyn Model>, ParamError> {
@@ -32,21 +30,18 @@ pub fn make_model(spec: &PluginSpec) -> Result<Arc<dyn Model>, ParamError> {
         "workspace" => Ok(Arc::new(crate::workspace::Workspace::from_params(
             &spec.params,
         )?)),
-        other => {
-            let registered = REGISTERED.read().unwrap_or_else(|e| e.into_inner());
-            match registered.iter().find(|(n, _)| *n == other) {
-                Some((_, factory)) => factory(spec),
-                None => Err(ParamError::UnknownPlugin {
-                    kind: "environment",
-                    name: other.to_owned(),
-                    known: MODELS
-                        .iter()
-                        .copied()
-                        .chain(registered.iter().map(|(n, _)| *n))
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                }),
-            }
-        }
+        other => match REGISTERED.get(other) {
+            Some(factory) => factory(spec),
+            None => Err(ParamError::UnknownPlugin {
+                kind: "environment",
+                name: other.to_owned(),
+                known: MODELS
+                    .iter()
+                    .copied()
+                    .chain(REGISTERED.names())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            }),
+        },
     }
 }

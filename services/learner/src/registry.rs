@@ -14,8 +14,7 @@ use crate::qlearning::QLearner;
 use crate::sabl::{SablLearner, SablParams};
 use crate::strategy::STRATEGIES;
 use crate::tamer::{Tamer, TamerParams};
-use std::sync::RwLock;
-use tutelage_schemas::spec::{ParamError, PluginSpec};
+use tutelage_schemas::spec::{Added, ParamError, PluginSpec};
 use tutelage_schemas::RunSpec;
 
 /// A learner made outside this crate: how to make it and check it.
@@ -29,18 +28,15 @@ pub struct Registered {
     pub check_strategy: fn(&PluginSpec, &PluginSpec) -> Result<(), ParamError>,
 }
 
-static REGISTERED: RwLock<Vec<Registered>> = RwLock::new(Vec::new());
+static REGISTERED: Added<Registered> = Added::new();
 
 /// Adds a learner made outside this crate; registering a name again replaces it.
 pub fn register(learner: Registered) {
-    let mut r = REGISTERED.write().unwrap_or_else(|e| e.into_inner());
-    r.retain(|l| l.name != learner.name);
-    r.push(learner);
+    REGISTERED.add(learner.name, learner);
 }
 
 fn registered(name: &str) -> Option<Registered> {
-    let r = REGISTERED.read().unwrap_or_else(|e| e.into_inner());
-    r.iter().find(|l| l.name == name).copied()
+    REGISTERED.get(name)
 }
 
 /// The learner plugins, each with the strategies it understands.
@@ -59,13 +55,7 @@ fn unknown(name: &str) -> ParamError {
         known: LEARNERS
             .iter()
             .map(|(n, _)| *n)
-            .chain(
-                REGISTERED
-                    .read()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .iter()
-                    .map(|l| l.name),
-            )
+            .chain(REGISTERED.names())
             .collect::<Vec<_>>()
             .join(", "),
     }

@@ -13,8 +13,7 @@ use crate::published::{Coach, CoachParams, Griffith, GriffithParams, Sabl, SablP
 use crate::teacher::TeacherModel;
 use crate::workspace::Dialog;
 use std::collections::BTreeMap;
-use std::sync::RwLock;
-use tutelage_schemas::spec::{ParamError, Params, PluginSpec};
+use tutelage_schemas::spec::{Added, ParamError, Params, PluginSpec};
 use tutelage_schemas::RunSpec;
 
 /// A teacher model made outside this crate: how to make one and check one teacher's parameters.
@@ -25,18 +24,15 @@ pub struct Registered {
     pub check: fn(&PluginSpec) -> Result<(), ParamError>,
 }
 
-static REGISTERED: RwLock<Vec<Registered>> = RwLock::new(Vec::new());
+static REGISTERED: Added<Registered> = Added::new();
 
 /// Adds a teacher model made outside this crate; registering a name again replaces it.
 pub fn register(model: Registered) {
-    let mut r = REGISTERED.write().unwrap_or_else(|e| e.into_inner());
-    r.retain(|m| m.name != model.name);
-    r.push(model);
+    REGISTERED.add(model.name, model);
 }
 
 fn registered(name: &str) -> Option<Registered> {
-    let r = REGISTERED.read().unwrap_or_else(|e| e.into_inner());
-    r.iter().find(|m| m.name == name).copied()
+    REGISTERED.get(name)
 }
 
 /// The simulated teacher models.
@@ -55,13 +51,7 @@ fn unknown(name: &str) -> ParamError {
         known: TEACHERS
             .iter()
             .copied()
-            .chain(
-                REGISTERED
-                    .read()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .iter()
-                    .map(|m| m.name),
-            )
+            .chain(REGISTERED.names())
             .chain([tutelage_schemas::spec::HUMAN])
             .collect::<Vec<_>>()
             .join(", "),
