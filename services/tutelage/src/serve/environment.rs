@@ -15,7 +15,7 @@ use tutelage_bus::{Bus, BusError, Raw};
 use tutelage_environment::{EnvError, EnvironmentCore};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Decision, Logged, Ready, RunId, Service, SessionStatus};
+use tutelage_schemas::{Decision, Ready, RunId, Service, SessionStatus};
 
 /// The most runs whose `Ready`s are kept before their `Start`.
 const MAX_EARLY: usize = 1024;
@@ -212,11 +212,8 @@ fn refuse_or_end(
     };
     match core.fail_on(e) {
         Ok(failed) => {
-            warn!(run = %run, reason = %failed.reason, "the environment failed: the attempt ends");
-            bus.log_as(Service::Environment, Logged::Failed(failed));
             st.live.remove(run);
-            st.runs.finish(run);
-            bus.end_run(run)?;
+            st.runs.fail(bus, failed)?;
             Ok(None)
         }
         Err(e) => Ok(Some(e)),

@@ -224,12 +224,8 @@ fn publish(bus: &Bus, st: &mut State, run: &RunId) -> Result<(), BusError> {
             Output::Decision(d) => bus.publish(d)?,
             Output::Refused(e) => warn!(run = %run, error = %e, "observation refused"),
             Output::Failed(f) => {
-                warn!(run = %run, reason = %f.reason, "the learner failed: the attempt ends");
-                bus.log_as(Service::Learner, tutelage_schemas::Logged::Failed(f));
                 live.remove(run);
-                runs.finish(run);
-                bus.end_run(run)?;
-                return Ok(());
+                return runs.fail(bus, f);
             }
             Output::Finished => {
                 live.remove(run);

@@ -24,7 +24,9 @@ use tracing::info;
 use tutelage_bus::{Bus, BusError, Raw};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Assignment, Control, ControlMsg, Ready, RunId, RunSpec, Service};
+use tutelage_schemas::{
+    Assignment, Control, ControlMsg, Failed, Logged, Ready, RunId, RunSpec, Service,
+};
 
 /// The runs an instance has heard of: its own, and those assigned to other instances.
 #[derive(Default)]
@@ -151,6 +153,18 @@ impl Runs {
 
     pub fn finish(&mut self, run: &RunId) {
         self.finished.insert(run.clone());
+    }
+
+    /// This instance's plugin failed in a run (`failed`, as its core numbered it): the run's log
+    /// says so and ends, and the recorder ends the attempt `aborted` with the reason. The
+    /// caller drops the run from the ones it plays.
+    pub fn fail(&mut self, bus: &Bus, failed: Failed) -> Result<(), BusError> {
+        let run = failed.run.clone();
+        tracing::warn!(run = %run, service = failed.service.as_str(), reason = %failed.reason,
+            "the plugin failed: the attempt ends");
+        bus.log_as(failed.service, Logged::Failed(failed));
+        self.finish(&run);
+        bus.end_run(&run)
     }
 
     /// Whether a message about `run` is for this instance (it is among `live`, the runs it

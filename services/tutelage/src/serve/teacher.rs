@@ -7,11 +7,11 @@
 use super::{ControlEvent, Runs};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
-use tracing::{error, info, info_span, warn, Instrument};
+use tracing::{error, info, info_span, Instrument};
 use tutelage_bus::{Bus, BusError, Raw};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Logged, Observation, Pacing, RunId, Service, SessionStatus};
+use tutelage_schemas::{Observation, Pacing, RunId, Service, SessionStatus};
 use tutelage_teacher::TeacherCore;
 
 /// What the callback and the task share.
@@ -111,14 +111,10 @@ fn on_observation(
     let (core, pacing) = st.live.get_mut(&o.run).expect("mine");
     let answer = match core.on_observation(&o) {
         Ok(a) => a,
+        // The model failed (a Python teacher raised).
         Err(failed) => {
-            // The model failed (a Python teacher raised): the run's log says so and ends, and
-            // the recorder ends the attempt `aborted` with the reason.
-            warn!(run = %o.run, reason = %failed.reason, "the teacher failed: the attempt ends");
-            bus.log_as(Service::Teacher, Logged::Failed(failed));
             st.live.remove(&o.run);
-            st.runs.finish(&o.run);
-            return bus.end_run(&o.run);
+            return st.runs.fail(bus, failed);
         }
     };
     if let Some(answer) = answer {
