@@ -135,13 +135,63 @@ pub fn instance(
     c: &ClassSpec,
     seed: u64,
 ) -> Result<Py<PyAny>, String> {
-    let kw = kwargs_dict(py, &c.kwargs).map_err(|e| last_line(&e))?;
+    let kw = kwargs_dict(py, c.kwargs.iter().map(|(k, v)| (k, v))).map_err(|e| last_line(&e))?;
     kw.set_item("seed", seed).map_err(|e| last_line(&e))?;
     class
         .bind(py)
         .call((), Some(&kw))
         .map(Bound::unbind)
         .map_err(|e| format!("{}(…): {}", c.class, last_line(&e)))
+}
+
+/// One run's instance of a class, made at its first use (so that a class that raises in its
+/// `__init__` ends the run's attempt like any other failure, not the service's start of it).
+pub struct Made {
+    pub spec: ClassSpec,
+    seed: u64,
+    methods: &'static [&'static str],
+    kind: &'static str,
+    object: Option<Py<PyAny>>,
+}
+
+impl Made {
+    /// `spec`'s class, to be made with `seed`; it must have `methods` (`kind` names the plugin
+    /// in the refusal).
+    pub fn new(
+        spec: ClassSpec,
+        seed: u64,
+        methods: &'static [&'static str],
+        kind: &'static str,
+    ) -> Self {
+        Made {
+            spec,
+            seed,
+            methods,
+            kind,
+            object: None,
+        }
+    }
+
+    /// The instance, made now if it was not yet; `fresh` is run once, on the new instance.
+    pub fn get<'py>(
+        &mut self,
+        py: Python<'py>,
+        fresh: impl FnOnce(&Bound<'py, PyAny>) -> Result<(), String>,
+    ) -> Result<Bound<'py, PyAny>, String> {
+        if let Some(o) = &self.object {
+            return Ok(o.bind(py).clone());
+        }
+        let class = load(py, &self.spec.class, self.methods, self.kind)?;
+        let o = instance(py, &class, &self.spec, self.seed)?.into_bound(py);
+        fresh(&o)?;
+        self.object = Some(o.clone().unbind());
+        Ok(o)
+    }
+
+    /// The instance, if it was made.
+    pub fn made(&self) -> Option<&Py<PyAny>> {
+        self.object.as_ref()
+    }
 }
 
 /// A plugin's refusal, in the registry's words.

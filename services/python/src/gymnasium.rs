@@ -128,7 +128,8 @@ fn make_env<'py>(
     kwargs: &[(String, Param)],
 ) -> PyResult<Bound<'py, PyAny>> {
     let gym = py.import("gymnasium")?;
-    gym.call_method("make", (id,), Some(&kwargs_dict(py, kwargs)?))
+    let kw = kwargs_dict(py, kwargs.iter().map(|(k, v)| (k, v)))?;
+    gym.call_method("make", (id,), Some(&kw))
 }
 
 impl GymModel {

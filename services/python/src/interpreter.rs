@@ -102,9 +102,9 @@ pub fn last_line(e: &PyErr) -> String {
 
 /// An experiment file's parameters as Python keyword arguments: a whole number as an `int`
 /// (Gymnasium's sizes and a learner's counts are ints), text as `str`, yes/no as `bool`.
-pub fn kwargs_dict<'py>(
+pub fn kwargs_dict<'py, 'a>(
     py: Python<'py>,
-    params: &[(String, Param)],
+    params: impl IntoIterator<Item = (&'a String, &'a Param)>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let kw = PyDict::new(py);
     for (k, v) in params {

@@ -8,8 +8,9 @@
 //! `simulate` and replayed like a native one, and nothing of the bus is in Python.
 //!
 //! The class (`class = "module:Class"`, or `"path/to/file.py:Class"` relative to the working
-//! directory, whose folder then joins the module path) is made once per run, on its first observation, as `Class(seed=…, **params)`
-//! with the run's learner seed and every other parameter of the table. It has:
+//! directory, whose folder then joins the module path) is made once per run, on its first
+//! observation, as `Class(seed=…, **params)` with the run's learner seed and every other
+//! parameter of the table (`time_limit_s` aside: how long one call may take). It has:
 //!
 //! - `strategies`: the names of the interpretations of feedback it has (a run's strategy, and
 //!   any it is switched to, must be one of them);
@@ -27,13 +28,13 @@
 //! that is not an action ends the run's attempt `aborted` with what went wrong
 //! ([`LearnerError::Failed`]); no row is written from it.
 
-use crate::class::{instance, ClassSpec};
+use crate::class::{instance, ClassSpec, Made};
 use crate::interpreter::{kwargs_dict, last_line, limited, with_python};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use std::sync::Mutex;
 use tutelage_learner::{Agent, Crediting, Inbound, Learned, LearnerError, Registered};
-use tutelage_schemas::spec::{Param, ParamError, PluginSpec};
+use tutelage_schemas::spec::{ParamError, PluginSpec};
 use tutelage_schemas::{
     ActionId, ChosenBy, Command, ObjectId, Observation, Phase, RunSpec, Transition,
 };
@@ -51,7 +52,6 @@ pub fn registered() -> Registered {
     }
 }
 
-/// The strategies the class has (its `strategies`).
 /// The methods a learner's class has.
 const METHODS: &[&str] = &["set_strategy", "learn", "act"];
 
@@ -111,13 +111,7 @@ fn check_strategy(learner: &PluginSpec, strategy: &PluginSpec) -> Result<(), Par
 }
 
 fn set_strategy(py: Python<'_>, learner: &Bound<'_, PyAny>, s: &PluginSpec) -> Result<(), String> {
-    let params: Vec<(String, Param)> = s
-        .params
-        .0
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let params = kwargs_dict(py, &params).map_err(|e| last_line(&e))?;
+    let params = kwargs_dict(py, &s.params.0).map_err(|e| last_line(&e))?;
     learner
         .call_method1("set_strategy", (&s.name, params))
         .map(drop)
@@ -139,38 +133,28 @@ fn intern(name: &str) -> &'static str {
 
 fn make_agent(spec: &RunSpec) -> Result<Box<dyn Agent>, LearnerError> {
     let class = read(&spec.learner)?;
+    let seed = tutelage_schemas::seed::derive(spec.seed, "learner");
     Ok(Box::new(PyLearner {
-        class,
-        seed: tutelage_schemas::seed::derive(spec.seed, "learner"),
+        made: Made::new(class, seed, METHODS, "a learner"),
         strategy: spec.strategy.clone(),
         strategy_name: intern(&spec.strategy.name),
-        object: None,
         crediting: Crediting::new(&spec.protocol.credit)?,
     }))
 }
 
 /// One run's Python learner.
 pub struct PyLearner {
-    class: ClassSpec,
-    seed: u64,
+    /// The instance, made on the first observation with the run's strategy set.
+    made: Made,
     strategy: PluginSpec,
     strategy_name: &'static str,
-    /// The instance, made on the first observation (so that a class that raises in `__init__`
-    /// ends its run's attempt like any other failure).
-    object: Option<Py<PyAny>>,
     crediting: Crediting<Transition>,
 }
 
 impl PyLearner {
     fn object<'py>(&mut self, py: Python<'py>) -> Result<Bound<'py, PyAny>, String> {
-        if let Some(o) = &self.object {
-            return Ok(o.bind(py).clone());
-        }
-        let class = load_class(py, &self.class.class)?;
-        let o = instance(py, &class, &self.class, self.seed)?;
-        set_strategy(py, o.bind(py), &self.strategy)?;
-        self.object = Some(o.clone_ref(py));
-        Ok(o.into_bound(py))
+        let strategy = &self.strategy;
+        self.made.get(py, |o| set_strategy(py, o, strategy))
     }
 
     fn learn_one(
@@ -225,7 +209,7 @@ impl Agent for PyLearner {
         if let (Some(t), Some(k)) = (training, latest) {
             self.crediting.keep(k, t);
         }
-        let limit = self.class.time_limit;
+        let limit = self.made.spec.time_limit;
         with_python(|py| {
             let o = self.object(py)?;
             for (t, r) in &assigned.older {
@@ -266,7 +250,7 @@ impl Agent for PyLearner {
         let (action, chosen_by) = with_python(|py| -> Result<(ActionId, ChosenBy), String> {
             let o = self.object(py)?;
             let d = Self::obs_dict(py, obs, &pointed).map_err(|e| last_line(&e))?;
-            let answer = limited(py, self.class.time_limit, || o.call_method1("act", (d,))).map_err(|e| format!("act: {e}"))?;
+            let answer = limited(py, self.made.spec.time_limit, || o.call_method1("act", (d,))).map_err(|e| format!("act: {e}"))?;
             let (id, said) = match answer.extract::<(i64, String)>() {
                 Ok((id, by)) => (Some(id), Some(by)),
                 Err(_) => (answer.extract::<i64>().ok(), None),
@@ -318,7 +302,7 @@ impl Agent for PyLearner {
             let o = self.object(py)?;
             if o.hasattr("take").unwrap_or(false) {
                 let d = Self::obs_dict(py, obs, &[]).map_err(|e| last_line(&e))?;
-                limited(py, self.class.time_limit, || {
+                limited(py, self.made.spec.time_limit, || {
                     o.call_method1("take", (d, action.0))
                 })
                 .map_err(|e| format!("take: {e}"))?;
@@ -341,7 +325,7 @@ impl Agent for PyLearner {
     }
 
     fn replace_strategy(&mut self, spec: &PluginSpec) -> Result<(), LearnerError> {
-        if let Some(o) = &self.object {
+        if let Some(o) = self.made.made() {
             with_python(|py| set_strategy(py, o.bind(py), spec)).map_err(failed)?;
         }
         self.strategy = spec.clone();
@@ -353,6 +337,7 @@ impl Agent for PyLearner {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tutelage_schemas::spec::Param;
     use tutelage_schemas::{AvailableAction, RunId, SessionStatus, StateIndex};
 
     /// A lab's file of learners, each wrong in its own way, beside the project's Q-learner.

@@ -18,7 +18,7 @@
 //! An exception, or an answer that is none of these (a reward of 3, NaN, a negative delay), ends
 //! the run's attempt `aborted` with what went wrong; no feedback is sent from it.
 
-use crate::class::{instance, ClassSpec};
+use crate::class::{instance, ClassSpec, Made};
 use crate::interpreter::{last_line, limited, with_python};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -46,8 +46,11 @@ fn read(spec: &PluginSpec) -> Result<ClassSpec, ParamError> {
     crate::class::read(NAME, spec, "the teacher's", "value_teacher.py:ValueTeacher")
 }
 
+/// The method a teacher's class has.
+const METHODS: &[&str] = &["answer"];
+
 fn load_class(py: Python<'_>, path: &str) -> Result<Py<PyAny>, String> {
-    crate::class::load(py, path, &["answer"], "a teacher")
+    crate::class::load(py, path, METHODS, "a teacher")
 }
 
 /// The class must load and be made (seed 0) with this teacher's parameters: a bad one is refused
@@ -62,20 +65,16 @@ fn check(spec: &PluginSpec) -> Result<(), ParamError> {
 }
 
 fn make(spec: &RunSpec) -> Result<Box<dyn TeacherModel>, ParamError> {
+    let seed = tutelage_schemas::seed::derive(spec.seed, "teacher");
     Ok(Box::new(PyTeacher {
-        class: read(&spec.teacher)?,
-        seed: tutelage_schemas::seed::derive(spec.seed, "teacher"),
-        object: None,
+        made: Made::new(read(&spec.teacher)?, seed, METHODS, "a teacher"),
     }))
 }
 
 /// One run's Python teacher.
 pub struct PyTeacher {
-    class: ClassSpec,
-    seed: u64,
-    /// Made at the first observation, so that a class that raises in `__init__` ends its run's
-    /// attempt like any other failure.
-    object: Option<Py<PyAny>>,
+    /// The instance, made at the first observation.
+    made: Made,
 }
 
 fn outcome(o: Outcome) -> &'static str {
@@ -175,18 +174,12 @@ fn reply(a: &Bound<'_, PyAny>) -> Result<Reply, String> {
 impl TeacherModel for PyTeacher {
     fn answer(&mut self, obs: &Observation) -> Result<Reply, String> {
         with_python(|py| {
-            let o = match &self.object {
-                Some(o) => o.bind(py).clone(),
-                None => {
-                    let class = load_class(py, &self.class.class)?;
-                    let o = instance(py, &class, &self.class, self.seed)?;
-                    self.object = Some(o.clone_ref(py));
-                    o.into_bound(py)
-                }
-            };
+            let o = self.made.get(py, |_| Ok(()))?;
             let d = obs_dict(py, obs).map_err(|e| last_line(&e))?;
-            let a = limited(py, self.class.time_limit, || o.call_method1("answer", (d,)))
-                .map_err(|e| format!("answer: {e}"))?;
+            let a = limited(py, self.made.spec.time_limit, || {
+                o.call_method1("answer", (d,))
+            })
+            .map_err(|e| format!("answer: {e}"))?;
             reply(&a)
         })
     }
