@@ -3,14 +3,12 @@
 // and one with Bad at later steps, "Test Sophie" and the end screen. Screenshots to OUTDIR.
 // Usage: node gym.mjs BASE_URL OUTDIR desktop|phone PARTICIPANT_ID
 // Prints one JSON line of what it saw.
-import { launch } from './launch.mjs';
+import { launch, openScreen } from './launch.mjs';
 
 const [base, outdir, device, participant] = process.argv.slice(2);
 const phone = device === 'phone';
 const browser = await launch();
-const context = await browser.newContext(phone
-  ? { viewport: { width: 375, height: 667 }, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
-  : { viewport: { width: 1280, height: 800 } });
+const context = await openScreen(browser, device);
 const page = await context.newPage();
 const shot = name => page.screenshot({ path: `${outdir}/${device}-gym-${name}.png` });
 const seen = { device };

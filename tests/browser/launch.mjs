@@ -9,3 +9,13 @@ export function launch() {
            '--disable-background-networking', '--disable-component-update', '--disable-sync'],
   });
 }
+
+// The two screens the pages are tried on: a 1280×800 desktop and a 375×667 phone (touch, at
+// twice the pixels).
+export const SCREENS = { desktop: { width: 1280, height: 800 }, phone: { width: 375, height: 667 } };
+
+export function openScreen(browser, name) {
+  return browser.newContext(name === 'phone'
+    ? { viewport: SCREENS.phone, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
+    : { viewport: SCREENS.desktop });
+}

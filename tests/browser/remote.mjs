@@ -2,12 +2,12 @@
 // rewards with the keyboard on the reward bar, as a person would: +0.4, -0.3, +0.2; then waits
 // for the end of the run and checks the end screen's controls.
 // Usage: node remote.mjs PAGE_URL    (prints one JSON line of what it saw)
-import { launch } from './launch.mjs';
+import { launch, openScreen } from './launch.mjs';
 import { dead } from './controls.mjs';
 
 const [url] = process.argv.slice(2);
 const browser = await launch();
-const page = await browser.newPage({ viewport: { width: 1280, height: 800 } });
+const page = await (await openScreen(browser, 'desktop')).newPage();
 const seen = {};
 try {
   await page.goto(url);

@@ -5,15 +5,13 @@
 // completion code. Screenshots of each page are written to OUTDIR.
 // Usage: node teach.mjs BASE_URL OUTDIR desktop|phone PARTICIPANT_ID
 // Prints one JSON line of what it saw.
-import { launch } from './launch.mjs';
+import { launch, openScreen } from './launch.mjs';
 import { dead } from './controls.mjs';
 
 const [base, outdir, device, participant] = process.argv.slice(2);
 const phone = device === 'phone';
 const browser = await launch();
-const context = await browser.newContext(phone
-  ? { viewport: { width: 375, height: 667 }, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
-  : { viewport: { width: 1280, height: 800 } });
+const context = await openScreen(browser, device);
 const page = await context.newPage();
 // The whole page; or, during a drag, what is on screen: a full-page shot lays the page out again at
 // its full height, which moves the bar under a held finger (a reward held on a phone then read
