@@ -605,6 +605,7 @@ async fn through_the_router_each_service_says_only_what_is_its_own() {
             end_training: false,
             source: FeedbackSource::Simulated,
             sent_at_us: 0,
+            delay_us: None,
         };
         let mut other = spec.clone();
         other.seed ^= 1;

@@ -83,6 +83,7 @@ async fn bad_messages_are_counted_and_change_nothing() {
         end_training: false,
         source: FeedbackSource::Simulated,
         sent_at_us: 0,
+        delay_us: None,
     };
     let stranger = RunId::new("nobody.started.this").unwrap();
     let mut sent = 0;
@@ -90,7 +91,7 @@ async fn bad_messages_are_counted_and_change_nothing() {
         for spec in &runs {
             let r = &spec.run;
             let mut wrong_version = codec::encode(&bad(r, 0.5));
-            wrong_version[0] = 7;
+            wrong_version[0] = codec::WIRE_VERSION + 1;
             let puts: Vec<(String, Vec<u8>)> = vec![
                 (
                     keys::run_by(r, Topic::Obs, "noise"),
@@ -151,8 +152,9 @@ async fn bad_messages_are_counted_and_change_nothing() {
             .count();
         assert!(n > 0, "the {service} logged no rejection");
     }
+    let wrong = format!("wire version {}", codec::WIRE_VERSION + 1);
     for reason in [
-        "wire version 7",
+        wrong.as_str(),
         "is not a finite number",
         "unknown run",
         "malformed",
@@ -465,8 +467,10 @@ async fn every_interpretation_runs_across_processes_as_in_one() {
 #[test]
 fn a_recorded_session_replays_into_another_interpretation_and_a_missing_one_is_refused() {
     let dir = scratch("replay");
-    let text = small_experiment("rep", 2, "");
-    let (mut p, db) = experiment_alone(&dir, "rep", &text);
+    let tamer = "\n[[condition]]\nname = \"tamer\"\nlearner = \"tamer\"\nstrategy = \"tamer\"\n";
+    let file = small_experiment("rep", 4, "") + tamer;
+    let (mut p, db) = experiment_alone(&dir, "rep", &file);
+    let (_, runs) = plan::load(&file).unwrap();
     assert!(p.wait(Duration::from_secs(120)).success(), "{}", p.log());
     let db = db.to_str().unwrap();
     let out = std::process::Command::new(bin())
@@ -481,13 +485,29 @@ fn a_recorded_session_replays_into_another_interpretation_and_a_missing_one_is_r
         .output()
         .unwrap();
     let text = stdout_of_success(&out);
-    let (_, runs) = plan::load(&small_experiment("rep", 2, "")).unwrap();
     let mem = tutelage_sim::runner::run_session(&runs[0]).unwrap();
     assert!(
         text.contains(&format!("{} training actions", mem.measures.actions))
             && text.contains("into tamer (tamer)"),
         "{text}"
     );
+    // A TAMER session of the same experiment, replayed from the file into its own learner: its
+    // rewards credited over the delay window by the delays the file kept, so the recorded test.
+    for t in 0..4 {
+        let run = format!("rep.tamer.t00{t}.r0");
+        let out = std::process::Command::new(bin())
+            .args(["replay", &run, "--db", db])
+            .output()
+            .unwrap();
+        let text = stdout_of_success(&out);
+        let line = text
+            .lines()
+            .find(|l| l.contains("test: recorded learner (tamer, tamer)"))
+            .unwrap_or_else(|| panic!("{text}"));
+        let recorded = line.split(") ").nth(1).and_then(|t| t.split(' ').next());
+        let replayed = line.rsplit(' ').next();
+        assert_eq!(recorded, replayed, "{run}: {line}");
+    }
     let out = std::process::Command::new(bin())
         .args(["replay", "rep.baseline.t999.r0", "--db", db])
         .output()

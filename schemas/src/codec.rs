@@ -12,7 +12,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The version of the binary wire format. A message with another version is refused.
-pub const WIRE_VERSION: u8 = 6;
+pub const WIRE_VERSION: u8 = 7;
 
 /// The largest payload any service accepts.
 pub const MAX_PAYLOAD: usize = 256 * 1024;
@@ -118,6 +118,7 @@ impl From<JsonFeedback> for Feedback {
             end_training: j.end_training,
             source: FeedbackSource::Human,
             sent_at_us: j.sent_at_us,
+            delay_us: None,
         }
     }
 }
@@ -158,6 +159,7 @@ mod tests {
             end_training: false,
             source: FeedbackSource::Simulated,
             sent_at_us: 0,
+            delay_us: None,
         }
     }
 

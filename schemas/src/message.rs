@@ -179,11 +179,21 @@ pub struct Feedback {
     pub source: FeedbackSource,
     /// Wall-clock time of sending, microseconds since the Unix epoch (0 when not known).
     pub sent_at_us: u64,
+    /// How long after the observation it answers the teacher reacted, µs, when known: a
+    /// simulated teacher's delay, drawn by its model (a person's is not known). In real time the
+    /// teacher's service waits it before sending; in lockstep it is the only time the answer
+    /// has, and the learner's lockstep clock credits by it.
+    pub delay_us: Option<u64>,
 }
 
 impl Feedback {
     pub fn is_silence(&self) -> bool {
         self.reward.is_none() && self.guidance.is_none() && !self.end_training
+    }
+
+    /// The teacher's delay ([`Feedback::delay_us`]; none when not known).
+    pub fn delay(&self) -> std::time::Duration {
+        std::time::Duration::from_micros(self.delay_us.unwrap_or(0))
     }
 }
 

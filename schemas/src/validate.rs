@@ -136,9 +136,18 @@ impl Validate for Feedback {
         if let Some(r) = self.reward {
             reward(r)?;
         }
-        Ok(())
+        match self.delay_us {
+            Some(d) if d > MAX_DELAY_US => Err(Invalid::Refused(format!(
+                "a teacher's delay of {} s: more than an hour is no reaction to what was shown",
+                d / 1_000_000
+            ))),
+            _ => Ok(()),
+        }
     }
 }
+
+/// The longest teacher's delay a feedback message may carry (µs): an hour.
+pub const MAX_DELAY_US: u64 = 3_600_000_000;
 
 impl Validate for Decision {
     fn run(&self) -> &crate::RunId {
@@ -471,6 +480,29 @@ mod tests {
         assert!(reward(1.0).is_ok() && reward(-1.0).is_ok() && reward(0.0).is_ok());
         for bad in [f64::NAN, f64::INFINITY, -1.0001, 2.0] {
             assert!(reward(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_teachers_delay_of_more_than_an_hour_is_refused() {
+        let mut f = Feedback {
+            run: crate::RunId::new("r").unwrap(),
+            seq: 1,
+            step: 0,
+            reward: None,
+            guidance: None,
+            end_training: false,
+            source: crate::FeedbackSource::Simulated,
+            sent_at_us: 0,
+            delay_us: None,
+        };
+        for (delay, ok) in [
+            (None, true),
+            (Some(MAX_DELAY_US), true),
+            (Some(u64::MAX), false),
+        ] {
+            f.delay_us = delay;
+            assert_eq!(f.validate().is_ok(), ok, "{delay:?}");
         }
     }
 }

@@ -264,23 +264,30 @@ pub fn memory_steps(record: &tutelage_recorder::RunRecord) -> Vec<StepTuple> {
 }
 
 /// Feedback rows, timestamps aside.
-pub async fn feedback(
-    db: &mut SqliteConnection,
-    run: &str,
-) -> Vec<(String, i64, i64, Option<f64>, Option<i64>, bool)> {
-    sqlx::query("SELECT source, seq, step, reward, guidance, end_training FROM feedback WHERE run_id = ? ORDER BY source, seq")
+/// A run's feedback as recorded: source, seq, step, reward, guidance, end of training and the
+/// teacher's delay.
+pub type FeedbackRows = Vec<(
+    String,
+    i64,
+    i64,
+    Option<f64>,
+    Option<i64>,
+    bool,
+    Option<i64>,
+)>;
+
+pub async fn feedback(db: &mut SqliteConnection, run: &str) -> FeedbackRows {
+    sqlx::query("SELECT source, seq, step, reward, guidance, end_training, delay_us FROM feedback WHERE run_id = ? ORDER BY source, seq")
         .bind(run)
         .fetch_all(db)
         .await
         .unwrap()
         .into_iter()
-        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4), r.get(5)))
+        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4), r.get(5), r.get(6)))
         .collect()
 }
 
-pub fn memory_feedback(
-    record: &tutelage_recorder::RunRecord,
-) -> Vec<(String, i64, i64, Option<f64>, Option<i64>, bool)> {
+pub fn memory_feedback(record: &tutelage_recorder::RunRecord) -> FeedbackRows {
     let mut v: Vec<_> = record
         .feedback
         .iter()
@@ -292,6 +299,7 @@ pub fn memory_feedback(
                 f.reward,
                 f.guidance.map(|o| i64::from(o.0)),
                 f.end_training,
+                f.delay_us.map(|d| d as i64),
             )
         })
         .collect();

@@ -59,6 +59,7 @@ fn encode_feedback(
         end_training,
         source: FeedbackSource::Human,
         sent_at_us,
+        delay_us: None,
     };
     let bytes = codec::encode(&f);
     // What goes out is what a receiver accepts: checked by the same decoder.

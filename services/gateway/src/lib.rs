@@ -956,6 +956,7 @@ impl Gateway {
                 end_training,
                 source: FeedbackSource::Human,
                 sent_at_us: tutelage_bus::now_us(),
+                delay_us: None,
             }
         };
         self.bus

@@ -476,6 +476,7 @@ mod tests {
             end_training: false,
             source: FeedbackSource::Human,
             sent_at_us: 90 + seq,
+            delay_us: None,
         };
         v.count_sent(sent(1));
         v.count_sent(sent(2));

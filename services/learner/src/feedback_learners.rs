@@ -191,6 +191,7 @@ pub(crate) mod test_support {
                 end_training: false,
                 source: FeedbackSource::Human,
                 sent_at_us: 0,
+                delay_us: None,
             },
             received_us: 0,
         }

@@ -17,6 +17,7 @@ pub mod credit;
 pub mod feedback_learners;
 pub mod goal;
 pub mod hypothesis;
+pub mod lockstep;
 pub mod qlearning;
 pub mod qtable;
 pub mod registry;
@@ -27,6 +28,7 @@ pub mod tamer;
 
 pub use agent::{Agent, Inbound, Learned, Learner, LearnerError};
 pub use credit::{make_credit, Assigned, CreditAssignment, Crediting, CREDIT_RULES};
+pub use lockstep::{LockstepClock, LOCKSTEP_PACE_US};
 pub use qtable::{QParams, QTable, Update};
 pub use registry::{
     check_learner, check_strategy, check_strategy_for_any, make_agent, register, strategies_for,

@@ -308,6 +308,7 @@ mod tests {
             end_training: false,
             source: FeedbackSource::Simulated,
             sent_at_us: 0,
+            delay_us: None,
         }
     }
 

@@ -2,7 +2,8 @@
 //! data (the shape of quinn-proto's `handle_*` / `poll_timeout` / `poll_*`).
 //!
 //! Lockstep: decision `k` is taken once observation `k` and the simulated teacher's answer to
-//! it have both arrived, in whatever order. Real time: decision `k` is taken `wait_ms` after
+//! it have both arrived, in whatever order; the learner credits by the lockstep clock's times
+//! (`lockstep.rs`), not the machine's. Real time: decision `k` is taken `wait_ms` after
 //! decision `k - 1` (Algorithm 1, line 7), with whatever feedback arrived by then; the
 //! credit-assignment rule decides which action each reward is about. Observations that arrive
 //! early wait for their turn; a duplicate observation, or a second lockstep answer to the same
@@ -12,6 +13,7 @@
 //! [`LearnerSession::poll_timeout`]. No clock is read here.
 
 use crate::agent::{Inbound, Learner, LearnerError};
+use crate::lockstep::LockstepClock;
 use std::collections::VecDeque;
 use tutelage_schemas::spec::PluginSpec;
 use tutelage_schemas::{
@@ -85,6 +87,8 @@ pub struct LearnerSession {
     replayed_took: std::collections::HashMap<u64, Vec<Inbound>>,
     out: VecDeque<Output>,
     finished: bool,
+    /// Lockstep: the times the learner credits by ([`LockstepClock`]).
+    clock: LockstepClock,
 }
 
 impl LearnerSession {
@@ -136,6 +140,7 @@ impl LearnerSession {
             replayed_took: Default::default(),
             out: VecDeque::new(),
             finished: false,
+            clock: LockstepClock::default(),
         })
     }
 
@@ -293,8 +298,17 @@ impl LearnerSession {
                     now_us
                 }
             };
-            match self.learner.decide(&obs, &self.consumed, now_us) {
-                Ok((decision, changed)) => {
+            // Lockstep: the learner credits by the lockstep clock's times (the answers' arrival
+            // by their teacher's delay); the decision's record keeps the driver's.
+            let learner_us = match self.pacing {
+                Pacing::Lockstep => self.clock.decide(&mut self.consumed),
+                Pacing::RealTime { .. } => now_us,
+            };
+            match self.learner.decide(&obs, &self.consumed, learner_us) {
+                Ok((mut decision, changed)) => {
+                    if let Some(d) = decision.as_mut() {
+                        d.decided_us = now_us;
+                    }
                     if let Some(c) = changed {
                         self.out.push_back(Output::StrategyChanged(c));
                     }
@@ -386,6 +400,7 @@ mod tests {
             end_training: false,
             source,
             sent_at_us: 0,
+            delay_us: None,
         }
     }
 
@@ -396,6 +411,70 @@ mod tests {
                 _ => None,
             })
             .collect()
+    }
+
+    /// A lockstep TAMER session taught the same answers (a reward of 1 to every observation,
+    /// each 0.6 s after it was shown), with its delay window 0.2–0.8 s and 1–9 s: the lockstep
+    /// clock gives the rewards their times, so the window decides which actions they are about.
+    /// With 0.2–0.8 s the answer to observation k is shared by actions k − 1 (2/3) and k − 2
+    /// (1/3); with 1–9 s it falls before action k − 1 began, on the actions before it.
+    fn tamer_lockstep_credits(window: (f64, f64)) -> Vec<(u64, u64, f64)> {
+        let mut spec = spec(Pacing::Lockstep);
+        spec.learner = PluginSpec::named("tamer")
+            .with("min_delay_s", window.0)
+            .with("max_delay_s", window.1);
+        spec.strategy = PluginSpec::named("tamer");
+        let mut s = LearnerSession::new(&spec).unwrap();
+        let mut credits = Vec::new();
+        for k in 0..12 {
+            s.handle_observation(obs(k), 0).unwrap();
+            let mut a = answer(k, FeedbackSource::Simulated);
+            a.reward = Some(1.0);
+            a.delay_us = Some(600_000);
+            // The machine's clock, which must not matter in lockstep.
+            s.handle_feedback(a, 1_000 * k).unwrap();
+            while let Some(o) = s.poll_output() {
+                if let Output::Decision(d) = o {
+                    assert_eq!(
+                        d.decided_us,
+                        1_000 * k,
+                        "the record keeps the driver's clock"
+                    );
+                    credits.extend(d.credits.iter().map(|c| (d.step, c.step, c.reward)));
+                }
+            }
+        }
+        credits
+    }
+
+    #[test]
+    fn in_lockstep_tamers_window_decides_what_a_reward_is_credited_to() {
+        let near = tamer_lockstep_credits((0.2, 0.8));
+        let far = tamer_lockstep_credits((1.0, 9.0));
+        assert_ne!(near, far, "a wider window changes what is credited");
+        // Observation 5's answer, 0.2–0.8 s window: 2/3 to action 4, 1/3 to action 3.
+        let at = |c: &[(u64, u64, f64)], k| -> Vec<(u64, f64)> {
+            c.iter()
+                .filter(|(d, ..)| *d == k)
+                .map(|&(_, s, r)| (s, r))
+                .collect()
+        };
+        let near5 = at(&near, 5);
+        assert_eq!(near5.len(), 2, "{near5:?}");
+        assert!(near5
+            .iter()
+            .any(|&(s, r)| s == 4 && (r - 2.0 / 3.0).abs() < 1e-9));
+        assert!(near5
+            .iter()
+            .any(|&(s, r)| s == 3 && (r - 1.0 / 3.0).abs() < 1e-9));
+        // 1–9 s, observation 11 (its window, 8 s wide, after the session began): nothing to
+        // action 10, which began after the window's end; all of the reward to older actions.
+        let far11 = at(&far, 11);
+        assert!(
+            !far11.is_empty() && far11.iter().all(|&(s, _)| s < 10),
+            "{far11:?}"
+        );
+        assert!((far11.iter().map(|&(_, r)| r).sum::<f64>() - 1.0).abs() < 1e-9);
     }
 
     #[test]

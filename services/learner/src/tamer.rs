@@ -47,14 +47,12 @@ impl TamerParams {
 /// A reward h arriving at t gives each recent action i the credit c_i, the probability under
 /// the delay density that the event the teacher reacted to happened while i was the latest
 /// action; then, as TAMER's gradient step on the credit-weighted features,
-/// Ĥ(s_i, a_i) ← Ĥ(s_i, a_i) + α c_i (h − Σ_j c_j Ĥ(s_j, a_j)). In lockstep, and when no action
-/// falls in the window, the latest action has all the credit.
+/// Ĥ(s_i, a_i) ← Ĥ(s_i, a_i) + α c_i (h − Σ_j c_j Ĥ(s_j, a_j)). When no action falls in the
+/// window, the latest action has all the credit. The times are the learner's: in real time its
+/// clock's, in lockstep the lockstep clock's, where a reward arrives its teacher's drawn delay
+/// after the observation it answers (`lockstep.rs`).
 pub struct Tamer {
     params: TamerParams,
-    /// Lockstep pacing: every reward answers the observation of one action, which has all of
-    /// its credit (the clocks of a lockstep run are not part of it: across processes they are
-    /// the machine's, in memory a virtual one).
-    lockstep: bool,
     h: HashMap<(StateIndex, ActionId), f64>,
     recent: Recent,
     rng: crate::agent::LearnerRng,
@@ -67,7 +65,6 @@ impl Tamer {
         one_strategy(Self::NAME, &spec.strategy)?;
         Ok(Tamer {
             params: TamerParams::from_spec(&spec.learner)?,
-            lockstep: spec.protocol.pacing == tutelage_schemas::Pacing::Lockstep,
             h: HashMap::new(),
             recent: Recent::default(),
             rng: crate::agent::LearnerRng::new(spec.seed),
@@ -78,12 +75,8 @@ impl Tamer {
         self.h.get(&(s, a)).copied().unwrap_or(0.0)
     }
 
-    /// The credit of each recent action for a reward arriving at `t_us` (in lockstep, the
-    /// latest action's, whole).
+    /// The credit of each recent action for a reward arriving at `t_us`.
     pub fn credits(&self, t_us: u64) -> Vec<(Taken, f64)> {
-        if self.lockstep {
-            return self.recent.latest().map(|a| (a, 1.0)).into_iter().collect();
-        }
         let p = &self.params;
         let t = t_us as f64 / 1e6;
         let (lo, hi) = (t - p.max_delay_s, t - p.min_delay_s);
@@ -215,10 +208,6 @@ mod tests {
             t.credits(60_000_000),
             vec![(t.recent.latest().unwrap(), 1.0)]
         );
-        // In lockstep the clocks say nothing: the latest action has the whole reward.
-        let mut l = Tamer::new(&spec(PluginSpec::named("tamer"))).unwrap();
-        l.recent = Recent(t.recent.0.clone());
-        assert_eq!(l.credits(900_000), vec![(t.recent.latest().unwrap(), 1.0)]);
         // Greedy on Ĥ.
         let o = obs(2);
         for _ in 0..20 {

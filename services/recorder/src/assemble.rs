@@ -50,6 +50,8 @@ pub struct FeedbackRow {
     pub end_training: bool,
     pub source: FeedbackSource,
     pub sent_at_us: u64,
+    /// The teacher's delay, when known (`Feedback::delay_us`).
+    pub delay_us: Option<u64>,
 }
 
 #[derive(Debug, Default)]
@@ -395,6 +397,7 @@ impl RunRecord {
             end_training: f.end_training,
             source: f.source,
             sent_at_us: f.sent_at_us,
+            delay_us: f.delay_us,
         });
         Seen::New
     }

@@ -9,10 +9,10 @@
 //! and a different learner would have acted, and been rewarded, differently.
 
 use tutelage_environment::{make_model, EnvError};
-use tutelage_learner::{make_agent, Inbound, LearnerError};
+use tutelage_learner::{make_agent, Inbound, LearnerError, LockstepClock};
 use tutelage_schemas::{
-    ActionId, Command, Feedback, FeedbackSource, ObjectId, Observation, Outcome, Phase, RunSpec,
-    SessionStatus, StateIndex, Transition,
+    ActionId, Command, Feedback, FeedbackSource, ObjectId, Observation, Outcome, Pacing, Phase,
+    RunSpec, SessionStatus, StateIndex, Transition,
 };
 
 /// One recorded training decision that took an action.
@@ -28,14 +28,19 @@ pub struct RecordedStep {
     pub decided_us: u64,
 }
 
-/// One recorded feedback message with a reward or guidance.
+/// One recorded feedback message (a silence too: in lockstep every answer's delay times the
+/// decision it came with).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RecordedFeedback {
     pub source: FeedbackSource,
     pub seq: u64,
+    /// The observation it answered (a person's: the last one they had seen).
+    pub step: u64,
     pub reward: Option<f64>,
     pub guidance: Option<ObjectId>,
     pub received_us: u64,
+    /// The teacher's delay, when recorded.
+    pub delay_us: Option<u64>,
     /// The step the recorded learner credited its reward to, if it did.
     pub credited_step: Option<u64>,
 }
@@ -62,9 +67,11 @@ pub enum ReplayError {
 
 /// Feeds the recorded session (`steps` in order, `feedback`) to a new learner built for
 /// `spec` (its learner and strategy are the new interpretation), then plays its test episode.
-/// A reward is delivered with the observation after the decision it was received after (by the
+/// In lockstep, a simulated teacher's answer is delivered with the observation it answered and
+/// timed by the lockstep clock from its recorded delay, as the live session did. Otherwise a
+/// reward is delivered with the observation after the decision it was received after (by the
 /// recorded clock; for a session played in memory, whose clock is not recorded, after the step
-/// it was credited to), with its recorded arrival time, so a learner that credits by time
+/// it was credited to), with its recorded arrival time. So a learner that credits by time
 /// (TAMER) does so as it would have live.
 pub fn replay(
     spec: &RunSpec,
@@ -77,12 +84,19 @@ pub fn replay(
     let model = make_model(&spec.environment)?;
     let mut agent = make_agent(spec)?;
     let timed = steps.iter().any(|s| s.decided_us != 0);
+    let lockstep = spec.protocol.pacing == Pacing::Lockstep;
     // The messages delivered with observation k (after decision k − 1), k = 0..=n.
     let n = steps.len();
     let mut delivered: Vec<Vec<Inbound>> = vec![Vec::new(); n + 1];
     let mut rewards = 0;
     for f in feedback {
-        let k = if timed {
+        let k = if lockstep && f.source == FeedbackSource::Simulated {
+            match steps.iter().position(|s| s.step >= f.step) {
+                Some(i) => i,
+                None if f.step > steps[n - 1].step => n,
+                None => continue,
+            }
+        } else if timed {
             steps
                 .iter()
                 .filter(|s| s.decided_us < f.received_us)
@@ -104,6 +118,7 @@ pub fn replay(
                 end_training: false,
                 source: f.source,
                 sent_at_us: 0,
+                delay_us: f.delay_us,
             },
             received_us: f.received_us,
         });
@@ -135,6 +150,7 @@ pub fn replay(
             asking: false,
         }
     };
+    let mut clock = LockstepClock::default();
     for (k, s) in steps.iter().enumerate() {
         let obs = observe(
             k,
@@ -142,8 +158,16 @@ pub fn replay(
             k.checked_sub(1).map(|i| &steps[i]),
             Phase::Training,
         );
+        let now_us = if lockstep {
+            clock.decide(&mut delivered[k])
+        } else {
+            s.decided_us
+        };
         agent.learn(&obs, &delivered[k])?;
-        agent.take(&obs, s.action, s.decided_us)?;
+        agent.take(&obs, s.action, now_us)?;
+    }
+    if lockstep {
+        clock.decide(&mut delivered[n]);
     }
     let last = &steps[n - 1];
     let after = if last.outcome.ends_episode() {
@@ -225,9 +249,11 @@ mod tests {
             .map(|f| RecordedFeedback {
                 source: f.source,
                 seq: f.seq,
+                step: f.step,
                 reward: f.reward,
                 guidance: f.guidance,
                 received_us: 0,
+                delay_us: f.delay_us,
                 credited_step: r.record.credited_step(f.source, f.seq),
             })
             .collect();
@@ -293,5 +319,39 @@ mod tests {
             PluginSpec::named("oracle"),
         );
         assert!(replay(&leo, &steps, &feedback).is_err());
+    }
+
+    /// TAMER's lockstep sessions, which credit each reward over the delay window by the
+    /// teacher's recorded delay, replayed into TAMER: the same Ĥ, so the same test. Without the
+    /// delays (as if the record had not kept them) the rewards fall elsewhere and some tests
+    /// differ.
+    #[test]
+    fn a_lockstep_tamer_session_replays_to_its_recorded_test_from_the_recorded_delays() {
+        let file = include_str!("../../../deploy/experiments/interpretations.toml");
+        let (_, runs) = crate::plan::load(file).unwrap();
+        let tamer: Vec<&RunSpec> = runs.iter().filter(|r| r.learner.name == "tamer").collect();
+        assert_eq!(tamer.len(), 97);
+        let mut without_delays = 0;
+        for spec in tamer.iter().take(40) {
+            let (steps, mut feedback, _) = recorded(spec);
+            let mem = run_session(spec).unwrap();
+            let again = replay(spec, &steps, &feedback).unwrap();
+            assert_eq!(
+                (again.test_success, again.test_actions),
+                (mem.measures.test_success, mem.measures.test_actions),
+                "{}",
+                spec.run
+            );
+            feedback.iter_mut().for_each(|f| f.delay_us = None);
+            let blind = replay(spec, &steps, &feedback).unwrap();
+            without_delays += usize::from(
+                (blind.test_success, blind.test_actions)
+                    != (again.test_success, again.test_actions),
+            );
+        }
+        assert!(
+            without_delays > 0,
+            "the delays made no difference to any test"
+        );
     }
 }

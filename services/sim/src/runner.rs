@@ -233,12 +233,11 @@ impl Session<'_> {
             }
         };
         self.due.push_back(Delivery::Observation(obs));
-        if let Some(answer) = answer {
-            let mut f = answer.feedback;
+        if let Some(mut f) = answer {
             if self.lockstep {
                 self.due.push_back(Delivery::Feedback(f));
             } else {
-                let at = self.now + answer.delay.as_micros() as u64;
+                let at = self.now + f.delay().as_micros() as u64;
                 f.sent_at_us = at;
                 self.sent += 1;
                 self.later.insert((at, self.sent), Delivery::Feedback(f));

@@ -219,12 +219,17 @@ pub struct RunHead {
     pub learner_params: String,
     pub seed: i64,
     pub max_test_actions: i64,
+    /// `lockstep` or `realtime`, and the real-time wait.
+    pub pacing: String,
+    pub wait_ms: Option<i64>,
+    pub credit_rule: String,
 }
 
 pub async fn run_head(c: &mut SqliteConnection, run: &str) -> Result<Option<RunHead>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT experiment, condition, strategy, strategy_params, teacher_model, status, test_success, test_actions, \
-         environment, environment_params, learner, learner_params, seed, max_test_actions FROM runs WHERE run_id = ?",
+         environment, environment_params, learner, learner_params, seed, max_test_actions, pacing, wait_ms, credit_rule \
+         FROM runs WHERE run_id = ?",
     )
     .bind(run)
     .fetch_optional(c)
@@ -258,8 +263,8 @@ pub async fn steps(c: &mut SqliteConnection, run: &str) -> Result<Vec<StepRow>, 
     .await?)
 }
 
-/// A reward or a pointing of the teacher's: when it came, what it said, and the step it was
-/// credited to (the first, if several) and the step its teacher was shown.
+/// A feedback message of the teacher's: when it came, what it said, the teacher's delay, the
+/// step it was credited to (the first, if several) and the step its teacher was shown.
 #[derive(Debug, sqlx::FromRow)]
 pub struct TeachingRow {
     pub source: String,
@@ -269,15 +274,17 @@ pub struct TeachingRow {
     pub received_us: i64,
     /// The step the teacher was shown when they sent it.
     pub shown: Option<i64>,
+    pub delay_us: Option<i64>,
     pub credited_step: Option<i64>,
 }
 
-/// Every reward and pointing of `run`, in the order the learner received them.
+/// Every feedback message of `run` (silences too: in lockstep each answer's delay times the
+/// decision it came with), in the order the learner received them.
 pub async fn teaching(c: &mut SqliteConnection, run: &str) -> Result<Vec<TeachingRow>, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT f.source, f.seq, f.reward, f.guidance, f.received_us, f.step AS shown, \
+        "SELECT f.source, f.seq, f.reward, f.guidance, f.received_us, f.step AS shown, f.delay_us, \
          (SELECT MIN(c.step) FROM credits c WHERE c.run_id = f.run_id AND c.source = f.source AND c.feedback_seq = f.seq) AS credited_step \
-         FROM feedback f WHERE f.run_id = ? AND (f.reward IS NOT NULL OR f.guidance IS NOT NULL) ORDER BY f.received_us, f.seq",
+         FROM feedback f WHERE f.run_id = ? ORDER BY f.received_us, f.seq",
     )
     .bind(run)
     .fetch_all(c)

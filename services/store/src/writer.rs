@@ -139,7 +139,8 @@ pub(crate) const EPISODES: Table = Table {
 };
 pub(crate) const FEEDBACK: Table = Table {
     name: "feedback",
-    columns: "run_id, source, seq, step, reward, guidance, end_training, sent_us, received_us",
+    columns:
+        "run_id, source, seq, step, reward, guidance, end_training, sent_us, received_us, delay_us",
     content: &[
         "run_id",
         "source",
@@ -148,6 +149,7 @@ pub(crate) const FEEDBACK: Table = Table {
         "reward",
         "guidance",
         "end_training",
+        "delay_us",
     ],
 };
 pub(crate) const CREDITS: Table = Table {
@@ -836,7 +838,8 @@ pub(crate) async fn write_segment(
                                 .push_bind(f.guidance.map(|o| i64::from(o.0)))
                                 .push_bind(f.end_training)
                                 .push_bind(f.sent_at_us as i64)
-                                .push_bind(*received_us as i64);
+                                .push_bind(*received_us as i64)
+                                .push_bind(f.delay_us.map(|d| d as i64));
                         },
                     },
                     Bulk {

@@ -2,21 +2,14 @@
 //!
 //! It answers every training observation of a running session exactly once, with a reward,
 //! guidance, both, or an explicit silence (what lockstep waits for), through the run's teacher
-//! model from the registry; test-phase observations get no answer. The delay of a real-time
-//! answer is data: the driver (the service, or the in-memory runner's virtual clock) waits it.
+//! model from the registry; test-phase observations get no answer. The teacher's delay is data
+//! in the answer (`Feedback::delay_us`): in real time the driver (the service, or the in-memory
+//! runner's virtual clock) waits it; in lockstep the learner's lockstep clock credits by it.
 
 use crate::registry::make_teacher;
 use crate::teacher::TeacherModel;
-use std::time::Duration;
 use tutelage_schemas::spec::ParamError;
 use tutelage_schemas::{Failed, Feedback, FeedbackSource, Observation, RunId, RunSpec, Service};
-
-/// A feedback message and, for real-time pacing, how long after the observation to send it.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Answer {
-    pub feedback: Feedback,
-    pub delay: Duration,
-}
 
 pub struct TeacherCore {
     run: RunId,
@@ -44,7 +37,7 @@ impl TeacherCore {
     /// answered already (an observation is answered once, in step order). `Err` when the
     /// model failed (a Python teacher raised): the message that ends the run's log, numbered
     /// after the last answer; the session gets no more answers.
-    pub fn on_observation(&mut self, obs: &Observation) -> Result<Option<Answer>, Failed> {
+    pub fn on_observation(&mut self, obs: &Observation) -> Result<Option<Feedback>, Failed> {
         if self.failed || !obs.expects_feedback() || self.answered.is_some_and(|s| obs.step <= s) {
             return Ok(None);
         }
@@ -62,18 +55,16 @@ impl TeacherCore {
                 });
             }
         };
-        Ok(Some(Answer {
-            feedback: Feedback {
-                run: self.run.clone(),
-                seq: self.seq,
-                step: obs.step,
-                reward: r.reward,
-                guidance: r.guidance,
-                end_training: r.end_training,
-                source: FeedbackSource::Simulated,
-                sent_at_us: 0,
-            },
-            delay: r.delay,
+        Ok(Some(Feedback {
+            run: self.run.clone(),
+            seq: self.seq,
+            step: obs.step,
+            reward: r.reward,
+            guidance: r.guidance,
+            end_training: r.end_training,
+            source: FeedbackSource::Simulated,
+            sent_at_us: 0,
+            delay_us: Some(r.delay.as_micros() as u64),
         }))
     }
 }
@@ -100,7 +91,7 @@ mod tests {
         let first = answer(&msgs[0]).expect("answered");
         assert!(answer(&msgs[0]).is_none(), "answered twice");
         let second = answer(&msgs[1]).expect("the next is answered");
-        assert_eq!(second.feedback.seq, first.feedback.seq + 1);
+        assert_eq!(second.seq, first.seq + 1);
         assert!(answer(&msgs[0]).is_none(), "an older one answered");
     }
 

@@ -18,7 +18,7 @@ pub mod registry;
 pub mod teacher;
 pub mod workspace;
 
-pub use crate::core::{Answer, TeacherCore};
+pub use crate::core::TeacherCore;
 pub use model::{Oracle, OracleTeacher, TeacherParams};
 pub use population::Population;
 pub use registry::{make_teacher, population, register, Registered, TEACHERS};

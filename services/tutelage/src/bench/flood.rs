@@ -61,6 +61,7 @@ pub async fn flood(seconds: u64, rate: u64) -> Result<()> {
                 end_training: false,
                 source: FeedbackSource::Simulated,
                 sent_at_us: 0,
+                delay_us: None,
             };
             let key = match sent % 3 {
                 0 => keys::run_by(&run, Topic::Feedback, "flood"),

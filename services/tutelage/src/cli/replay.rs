@@ -8,7 +8,7 @@ use super::{runtime, Execute};
 use anyhow::{Context, Result};
 use std::path::PathBuf;
 use tutelage_schemas::spec::{Params, PluginSpec, SessionProtocol};
-use tutelage_schemas::{ActionId, FeedbackSource, ObjectId, Outcome, RunSpec, StateIndex};
+use tutelage_schemas::{ActionId, FeedbackSource, ObjectId, Outcome, Pacing, RunSpec, StateIndex};
 use tutelage_sim::replay::{replay, RecordedFeedback, RecordedStep};
 
 /// Replay a recorded session's feedback into a learner with another interpretation (TAMER's
@@ -84,8 +84,15 @@ impl Execute for Replay {
             }
             let spec = RunSpec {
                 seed: head.seed as u64,
+                // The recorded pacing and credit rule: a learner that credits by time does so
+                // on the clock the run had (the lockstep clock, or the recorded arrivals).
                 protocol: SessionProtocol {
                     max_test_actions: head.max_test_actions as u32,
+                    pacing: match (head.pacing.as_str(), head.wait_ms) {
+                        ("realtime", Some(w)) => Pacing::RealTime { wait_ms: w as u32 },
+                        _ => Pacing::Lockstep,
+                    },
+                    credit: PluginSpec::named(&head.credit_rule),
                     ..SessionProtocol::default()
                 },
                 ..RunSpec::lone(
@@ -129,9 +136,11 @@ impl Execute for Replay {
                         FeedbackSource::Simulated
                     },
                     seq: f.seq as u64,
+                    step: f.shown.unwrap_or(0) as u64,
                     reward: f.reward,
                     guidance: f.guidance.map(|g| ObjectId(g as u8)),
                     received_us: f.received_us as u64,
+                    delay_us: f.delay_us.map(|d| d as u64),
                     credited_step: f.credited_step.map(|c| c as u64),
                 })
                 .collect();

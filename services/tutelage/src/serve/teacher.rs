@@ -117,14 +117,13 @@ fn on_observation(
             return st.runs.fail(bus, failed);
         }
     };
-    if let Some(answer) = answer {
+    if let Some(mut f) = answer {
         match pacing {
-            Pacing::Lockstep => bus.publish(answer.feedback)?,
+            Pacing::Lockstep => bus.publish(f)?,
             Pacing::RealTime { .. } => {
                 let bus = bus.clone();
                 rt.spawn(async move {
-                    tokio::time::sleep(answer.delay).await;
-                    let mut f = answer.feedback;
+                    tokio::time::sleep(f.delay()).await;
                     f.sent_at_us = tutelage_bus::now_us();
                     if let Err(e) = bus.publish(f) {
                         error!(error = %e, "publishing a delayed answer");
