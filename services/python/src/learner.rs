@@ -370,17 +370,24 @@ class Nameless:
     def act(self, obs): return 0
 "#;
 
+    /// The lab's directory, written once: the tests run side by side, and a file written again
+    /// while another test's interpreter reads it can be read empty.
     fn dir() -> std::path::PathBuf {
-        let dir = std::env::temp_dir().join(format!("tutelage-pylearner-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-        std::fs::copy(
-            root.join("deploy/python/qlearner.py"),
-            dir.join("qlearner.py"),
-        )
-        .unwrap();
-        std::fs::write(dir.join("lab.py"), CLASSES).unwrap();
-        dir
+        static DIR: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+        DIR.get_or_init(|| {
+            let dir =
+                std::env::temp_dir().join(format!("tutelage-pylearner-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+            std::fs::copy(
+                root.join("deploy/python/qlearner.py"),
+                dir.join("qlearner.py"),
+            )
+            .unwrap();
+            std::fs::write(dir.join("lab.py"), CLASSES).unwrap();
+            dir
+        })
+        .clone()
     }
 
     fn learner(class: &str) -> PluginSpec {
@@ -477,7 +484,8 @@ class Nameless:
         let refused = |spec: &PluginSpec| check_learner(spec).unwrap_err().to_string();
         assert!(refused(&learner("Nameless")).contains("has no `strategies`"));
         assert!(refused(&learner("Nobody")).contains("has no class \"Nobody\""));
-        assert!(refused(&learner("Broken")).contains("MemoryError: no table today"));
+        let broken = refused(&learner("Broken"));
+        assert!(broken.contains("MemoryError: no table today"), "{broken}");
         let no_colon = PluginSpec::named(NAME).with("class", Param::Text("qlearner.py".into()));
         assert!(refused(&no_colon).contains("names no class"));
         let missing = PluginSpec::named(NAME).with("class", Param::Text("nowhere.py:Q".into()));

@@ -219,10 +219,17 @@ class Broken(Kind):
 "#;
 
     fn teacher(class: &str) -> PluginSpec {
-        let dir = std::env::temp_dir().join(format!("tutelage-pyteacher-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let file = dir.join("lab_teachers.py");
-        std::fs::write(&file, CLASSES).unwrap();
+        // Written once: the tests run side by side, and a file written again while another
+        // test's interpreter reads it can be read empty.
+        static FILE: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+        let file = FILE.get_or_init(|| {
+            let dir =
+                std::env::temp_dir().join(format!("tutelage-pyteacher-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let file = dir.join("lab_teachers.py");
+            std::fs::write(&file, CLASSES).unwrap();
+            file
+        });
         PluginSpec::named(NAME).with("class", Param::Text(format!("{}:{class}", file.display())))
     }
 
