@@ -1227,6 +1227,30 @@ fn simulated_comparison(
     (serde_json::from_str(&json).unwrap(), text)
 }
 
+/// The baseline an experiment file names is the one `compare` sets the others against, whatever
+/// it is called (`tamer-window.toml`'s is "published"; before, compare ignored the file and took
+/// "far", the first by name). `--baseline` still chooses another.
+#[test]
+fn compare_sets_every_condition_against_the_files_own_baseline() {
+    let dir = scratch("compare-baseline");
+    let (c, text) = simulated_comparison("tamer-window.toml", "6", &dir.join("w.db"));
+    assert_eq!(c["baseline"], "published", "{text}");
+    assert!(text.contains("near against published"), "{text}");
+    let db = dir.join("w.db");
+    let (code, text, err) = tutelage_in(
+        None,
+        &[
+            "compare",
+            "--db",
+            db.to_str().unwrap(),
+            "--baseline",
+            "near",
+        ],
+    );
+    assert_eq!(code, Some(0), "{err}");
+    assert!(text.contains("published against near"), "{text}");
+}
+
 /// The line of `measure` (against the baseline) in a comparison's JSON.
 fn line_of<'a>(c: &'a serde_json::Value, measure: &str) -> &'a serde_json::Value {
     c["lines"]

@@ -655,6 +655,7 @@ impl Experiment {
             teacher,
             protocol: self.protocol.clone(),
             plan: plan.to_owned(),
+            baseline: self.baseline.clone(),
         }
     }
 

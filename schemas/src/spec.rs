@@ -398,6 +398,9 @@ pub struct RunSpec {
     /// to one plan, and a run of another plan under the same name is refused. Empty outside
     /// any experiment.
     pub plan: String,
+    /// The experiment's baseline condition, the one `compare` sets the others against (its
+    /// file's `baseline`). Empty outside any experiment.
+    pub baseline: String,
 }
 
 /// The teacher model of a run taught by a person (through the gateway or any client): no
@@ -426,6 +429,7 @@ impl RunSpec {
             teacher,
             protocol: SessionProtocol::default(),
             plan: String::new(),
+            baseline: String::new(),
         }
     }
 

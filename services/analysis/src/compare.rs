@@ -143,9 +143,38 @@ macro_rules! followed_the_flow {
 pub(crate) use followed_the_flow;
 pub const FOLLOWED_THE_FLOW: &str = followed_the_flow!();
 
+/// The baseline when none is asked for: the experiment file's `baseline`, as the database kept
+/// it; for a database from before it was kept, the condition named "baseline", else the one
+/// running the symmetric strategy, else the first by name.
+async fn default_baseline(
+    db: &mut SqliteConnection,
+    experiment: &str,
+    conditions: &[String],
+) -> Result<String, CompareError> {
+    let has = |c: &str| conditions.iter().any(|k| k == c);
+    let declared: Option<String> =
+        sqlx::query_scalar("SELECT baseline FROM experiments WHERE name = ? AND baseline != ''")
+            .bind(experiment)
+            .fetch_optional(&mut *db)
+            .await?;
+    if let Some(b) = declared.filter(|b| has(b)) {
+        return Ok(b);
+    }
+    if has("baseline") {
+        return Ok("baseline".into());
+    }
+    let sym: Option<String> = sqlx::query_scalar(
+        "SELECT s.condition FROM sessions s JOIN runs r USING (run_id) \
+         WHERE s.experiment = ? AND r.strategy = 'symmetric' ORDER BY 1 LIMIT 1",
+    )
+    .bind(experiment)
+    .fetch_optional(&mut *db)
+    .await?;
+    Ok(sym.unwrap_or_else(|| conditions[0].clone()))
+}
+
 /// Reads the sessions of `experiment` (the only one in the database when `None`) and compares
-/// every condition with `baseline` (default: the condition named "baseline", else the one
-/// running the symmetric strategy, else the first by name).
+/// every condition with `baseline` (default: [`default_baseline`]).
 pub async fn compare(
     db: &mut SqliteConnection,
     experiment: Option<&str>,
@@ -257,16 +286,7 @@ pub async fn compare(
                 conditions.join(", "),
             ))
         }
-        None if values.contains_key("baseline") => "baseline".into(),
-        None => {
-            let sym: Option<String> = sqlx::query_scalar(
-                "SELECT s.condition FROM sessions s JOIN runs r USING (run_id) WHERE s.experiment = ? AND r.strategy = 'symmetric' ORDER BY 1 LIMIT 1",
-            )
-            .bind(&experiment)
-            .fetch_optional(&mut *db)
-            .await?;
-            sym.unwrap_or_else(|| conditions[0].clone())
-        }
+        None => default_baseline(db, &experiment, &conditions).await?,
     };
     let empty = Vec::new();
     let mut lines = Vec::new();

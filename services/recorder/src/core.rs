@@ -34,6 +34,8 @@ pub enum Row {
         name: String,
         /// The plan's fingerprint ([`RunSpec::plan`]).
         plan: String,
+        /// The experiment's baseline condition ([`RunSpec::baseline`]).
+        baseline: String,
         at_us: u64,
     },
     Run {
@@ -210,6 +212,7 @@ impl RecorderCore {
                 rows.push(Row::Experiment {
                     name: spec.experiment.clone(),
                     plan: spec.plan.clone(),
+                    baseline: spec.baseline.clone(),
                     at_us: now_us,
                 });
             }

@@ -744,14 +744,21 @@ pub(crate) async fn write_segment(
         {
             for chunk in shaped(&experiments) {
                 let mut q = QueryBuilder::<Sqlite>::new(
-                    "INSERT OR IGNORE INTO experiments (name, plan, created_us) ",
+                    "INSERT OR IGNORE INTO experiments (name, plan, baseline, created_us) ",
                 );
                 q.push_values(chunk, |mut b, r| {
-                    let Row::Experiment { name, plan, at_us } = r else {
+                    let Row::Experiment {
+                        name,
+                        plan,
+                        baseline,
+                        at_us,
+                    } = r
+                    else {
                         unreachable!()
                     };
                     b.push_bind(name.clone())
                         .push_bind(plan.clone())
+                        .push_bind(baseline.clone())
                         .push_bind(*at_us as i64);
                 });
                 q.build().execute(&mut *c).await?;

@@ -838,6 +838,7 @@ mod tests {
             vec![Row::Experiment {
                 name: "w".into(),
                 plan: String::new(),
+                baseline: String::new(),
                 at_us: 1,
             }],
             vec![RunStatus {
