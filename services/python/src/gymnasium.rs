@@ -597,6 +597,52 @@ def bare(env, steps, actions):
     })
 }
 
+/// `steps` steps of `spec`'s environment in a bare Python loop *with a learner*, the class
+/// `class` ("file.py:Class", whose `act` and `learn` take what a Tutelage learner's do), and
+/// nothing else: no teacher, no record. Its seconds, for `bench python`'s in-memory figure.
+pub fn bare_learning_loop_seconds(
+    spec: &PluginSpec,
+    steps: u32,
+    class: &str,
+) -> Result<f64, ParamError> {
+    let m = GymModel::read(spec)?;
+    let reader = spec.params.reader(NAME);
+    with_python(|py| -> Result<f64, ParamError> {
+        let refuse = |e: &PyErr| reader.refuse(last_line(e));
+        let env = make_env(py, &m.id, &m.kwargs).map_err(|e| refuse(&e))?;
+        let learner = crate::class::load(py, class, &["act", "learn"], "learner")
+            .map_err(|why| reader.refuse(why))?;
+        let code = c"
+def bare(env, steps, n, Learner):
+    import time
+    learner = Learner(seed=1)
+    learner.set_strategy('undo', {'threshold': -0.25})
+    obs, _ = env.reset(seed=1)
+    state, episode, actions = int(obs), 0, list(range(n))
+    t = time.perf_counter()
+    for k in range(steps):
+        a = learner.act({'state': state, 'actions': actions, 'step': k, 'episode': episode,
+                         'undo': None, 'pointed': [], 'test': False})[0]
+        obs, reward, terminated, truncated, info = env.step(a)
+        learner.learn({'state': state, 'action': a, 'next_state': int(obs), 'reward': reward,
+                       'feedback': None, 'terminal': terminated, 'done': terminated or truncated,
+                       'late': False})
+        state = int(obs)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            state, episode = int(obs), episode + 1
+    return time.perf_counter() - t
+";
+        let module = PyModule::from_code(py, code, c"bare_learning.py", c"bare_learning")
+            .map_err(|e| refuse(&e))?;
+        module
+            .getattr("bare")
+            .and_then(|f| f.call1((env, steps, m.names.len(), learner)))
+            .and_then(|t| t.extract())
+            .map_err(|e| refuse(&e))
+    })
+}
+
 /// A step's outcome in Tutelage's terms (the module's opening says why).
 fn outcome(goal_reward: f64, reward: f64, terminated: bool, truncated: bool) -> Outcome {
     match (terminated, truncated) {

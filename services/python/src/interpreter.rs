@@ -40,7 +40,49 @@ pub fn with_python<T>(f: impl for<'py> FnOnce(Python<'py>) -> T) -> T {
     static STARTED: OnceLock<Result<(), String>> = OnceLock::new();
     let _ =
         STARTED.get_or_init(|| Python::attach(|py| add_environment(py).map_err(|e| e.to_string())));
+    KEPT.with(|_| ());
     Python::attach(f)
+}
+
+thread_local! {
+    /// This thread's Python thread state, kept between calls. Without it, each attachment of
+    /// a thread the interpreter did not start makes a thread state and each detachment deletes
+    /// it again: a service's worker thread calling a Gymnasium environment's `step` paid that
+    /// at every step.
+    static KEPT: Kept = Kept::new();
+}
+
+/// A thread state made once for this thread and kept, the interpreter's lock released.
+struct Kept(Option<(pyo3::ffi::PyGILState_STATE, *mut pyo3::ffi::PyThreadState)>);
+
+impl Kept {
+    fn new() -> Kept {
+        // SAFETY: the interpreter is started (`with_python` started it first). A thread that
+        // already holds the lock (a call made from inside Python) keeps nothing: releasing the
+        // lock there would pull it from under the caller.
+        unsafe {
+            if pyo3::ffi::PyGILState_Check() != 0 {
+                return Kept(None);
+            }
+            let state = pyo3::ffi::PyGILState_Ensure();
+            let thread = pyo3::ffi::PyEval_SaveThread();
+            Kept(Some((state, thread)))
+        }
+    }
+}
+
+impl Drop for Kept {
+    fn drop(&mut self) {
+        if let Some((state, thread)) = self.0.take() {
+            // SAFETY: the pair made in `new`, undone in order on the thread that made it.
+            unsafe {
+                if pyo3::ffi::Py_IsInitialized() != 0 {
+                    pyo3::ffi::PyEval_RestoreThread(thread);
+                    pyo3::ffi::PyGILState_Release(state);
+                }
+            }
+        }
+    }
 }
 
 fn add_environment(py: Python<'_>) -> PyResult<()> {

@@ -12,7 +12,8 @@ const LAKE: &str = "name = \"gymnasium\"\nparams = { id = \"FrozenLake-v1\", act
 
 /// `rounds` times in turn: one lockstep run of `actions` training actions in the kitchen and
 /// one in FrozenLake, on the same four services; then in memory, FrozenLake through the
-/// in-memory runner and the same number of steps in a bare Python loop. Medians compared.
+/// in-memory runner and the same number of steps in a bare Python loop, with the same Python
+/// learner on both sides and (for what the machinery costs) without one. Medians compared.
 pub async fn python(actions: u32, rounds: u32) -> Result<()> {
     let dir = crate::process::scratch_dir("bench")?;
     let kitchen = bench_experiment("benchkitchen", 1, actions);
@@ -66,6 +67,34 @@ pub async fn python(actions: u32, rounds: u32) -> Result<()> {
         mem_secs / f64::from(steps) * 1e6,
         bare / f64::from(steps) * 1e6,
     );
+    // The issue's measure: the same learner on both sides, a Q-learner written in Python
+    // (deploy/python/qlearner.py) inside Tutelage's shell with the oracle and the record,
+    // against a bare loop of env.step, act and learn.
+    let class = qlearner_class()?;
+    let learning =
+        format!("{LAKE}\n[learner]\nname = \"python\"\nparams = {{ class = {class:?} }}");
+    // The environment's table, then the learner's (bench_experiment_in writes the first).
+    let learning = bench_experiment_in("benchlakelearner", 1, actions, &learning);
+    let (_, learning_runs) = plan::load(&learning)?;
+    run_session(&learning_runs[0])?;
+    let mut times = Vec::new();
+    let mut learned = None;
+    for _ in 0..rounds {
+        let t0 = Instant::now();
+        learned = Some(run_session(&learning_runs[0])?);
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    let learned = learned.expect("at least one round");
+    let learned_steps = learned.record.steps().len() as u32;
+    let with_learner = median(times) / f64::from(learned_steps) * 1e6;
+    let bare_learner = median(
+        (0..rounds)
+            .map(|_| {
+                tutelage_python::gymnasium::bare_learning_loop_seconds(&spec, learned_steps, &class)
+            })
+            .collect::<Result<Vec<f64>, _>>()?,
+    ) / f64::from(learned_steps)
+        * 1e6;
     println!("medians:");
     println!(
         "  across the four processes: the kitchen {:.1} µs per step, FrozenLake {:.1} µs; FrozenLake / kitchen {:.2} (target: at most 1.5)",
@@ -74,9 +103,29 @@ pub async fn python(actions: u32, rounds: u32) -> Result<()> {
         median(ratios)
     );
     println!(
-        "  in one process, {steps} steps: the in-memory runner {per_step:.2} µs per step, a bare Python loop of step() {bare_step:.2} µs; Tutelage's overhead {:+.0}% (target: at most +25%; the bare loop has no learner and no teacher)",
+        "  in one process, {learned_steps} steps with the same learner (deploy/python/qlearner.py): the in-memory runner {with_learner:.2} µs per step (the learner in Tutelage's shell, the oracle, the record), a bare Python loop of step(), act() and learn() {bare_learner:.2} µs; Tutelage's overhead {:+.0}% (target: at most +25%)",
+        (with_learner / bare_learner - 1.0) * 100.0
+    );
+    println!(
+        "  in one process, {steps} steps without a Python learner: the in-memory runner {per_step:.2} µs per step (the native learner, the oracle, the record), a bare Python loop of step() alone {bare_step:.2} µs: {:+.0}%, what Tutelage's machinery costs beside a loop that does nothing else",
         (per_step / bare_step - 1.0) * 100.0
     );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// `deploy/python/qlearner.py:QLearner` in the working directory (the repository's root), else
+/// where this binary was built from.
+fn qlearner_class() -> Result<String> {
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    [std::env::current_dir()?, built]
+        .iter()
+        .map(|root| root.join("deploy/python/qlearner.py"))
+        .find(|f| f.is_file())
+        .map(|f| format!("{}:QLearner", f.display()))
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "bench python needs deploy/python/qlearner.py: run it from the repository's root"
+            )
+        })
 }
