@@ -43,30 +43,16 @@ pub async fn python(actions: u32, rounds: u32) -> Result<()> {
     }
     lockstep.stop().await;
     let (_, runs) = plan::load(&lake)?;
-    // Once to read the task's table and build the teachers' knowledge (once per process),
-    // then the median of `rounds` runs.
-    run_session(&runs[0])?;
-    let mut times = Vec::new();
-    let mut mem = None;
-    for _ in 0..rounds {
-        let t0 = Instant::now();
-        mem = Some(run_session(&runs[0])?);
-        times.push(t0.elapsed().as_secs_f64());
-    }
-    let (mem, mem_secs) = (mem.expect("at least one round"), median(times));
-    let steps = mem.record.steps().len() as u32;
+    let (steps, per_step) = in_memory(&runs[0], rounds)?;
     let spec = PluginSpec::named("gymnasium")
         .with("id", Param::Text("FrozenLake-v1".into()))
         .with("actions", Param::Text("left, down, right, up".into()));
-    let bare = median(
+    let bare_step = median(
         (0..rounds)
             .map(|_| tutelage_python::gymnasium::bare_loop_seconds(&spec, steps))
             .collect::<Result<Vec<f64>, _>>()?,
-    );
-    let (per_step, bare_step) = (
-        mem_secs / f64::from(steps) * 1e6,
-        bare / f64::from(steps) * 1e6,
-    );
+    ) / f64::from(steps)
+        * 1e6;
     // The measure: the same learner on both sides, a Q-learner written in Python
     // (deploy/python/qlearner.py) inside Tutelage's shell with the oracle and the record,
     // against a bare loop of env.step, act and learn.
@@ -76,17 +62,7 @@ pub async fn python(actions: u32, rounds: u32) -> Result<()> {
     // The environment's table, then the learner's (bench_experiment_in writes the first).
     let learning = bench_experiment_in("benchlakelearner", 1, actions, &learning);
     let (_, learning_runs) = plan::load(&learning)?;
-    run_session(&learning_runs[0])?;
-    let mut times = Vec::new();
-    let mut learned = None;
-    for _ in 0..rounds {
-        let t0 = Instant::now();
-        learned = Some(run_session(&learning_runs[0])?);
-        times.push(t0.elapsed().as_secs_f64());
-    }
-    let learned = learned.expect("at least one round");
-    let learned_steps = learned.record.steps().len() as u32;
-    let with_learner = median(times) / f64::from(learned_steps) * 1e6;
+    let (learned_steps, with_learner) = in_memory(&learning_runs[0], rounds)?;
     let bare_learner = median(
         (0..rounds)
             .map(|_| {
@@ -112,6 +88,21 @@ pub async fn python(actions: u32, rounds: u32) -> Result<()> {
     );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// `spec` played in the in-memory runner: once to read the task's table and build the
+/// teachers' knowledge (once per process), then `rounds` times; its steps and the median µs per
+/// step.
+fn in_memory(spec: &RunSpec, rounds: u32) -> Result<(u32, f64)> {
+    run_session(spec)?;
+    let mut times = Vec::new();
+    let mut steps = 0;
+    for _ in 0..rounds {
+        let t0 = Instant::now();
+        steps = run_session(spec)?.record.steps().len() as u32;
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    Ok((steps, median(times) / f64::from(steps.max(1)) * 1e6))
 }
 
 /// `deploy/python/qlearner.py:QLearner` in the working directory (the repository's root), else
