@@ -19,18 +19,18 @@
 //! arrives, and sends with each reward the step it was showing, so that the reward goes to the
 //! action the person saw (credit rule `shown-action`).
 //!
-//! The files: this one holds the gateway's state, its watches and its handlers; [`seats`]
-//! judges when a participant has left or their time is up (no I/O, tested on made-up moments);
-//! [`flow`] the study's texts and pages; [`view`] what a page is shown of a run; [`lab`] the
+//! The files: this one holds the gateway's state, its watches and its handlers, which ask
+//! `tutelage_orchestrate::seats` what to do for a participant's seat (when their run starts,
+//! when they have left or their time is up, what a dead player means, how their session is
+//! carried on or given back: no I/O there, tested on made-up moments) and do it; [`flow`] the study's texts and pages; [`view`] what a page is shown of a run; [`lab`] the
 //! experimenter's view; [`listen`] the pages' server loop.
 
 pub mod flow;
 pub mod lab;
 pub mod listen;
-pub mod seats;
 pub mod view;
 pub use listen::{bind, PageListener, IDLE};
-pub use seats::Stage;
+pub use tutelage_orchestrate::seats::{Seat, Stage};
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Form, Query, State};
@@ -45,10 +45,11 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tutelage_bus::{Bus, BusError};
+use tutelage_orchestrate::seats;
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::{
     codec, Feedback, FeedbackSource, ObjectId, Observation, ParticipantEvent, ParticipantRecord,
-    RunId, RunSpec, Service,
+    RunId, Service,
 };
 use view::RunView;
 
@@ -96,44 +97,17 @@ impl Study {
 
     /// Balanced randomization: a condition among those with the fewest participants so far.
     pub fn assign(&mut self) -> (String, u32) {
-        let least = self
+        let names: Vec<String> = self
             .experiment
             .conditions
             .iter()
-            .map(|c| self.counts.get(&c.name).copied().unwrap_or(0))
-            .min()
-            .unwrap_or(0);
-        let open: Vec<&str> = self
-            .experiment
-            .conditions
-            .iter()
-            .filter(|c| self.counts.get(&c.name).copied().unwrap_or(0) == least)
-            .map(|c| c.name.as_str())
+            .map(|c| c.name.clone())
             .collect();
+        let open = seats::least_filled(&names, &self.counts);
         let pick = open[self.rng.gen_range(0..open.len())].to_owned();
         *self.counts.entry(pick.clone()).or_default() += 1;
         self.next += 1;
         (pick, self.next - 1)
-    }
-}
-
-/// A study participant's seat: their run, who records it, where they are in the flow.
-pub struct Seat {
-    pub spec: RunSpec,
-    /// The instance of each service that plays the run (the recorder among them, always).
-    assignment: HashMap<Service, String>,
-    pub stage: Stage,
-    pub began: Option<Instant>,
-    /// The attempt playing (a session carried on after a crash is the next attempt).
-    attempt: u32,
-    /// The questionnaire's answers are recorded: only then is the end page (and its code) given.
-    answered: bool,
-}
-
-impl Seat {
-    /// The recorder instance that records the run, and so the participant's rows.
-    fn recorder(&self) -> &str {
-        &self.assignment[&Service::Recorder]
     }
 }
 
@@ -156,6 +130,8 @@ pub struct Gateway {
     joins: Mutex<view::Bucket>,
     /// The WebSockets open on each participant's token (at most [`MAX_SOCKETS`]).
     sockets: Arc<Mutex<HashMap<String, usize>>>,
+    /// The gateway's clock: the seats' moments are microseconds since this.
+    epoch: Instant,
 }
 
 /// The most WebSockets open on one participant's token: a page and a reload or two; 1,000 on one
@@ -204,8 +180,8 @@ enum Asked {
 
 /// What the heartbeat watch decided for one seat, done once its lock is released.
 enum Due {
-    /// The run, the attempt that plays (if one does), why.
-    Abandon(RunId, Option<u32>, String),
+    /// The run, the abort of the attempt that plays (if one does), why.
+    Abandon(RunId, Option<tutelage_schemas::ControlMsg>, String),
     TimeUp(RunId, u64),
 }
 
@@ -228,7 +204,13 @@ impl Gateway {
             abandon_after,
             joins: Mutex::new(view::Bucket::new(JOIN_RATE, JOIN_BURST)),
             sockets: Arc::default(),
+            epoch: Instant::now(),
         })
+    }
+
+    /// Now on the gateway's clock (µs), for the seats.
+    fn now_us(&self) -> u64 {
+        self.epoch.elapsed().as_micros() as u64
     }
 
     /// At most `rate` participants join a second, in bursts of five times as many.
@@ -267,7 +249,7 @@ impl Gateway {
                 let now = seats::SeatNow {
                     stage: seat.stage,
                     since_heartbeat,
-                    teaching_for: seat.began.map(|b| b.elapsed()),
+                    teaching_for: seat.teaching_for(self.now_us()),
                     session_over,
                     training,
                     time_up,
@@ -277,9 +259,10 @@ impl Gateway {
                 match watch.judge(&now) {
                     Some(seats::Verdict::Abandoned { playing, reason }) => {
                         seat.stage = Stage::Done;
+                        let abort = playing.map(|a| seat.abandon(a, reason.clone()));
                         v.ended = Some(reason.clone());
                         v.changed();
-                        due.push(Due::Abandon(run, playing, reason));
+                        due.push(Due::Abandon(run, abort, reason));
                     }
                     Some(seats::Verdict::TimeUp { step }) => {
                         v.time_up = true;
@@ -291,11 +274,9 @@ impl Gateway {
             }
             for d in due {
                 match d {
-                    Due::Abandon(run, playing, reason) => {
+                    Due::Abandon(run, abort, reason) => {
                         tracing::warn!(run = %run, reason = %reason, "participant left");
-                        if let Some(attempt) = playing {
-                            let msg =
-                                tutelage_orchestrate::abort(&run, 2, attempt, reason.clone(), true);
+                        if let Some(msg) = abort {
                             self.bus.put(&keys::run(&run, Topic::Control), &msg)?;
                         }
                         let ended = ParticipantEvent::Ended {
@@ -346,22 +327,18 @@ impl Gateway {
                 // Played to its end: only its record may still be missing (the recorder's).
                 let finished = v.is_over() && v.ended.is_none();
                 let stopped = v.ended.is_some();
-                let Some(seat) = v.seat.as_mut() else {
+                let Some(lost) = v
+                    .seat
+                    .as_ref()
+                    .and_then(|seat| seat.lost(service, &instance, finished, stopped))
+                else {
                     continue;
                 };
-                if seat.stage != Stage::Teaching
-                    || stopped
-                    || (finished && service != Service::Recorder)
-                    || seat.assignment.get(&service) != Some(&instance)
-                {
-                    continue;
-                }
-                let run = seat.spec.run.clone();
-                let reason = format!("its {} ({instance}) stopped", service.as_str());
+                let (run, reason) = (v.run.clone(), lost.reason);
                 tracing::error!(run = %run, reason = %reason, "a participant's run lost a player");
-                let msg = tutelage_orchestrate::abort(&run, 3, seat.attempt, reason.clone(), false);
-                self.bus.put(&keys::run(&run, Topic::Control), &msg)?;
-                if !finished {
+                self.bus
+                    .put(&keys::run(&run, Topic::Control), &lost.abort)?;
+                if lost.reconnecting {
                     v.reconnecting = true;
                     v.changed();
                 }
@@ -410,20 +387,18 @@ impl Gateway {
             let Some(seat) = v.seat.as_mut() else {
                 return;
             };
-            let (Some(instance), Some(resume)) = (fresh, resume) else {
-                drop(v);
-                let why = format!("{reason}, and no fresh {} came", service.as_str());
-                tracing::error!(run = %view.lock().unwrap().run, "a participant's session not carried on: {why}");
-                self.stop_for_fault(&view, &why);
-                return;
+            let replayed = resume.as_ref().map_or(0, |r| r.decided_us.len());
+            let msg = match seat.carry_on(service, fresh, resume, &reason) {
+                Ok(msg) => msg,
+                Err(why) => {
+                    drop(v);
+                    tracing::error!(run = %view.lock().unwrap().run, "a participant's session not carried on: {why}");
+                    self.stop_for_fault(&view, &why);
+                    return;
+                }
             };
-            seat.assignment.insert(service, instance.clone());
-            seat.attempt += 1;
-            let replayed = resume.decided_us.len();
-            let msg = tutelage_orchestrate::resume(&seat.spec, 4, seat.attempt, resume, |s| {
-                seat.assignment.get(&s).cloned().unwrap_or_default()
-            });
             let (run, attempt) = (seat.spec.run.clone(), seat.attempt);
+            let instance = seat.assignment[&service].clone();
             if let Err(e) = self.bus.put(&keys::run(&run, Topic::Control), &msg) {
                 drop(v);
                 self.stop_for_fault(&view, &format!("{reason}, and the new start failed: {e}"));
@@ -444,12 +419,16 @@ impl Gateway {
                 return;
             }
         }
-        let why = format!(
-            "{reason}, and the session rebuilt on a fresh {} did not come back",
-            service.as_str()
-        );
+        let Some((msg, why)) = view
+            .lock()
+            .unwrap()
+            .seat
+            .as_ref()
+            .map(|seat| seat.not_back(service, &reason))
+        else {
+            return;
+        };
         tracing::error!(run = %run, attempt, "{why}");
-        let msg = tutelage_orchestrate::abort(&run, 5, attempt, why.clone(), false);
         let _ = self.bus.put(&keys::run(&run, Topic::Control), &msg);
         self.stop_for_fault(&view, &why);
     }
@@ -690,14 +669,7 @@ impl Gateway {
         let run = spec.run.clone();
         let wait_ms = spec.protocol.pacing.wait_ms();
         let environment = spec.environment.clone();
-        let seat = Seat {
-            spec,
-            assignment,
-            stage: Stage::Instructions,
-            began: None,
-            attempt: 1,
-            answered: false,
-        };
+        let seat = Seat::new(spec, assignment);
         let t = self
             .serve_run(run.clone(), &environment, wait_ms, Some(seat))
             .map_err(|e| unavailable(e.to_string()))?;
@@ -778,69 +750,50 @@ impl Gateway {
                 };
                 spec
             };
-            let mut stage = match status.as_deref() {
-                None => Stage::Instructions,
-                Some("running") => Stage::Teaching,
-                Some(_) => Stage::After,
+            let run_id = spec.run.clone();
+            let recorded = |s: Service| match s {
+                Service::Environment => environment.clone(),
+                Service::Learner => learner.clone(),
+                Service::Recorder => recorder.clone(),
+                _ => None,
             };
-            let attempt = attempt.map_or(1, |a| a as u32);
-            // Who played the run, and whether each is still live (a run not begun is played by
-            // whoever is live when the participant begins).
-            let mut assignment = HashMap::new();
-            let mut lost = Vec::new();
-            for &s in spec.participants() {
-                let recorded = match s {
-                    Service::Environment => environment.clone(),
-                    Service::Learner => learner.clone(),
-                    Service::Recorder => recorder.clone(),
-                    _ => None,
-                };
-                let playing = recorded.filter(|i| live(s).contains(i));
-                if stage == Stage::Teaching && playing.is_none() {
-                    lost.push(s.as_str());
+            let given = match Seat::restore(
+                spec,
+                status.as_deref(),
+                attempt.map(|a| a as u32),
+                answered > 0,
+                recorded,
+                live,
+                self.now_us(),
+            ) {
+                Ok(r) => r,
+                Err(why) => {
+                    tracing::warn!(run = %run_id, "a participant's seat not given back: {why}");
+                    continue;
                 }
-                if let Some(i) = playing.or_else(|| live(s).first().cloned()) {
-                    assignment.insert(s, i);
-                }
-            }
-            if !assignment.contains_key(&Service::Recorder) {
-                tracing::warn!(run = %run, "no recorder for a resumed participant");
-                continue;
-            }
+            };
+            let seat = given.seat;
             let mut v = RunView::new(
-                spec.run.clone(),
-                &spec.environment,
-                spec.protocol.pacing.wait_ms(),
+                seat.spec.run.clone(),
+                &seat.spec.environment,
+                seat.spec.protocol.pacing.wait_ms(),
             )
             .map_err(|e| e.to_string())?;
             v.seq = last_seq.unwrap_or(0) as u64;
-            if !lost.is_empty() {
+            if let Some((msg, reason)) = given.aborted {
                 // Nobody plays the run any more and this gateway did not hear its decisions, so
                 // it cannot be rebuilt: it is aborted (recorded by the live recorder), and the
                 // participant goes on to the questionnaire and their code.
-                let reason = format!(
-                    "its {} stopped while the study was closed",
-                    lost.join(" and ")
-                );
-                tracing::warn!(run = %run, reason = %reason, "a participant's run lost its services: aborted");
-                let msg = tutelage_orchestrate::abort(&spec.run, 6, attempt, reason.clone(), false);
+                tracing::warn!(run = %run_id, reason = %reason, "a participant's run lost its services: aborted");
                 self.bus
-                    .put(&keys::run(&spec.run, Topic::Control), &msg)
+                    .put(&keys::run(&run_id, Topic::Control), &msg)
                     .map_err(|e| e.to_string())?;
                 v.ended = Some(format!(
                     "Sophie's program stopped ({reason}), so this session cannot go on. Thank you: please continue."
                 ));
                 v.stopped_by_fault = true;
-                stage = Stage::After;
             }
-            v.seat = Some(Seat {
-                spec,
-                assignment,
-                stage,
-                began: (stage == Stage::Teaching).then(Instant::now),
-                attempt,
-                answered: answered > 0,
-            });
+            v.seat = Some(seat);
             self.seat_view(&token_sha256, v);
             restored += 1;
         }
@@ -856,12 +809,10 @@ impl Gateway {
         let Some(seat) = v.seat.as_mut() else {
             return Ok(());
         };
-        if seat.stage != Stage::Instructions {
+        let mut began = seat.clone();
+        let Some(msg) = began.begin(self.now_us()) else {
             return Ok(());
-        }
-        let msg = tutelage_orchestrate::start(&seat.spec, 1, seat.attempt, |s| {
-            seat.assignment.get(&s).cloned().unwrap_or_default()
-        });
+        };
         self.bus
             .put(&keys::run(&seat.spec.run, Topic::Control), &msg)
             .map_err(|e| {
@@ -871,8 +822,8 @@ impl Gateway {
                     e.to_string(),
                 )
             })?;
-        seat.stage = Stage::Teaching;
-        seat.began = Some(Instant::now());
+        // Begun only once its start is sent: a start the bus refused can be pressed again.
+        *seat = began;
         v.seen = Instant::now();
         tracing::info!(run = %seat.spec.run, condition = %seat.spec.condition, "participant began");
         Ok(())

@@ -1,6 +1,9 @@
 //! The orchestration's decisions, with no I/O inside: which attempt of which run plays on which
 //! instances, and what to do when a player or a recorder dies, a run stalls, an abort goes
-//! unanswered or a file says a run was cut short ([`submission`]); and the control messages
+//! unanswered or a file says a run was cut short ([`submission`]); a study's seats: when a
+//! participant's run starts, when they have left or their time is up, what to do when a player
+//! of their run dies and how their session is carried on or given back ([`seats`]); and the
+//! control messages
 //! that start, carry on and end an attempt, which every way of starting a run (the submitter,
 //! the study's gateway, the benchmarks) builds here ([`start`], [`resume`], [`abort`]).
 //!
@@ -9,6 +12,7 @@
 //! (`poll_transmit`, `poll_note`, `poll_timeout`). So every fault policy is a unit test on a
 //! virtual clock, and the adapter (`tutelage`'s `submit.rs`) only moves bytes.
 
+pub mod seats;
 pub mod submission;
 
 use tutelage_schemas::{Assignment, Control, ControlMsg, RunId, RunSpec, Service};
