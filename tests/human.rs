@@ -53,10 +53,99 @@ strategy = "undo"
 
 /// The test study's design with a Gymnasium task instead of the kitchen.
 fn gym_study() -> String {
-    STUDY.replace("name = \"pagetest\"", "name = \"lakestudy\"").replace(
-        "[environment]\nname = \"kitchen\"",
-        "[environment]\nname = \"gymnasium\"\nparams = { id = \"FrozenLake-v1\", is_slippery = false, actions = \"left, down, right, up\", undo = \"left:right, up:down\" }",
-    )
+    gymnasium_study("lakestudy", "id = \"FrozenLake-v1\", is_slippery = false, actions = \"left, down, right, up\", undo = \"left:right, up:down\"")
+}
+
+/// The test study with a Gymnasium task (`params`) in place of the kitchen.
+fn gymnasium_study(name: &str, params: &str) -> String {
+    STUDY
+        .replace("name = \"pagetest\"", &format!("name = \"{name}\""))
+        .replace(
+            "[environment]\nname = \"kitchen\"",
+            &format!("[environment]\nname = \"gymnasium\"\nparams = {{ {params} }}"),
+        )
+}
+
+/// A study of `text` for a browser test, in a scratch directory of its own (`scratch`): the
+/// study running, its port, its database and the directory for screenshots.
+fn browser_study(
+    scratch_name: &str,
+    name: &str,
+    text: &str,
+) -> (Proc, u16, std::path::PathBuf, std::path::PathBuf) {
+    browser_dir();
+    let dir = scratch(scratch_name);
+    let file = study_file(&dir, &format!("{name}.toml"), text);
+    let db = dir.join(format!("{name}.db"));
+    let (study, port) = start_study(&file, &db, &[]);
+    let shots = dir.join("screenshots");
+    std::fs::create_dir_all(&shots).unwrap();
+    (study, port, db, shots)
+}
+
+/// `gym.mjs` through the study on `port` as participant `pid` on `device` (`extra`: its last
+/// arguments): what it saw, once it saw no error and the kitchen hidden.
+fn teach_a_gymnasium_task(
+    study: &Proc,
+    port: u16,
+    shots: &Path,
+    device: &str,
+    pid: &str,
+    extra: &[&str],
+) -> serde_json::Value {
+    let base = format!("http://127.0.0.1:{port}");
+    let mut args = vec![base.as_str(), shots.to_str().unwrap(), device, pid];
+    args.extend_from_slice(extra);
+    let seen = browse("gym.mjs", &args, &study.log());
+    assert!(
+        seen.get("error").is_none(),
+        "{device}: {seen}\n{}",
+        study.log()
+    );
+    assert_eq!(seen["kitchen_hidden"], true, "{device}: {seen}");
+    seen
+}
+
+/// The run of the participant `pid`, once it is recorded complete.
+async fn complete_run_of(db: &Path, pid: &str) -> String {
+    let mut conn = open_db(db).await;
+    let run: String = sqlx::query_scalar("SELECT run_id FROM participants WHERE participant = ?")
+        .bind(pid)
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    let runs = wait_complete(db, Duration::from_secs(90)).await;
+    assert!(
+        runs.iter().any(|(r, st)| r == &run && st == "complete"),
+        "{runs:?}"
+    );
+    run
+}
+
+/// The frames of `run`'s replay in the experimenter's view of the study on `port`.
+fn replay_frames(study: &Proc, port: u16, run: &str) -> Vec<String> {
+    let key: String = study
+        .log()
+        .split("lab?key=")
+        .nth(1)
+        .expect("the study prints the experimenter's address")
+        .chars()
+        .take_while(|c| c.is_ascii_hexdigit())
+        .collect();
+    let (code, body) = http(
+        port,
+        "GET",
+        &format!("/lab/api/replay?run={run}&key={key}"),
+        "",
+    );
+    assert_eq!(code, 200, "{body}");
+    let replay: serde_json::Value = serde_json::from_str(&body).unwrap();
+    replay["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["frame"].as_str().unwrap_or("").to_owned())
+        .collect()
 }
 
 /// The lab's consent text of the test studies.
@@ -106,13 +195,7 @@ async fn wait_complete(db: &Path, limit: Duration) -> Vec<(String, String)> {
 /// database (docs/screenshots/ keeps a set).
 #[tokio::test(flavor = "multi_thread")]
 async fn a_participant_goes_through_the_study_in_a_real_browser_on_a_desktop_and_a_phone() {
-    browser_dir();
-    let dir = scratch("browser");
-    let file = study_file(&dir, "study.toml", STUDY);
-    let db = dir.join("study.db");
-    let (study, port) = start_study(&file, &db, &[]);
-    let shots = dir.join("screenshots");
-    std::fs::create_dir_all(&shots).unwrap();
+    let (study, port, db, shots) = browser_study("browser", "study", STUDY);
     for (device, pid) in [("desktop", "PID-desk-1"), ("phone", "PID-phone-2")] {
         let base = format!("http://127.0.0.1:{port}");
         let seen = browse(
@@ -1371,26 +1454,9 @@ fn the_shipped_study_is_refused_for_its_placeholders_unless_tried_with_demo() {
 /// scrolling, and each reward pressed is recorded and credited to the action on screen.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_participant_teaches_a_gymnasium_task_in_a_real_browser_on_a_desktop_and_a_phone() {
-    browser_dir();
-    let dir = scratch("gym-browser");
-    let file = study_file(&dir, "lake.toml", &gym_study());
-    let db = dir.join("lake.db");
-    let (study, port) = start_study(&file, &db, &[]);
-    let shots = dir.join("screenshots");
-    std::fs::create_dir_all(&shots).unwrap();
+    let (study, port, db, shots) = browser_study("gym-browser", "lake", &gym_study());
     for (device, pid) in [("desktop", "PID-lake-1"), ("phone", "PID-lake-2")] {
-        let base = format!("http://127.0.0.1:{port}");
-        let seen = browse(
-            "gym.mjs",
-            &[&base, shots.to_str().unwrap(), device, pid],
-            &study.log(),
-        );
-        assert!(
-            seen.get("error").is_none(),
-            "{device}: {seen}\n{}",
-            study.log()
-        );
-        assert_eq!(seen["kitchen_hidden"], true, "{device}: {seen}");
+        let seen = teach_a_gymnasium_task(&study, port, &shots, device, pid, &[]);
         let first = seen["first_frame"].as_str().unwrap();
         assert!(
             first.contains("<mark>")
@@ -1411,18 +1477,8 @@ async fn a_participant_teaches_a_gymnasium_task_in_a_real_browser_on_a_desktop_a
             seen["score"].as_str().unwrap().contains("actions"),
             "{seen}"
         );
+        let run = complete_run_of(&db, pid).await;
         let mut conn = open_db(&db).await;
-        let run: String =
-            sqlx::query_scalar("SELECT run_id FROM participants WHERE participant = ?")
-                .bind(pid)
-                .fetch_one(&mut conn)
-                .await
-                .unwrap();
-        let runs = wait_complete(&db, Duration::from_secs(90)).await;
-        assert!(
-            runs.iter().any(|(r, st)| r == &run && st == "complete"),
-            "{runs:?}"
-        );
         let rewards: Vec<(f64, i64, Option<i64>)> = sqlx::query_as(
             "SELECT f.reward, f.step, c.step FROM feedback f LEFT JOIN credits c ON c.run_id = f.run_id \
              AND c.source = f.source AND c.feedback_seq = f.seq \
@@ -1466,35 +1522,61 @@ async fn a_participant_teaches_a_gymnasium_task_in_a_real_browser_on_a_desktop_a
         }
         // The experimenter's replay of the session shows the task's frames, rebuilt from the
         // recorded states, the agent marked at every step.
-        let key: String = study
-            .log()
-            .split("lab?key=")
-            .nth(1)
-            .expect("the study prints the experimenter's address")
-            .chars()
-            .take_while(|c| c.is_ascii_hexdigit())
-            .collect();
-        let (code, body) = http(
-            port,
-            "GET",
-            &format!("/lab/api/replay?run={run}&key={key}"),
-            "",
-        );
-        assert_eq!(code, 200, "{body}");
-        let replay: serde_json::Value = serde_json::from_str(&body).unwrap();
-        let frames: Vec<&str> = replay["steps"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|s| s["frame"].as_str().unwrap_or(""))
-            .collect();
+        let frames = replay_frames(&study, port, &run);
         assert!(
             frames.len() > 2 && frames.iter().all(|f| f.contains("<mark>")),
-            "{replay}"
+            "{frames:?}"
         );
         assert!(
             frames.windows(2).any(|w| w[0] != w[1]),
             "the frames follow the agent"
+        );
+    }
+}
+
+/// A participant teaches a MiniGrid task, which has no text frame, by its own pictures (its
+/// `rgb_array` frames as PNG) in Chromium, on a desktop and a 375×667 phone: the picture is
+/// drawn, follows the agent, fits the screen with the buttons; both rewards are recorded; the
+/// experimenter's replay shows the pictures again, rebuilt from the recorded states.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_participant_teaches_a_minigrid_task_by_its_pictures_on_a_desktop_and_a_phone() {
+    let text = gymnasium_study(
+        "gridstudy",
+        "id = \"minigrid:MiniGrid-Empty-5x5-v0\", undo = \"left:right\"",
+    );
+    let (study, port, db, shots) = browser_study("grid-browser", "grid", &text);
+    for (device, pid) in [("desktop", "PID-grid-1"), ("phone", "PID-grid-2")] {
+        let seen = teach_a_gymnasium_task(&study, port, &shots, device, pid, &["picture"]);
+        assert_eq!(
+            seen["picture_width"], 160,
+            "{device}: the task's own picture, five tiles of 32 pixels, decoded: {seen}"
+        );
+        for key in ["frame_changed", "frame_on_screen", "good_on_screen"] {
+            assert_eq!(seen[key], true, "{device}: {key}: {seen}");
+        }
+        let run = complete_run_of(&db, pid).await;
+        let mut conn = open_db(&db).await;
+        let rewards: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM feedback WHERE run_id = ? AND source = 'human' AND reward IS NOT NULL",
+        )
+        .bind(&run)
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+        assert_eq!(rewards, 2, "{device}: Good and Bad");
+        let frames = replay_frames(&study, port, &run);
+        assert!(
+            frames.len() > 2
+                && frames
+                    .iter()
+                    .all(|f| f.starts_with("<img class=\"picture\"")
+                        && f.contains("data:image/png;base64,")),
+            "{device}: the replay's frames are pictures: {}",
+            frames.first().map_or("", |f| &f[..f.len().min(120)])
+        );
+        assert!(
+            frames.windows(2).any(|w| w[0] != w[1]),
+            "the pictures follow the agent"
         );
     }
 }

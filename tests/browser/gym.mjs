@@ -1,16 +1,19 @@
-// A participant teaches a Gymnasium task (FrozenLake) in Debian's chromium: the consent page, the
-// instructions, the teaching page with the task's own text frame, a reward with the Good button
-// and one with Bad at later steps, "Test Sophie" and the end screen. Screenshots to OUTDIR.
-// Usage: node gym.mjs BASE_URL OUTDIR desktop|phone PARTICIPANT_ID
+// A participant teaches a Gymnasium task in Debian's chromium: the consent page, the
+// instructions, the teaching page with the task's own frame (FrozenLake's text, or with
+// `picture` a task's own picture, MiniGrid's), a reward with the Good button and one with Bad at
+// later steps, "Test Sophie" and the end screen. Screenshots to OUTDIR.
+// Usage: node gym.mjs BASE_URL OUTDIR desktop|phone PARTICIPANT_ID [picture]
 // Prints one JSON line of what it saw.
 import { launch, openScreen } from './launch.mjs';
 
-const [base, outdir, device, participant] = process.argv.slice(2);
+const [base, outdir, device, participant, kind] = process.argv.slice(2);
 const phone = device === 'phone';
+const picture = kind === 'picture';
+const name = picture ? 'grid' : 'gym';
 const browser = await launch();
 const context = await openScreen(browser, device);
 const page = await context.newPage();
-const shot = name => page.screenshot({ path: `${outdir}/${device}-gym-${name}.png` });
+const shot = what => page.screenshot({ path: `${outdir}/${device}-${name}-${what}.png` });
 const seen = { device };
 const step = () => page.evaluate(() => state && state.started ? state.step : -1);
 // The frame as drawn: its text is the map, and the agent's cell is the one marked.
@@ -29,10 +32,19 @@ try {
   await page.waitForURL(/\/instructions\?token=/);
   await page.click('#begin');
   await page.waitForURL(/\/teach\?token=/);
-  await page.waitForFunction(() => document.getElementById('frame').textContent.includes('G'), null, { timeout: 20000 });
+  if (picture) {
+    // The task's own picture, decoded by the browser.
+    await page.waitForFunction(() => {
+      const img = document.querySelector('#frame img.picture');
+      return img && img.complete && img.naturalWidth > 0;
+    }, null, { timeout: 20000 });
+    seen.picture_width = await page.evaluate(() => document.querySelector('#frame img.picture').naturalWidth);
+  } else {
+    await page.waitForFunction(() => document.getElementById('frame').textContent.includes('G'), null, { timeout: 20000 });
+    seen.marked = await page.locator('#frame mark').count();
+  }
   seen.kitchen_hidden = await page.locator('#kitchen').isHidden();
   seen.first_frame = await frame();
-  seen.marked = await page.locator('#frame mark').count();
   // The frame follows the agent: wait until it shows another state than the first.
   await page.waitForFunction(f => document.getElementById('frame').innerHTML !== f, seen.first_frame, { timeout: 20000 });
   seen.frame_changed = true;

@@ -43,6 +43,12 @@ pub trait Model: Send + Sync {
     /// A human-readable description of `s`.
     fn render(&self, s: StateIndex) -> String;
 
+    /// A picture of `s` (PNG), for a world that draws itself (a Gymnasium task's `rgb_array`
+    /// frame) and has no text frame to show a person; `None` when it has none.
+    fn picture(&self, _s: StateIndex) -> Option<std::sync::Arc<Vec<u8>>> {
+        None
+    }
+
     /// The task's goal in words, for worlds whose goal is a parameter (Leo's workspace), so
     /// that a learner's beliefs can be checked against it.
     fn goal_description(&self) -> Option<String> {

@@ -245,7 +245,8 @@ async fn recorded_session(lab: &Lab, run: &str) -> Result<Option<Value>, String>
     }
     let objects = tutelage_environment::kitchen::OBJECTS;
     let kitchen_world = head.environment == "kitchen";
-    // Another world is shown by its own text frames, rebuilt from the recorded states (when
+    // Another world is shown by its own frames (pictures or text), rebuilt from the recorded
+    // states (when
     // its model can be made here: a Gymnasium task needs its Python package).
     let world = (!kitchen_world)
         .then(|| {
@@ -260,7 +261,7 @@ async fn recorded_session(lab: &Lab, run: &str) -> Result<Option<Value>, String>
     let frame = |s: i64| {
         world
             .as_ref()
-            .map(|m| super::view::frame_html(&m.render(StateIndex(s as u32))))
+            .map(|m| super::view::world_frame(&**m, StateIndex(s as u32)))
     };
     let steps: Vec<Value> = steps
         .into_iter()

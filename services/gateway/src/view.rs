@@ -275,7 +275,10 @@ impl RunView {
             kitchen(o.state)
         } else {
             let mut m = serde_json::Map::new();
-            m.insert("frame".into(), Value::String(frame_html(&render)));
+            m.insert(
+                "frame".into(),
+                Value::String(world_frame(&*self.model, o.state)),
+            );
             m
         };
         out.extend(json!({
@@ -336,8 +339,21 @@ impl RunView {
     }
 }
 
-/// A kitchen state as the page draws it: where Sophie is, what she holds, where each object is
-/// and what the bowl and the tray hold (the teaching page and the experimenter's replay).
+/// A world other than the kitchen as a page shows `s`: its own picture (a Gymnasium task's
+/// `rgb_array` frame, a PNG inside a `data:` address) where it draws one and has no text
+/// frame, else its text frame ([`frame_html`]). Only the gateway's own markup and base64 reach
+/// the page.
+pub fn world_frame(model: &dyn Model, s: tutelage_schemas::StateIndex) -> String {
+    use base64::Engine;
+    match model.picture(s) {
+        Some(png) => format!(
+            "<img class=\"picture\" alt=\"The world as it is now\" src=\"data:image/png;base64,{}\">",
+            base64::engine::general_purpose::STANDARD.encode(png.as_slice())
+        ),
+        None => frame_html(&model.render(s)),
+    }
+}
+
 /// A world's text frame (a Gymnasium environment's `ansi` render) as HTML for a `<pre>`: the
 /// text escaped, a highlighted background (where the agent is) as `<mark>`, a coloured letter
 /// as `<b>`, every other terminal code dropped. Nothing of the frame can be markup of its own.
@@ -398,6 +414,8 @@ fn escape_into(out: &mut String, text: &str) {
     }
 }
 
+/// A kitchen state as the page draws it: where Sophie is, what she holds, where each object is
+/// and what the bowl and the tray hold (the teaching page and the experimenter's replay).
 pub fn kitchen(state: tutelage_schemas::StateIndex) -> serde_json::Map<String, Value> {
     let k = KitchenState::decode(state);
     let place = |p: Place| match p {

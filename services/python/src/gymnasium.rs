@@ -58,8 +58,89 @@ pub struct GymModel {
     /// An explored task's states by their hash (`env.unwrapped.hash()`): its engine knows
     /// a state by it, not by the observation.
     by_hash: Option<Arc<HashMap<String, u32>>>,
+    /// An explored task's pictures of its states ([`Model::picture`]).
+    pictures: Option<Pictures>,
     /// How long one `reset` or `step` may take (`time_limit_s`).
     time_limit: std::time::Duration,
+}
+
+/// The `rgb_array` frames of an explored task (MiniGrid's), as PNG: a state is drawn by playing
+/// the actions that first reached it from the start, on a copy of the task just reset, once,
+/// then kept. So a picture costs nothing until a person's page or the replay shows its state,
+/// and two integers a state until then.
+struct Pictures {
+    /// The task just reset (seed 1: the start every seed shares, or it would not be explored).
+    start: Py<PyAny>,
+    /// Each state's parent and the action from it, by the exploration's first way there.
+    parent: Vec<Option<(u32, u16)>>,
+    drawn: Mutex<HashMap<u32, Option<Arc<Vec<u8>>>>>,
+}
+
+impl Pictures {
+    fn draw(&self, s: u32) -> Option<Arc<Vec<u8>>> {
+        if let Some(p) = self.drawn.lock().unwrap_or_else(|e| e.into_inner()).get(&s) {
+            return p.clone();
+        }
+        let mut path = Vec::new();
+        let mut at = s;
+        while let Some(Some((from, a))) = self.parent.get(at as usize) {
+            path.push(*a);
+            at = *from;
+        }
+        path.reverse();
+        let picture = with_python(|py| -> Option<Vec<u8>> {
+            let code = c"
+def draw(start, path):
+    import copy
+    e = copy.deepcopy(start)
+    for a in path:
+        e.step(a)
+    u = e.unwrapped
+    if hasattr(u, 'get_frame'):
+        f = u.get_frame()
+    else:
+        u.render_mode = 'rgb_array'
+        f = e.render()
+    f = f.astype('uint8')
+    return f.shape[1], f.shape[0], f.shape[2], f.tobytes()
+";
+            let module = PyModule::from_code(py, code, c"draw.py", c"draw").ok()?;
+            let limit =
+                std::time::Duration::from_secs_f64(crate::interpreter::DEFAULT_CALL_LIMIT_S);
+            let (w, h, channels, bytes): (u32, u32, usize, Vec<u8>) = limited(py, limit, || {
+                module
+                    .getattr("draw")
+                    .and_then(|f| f.call1((self.start.bind(py), path)))
+                    .and_then(|t| t.extract())
+            })
+            .ok()?;
+            png_of(w, h, channels, &bytes)
+        })
+        .map(Arc::new);
+        self.drawn
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(s, picture.clone());
+        picture
+    }
+}
+
+/// An `rgb_array` frame (`h` rows of `w` pixels of `channels` bytes) as a PNG.
+fn png_of(w: u32, h: u32, channels: usize, bytes: &[u8]) -> Option<Vec<u8>> {
+    let color = match channels {
+        3 => png::ColorType::Rgb,
+        4 => png::ColorType::Rgba,
+        _ => return None,
+    };
+    if bytes.len() != w as usize * h as usize * channels {
+        return None;
+    }
+    let mut out = Vec::new();
+    let mut e = png::Encoder::new(&mut out, w, h);
+    e.set_color(color);
+    e.set_depth(png::BitDepth::Eight);
+    e.write_header().ok()?.write_image_data(bytes).ok()?;
+    Some(out)
 }
 
 /// The registry's factory: the description of the environment `spec` names, read once per
@@ -280,6 +361,7 @@ impl GymModel {
                 starts,
                 by_hash: None,
                 frames,
+                pictures: None,
             };
             finish(reader, id, kwargs, names, undo, default_names, table)
                 .map(|m| m.limited_to(time_limit))
@@ -301,6 +383,7 @@ struct Explored {
     /// For an explored task: each state's hash (`env.unwrapped.hash()`) and its index.
     by_hash: Option<Arc<HashMap<String, u32>>>,
     frames: Option<Py<PyAny>>,
+    pictures: Option<Pictures>,
 }
 
 /// The action names, the undo pairs and the outcome rule on top of a task's table. From the
@@ -325,6 +408,7 @@ fn finish(
         starts,
         by_hash,
         frames,
+        pictures,
     } = t;
     let names: Vec<String> = match names {
         Some(t) => {
@@ -381,6 +465,7 @@ fn finish(
         starts,
         frames,
         by_hash,
+        pictures,
         time_limit: std::time::Duration::from_secs_f64(crate::interpreter::DEFAULT_CALL_LIMIT_S),
     })
 }
@@ -425,7 +510,8 @@ def explore(env, n_actions, limit):
         if env.unwrapped.hash() != key0:
             raise ValueError('its start differs from one seed to another (a layout drawn at each reset), so no one index of its states covers its episodes')
     env.reset(seed=1)
-    index, keys, rows = {key0: 0}, [key0], {}
+    start = copy.deepcopy(env)
+    index, keys, rows, parent = {key0: 0}, [key0], {}, [None]
     queue = deque([(0, copy.deepcopy(env))])
     while queue:
         i, e = queue.popleft()
@@ -439,17 +525,24 @@ def explore(env, n_actions, limit):
                 j = len(keys)
                 index[k] = j
                 keys.append(k)
+                parent.append((i, a))
                 if len(keys) > limit:
                     raise ValueError(f'it has more than {limit} states')
                 if not term:
                     queue.append((j, c))
             row.append((j, float(r), bool(term)))
         rows[i] = row
-    return keys, [rows.get(i) for i in range(len(keys))]
+    return keys, [rows.get(i) for i in range(len(keys))], parent, start
 ";
     let module =
         PyModule::from_code(py, code, c"explore.py", c"explore").map_err(|e| last_line(&e))?;
-    let (keys, rows): (Vec<String>, Vec<Option<Vec<(i64, f64, bool)>>>) = module
+    type Found = (
+        Vec<String>,
+        Vec<Option<Vec<(i64, f64, bool)>>>,
+        Vec<Option<(u32, u16)>>,
+        Py<PyAny>,
+    );
+    let (keys, rows, parent, start): Found = module
         .getattr("explore")
         .and_then(|f| f.call1((env, n_actions, MAX_EXPLORED)))
         .and_then(|out| out.extract())
@@ -480,6 +573,11 @@ def explore(env, n_actions, limit):
         starts: vec![StateIndex(0)],
         by_hash: Some(Arc::new(by_hash)),
         frames: None,
+        pictures: Some(Pictures {
+            start,
+            parent,
+            drawn: Mutex::default(),
+        }),
     })
 }
 
@@ -556,6 +654,10 @@ impl Model for GymModel {
             });
             drawn.unwrap_or_else(|_| plain())
         })
+    }
+    /// An explored task's `rgb_array` frame of `s`, where it has no text frame.
+    fn picture(&self, s: StateIndex) -> Option<Arc<Vec<u8>>> {
+        self.pictures.as_ref()?.draw(s.0)
     }
     fn goal_description(&self) -> Option<String> {
         None
@@ -950,6 +1052,23 @@ mod tests {
         let s1 = e.step(ActionId(0)).unwrap().state;
         assert_ne!(s0, s1);
         assert_eq!(m.transition(s0, ActionId(0)).0, s1);
+        // Its pictures: the task's own rgb_array frame of each state, as PNG (five by five
+        // tiles of 32 pixels), drawn by playing the way to the state; another state, another
+        // picture; the same state, the same picture.
+        let p0 = m.picture(s0).expect("a MiniGrid task draws itself");
+        assert_eq!(&p0[..8], b"\x89PNG\r\n\x1a\n");
+        let (w, h) = (
+            u32::from_be_bytes(p0[16..20].try_into().unwrap()),
+            u32::from_be_bytes(p0[20..24].try_into().unwrap()),
+        );
+        assert_eq!((w, h), (160, 160));
+        let p1 = m.picture(s1).unwrap();
+        assert!(p0 != p1, "the agent turned: another picture");
+        assert!(m.picture(s1).unwrap() == p1, "drawn once, kept");
+        // Forward twice from the start (facing the open room): two cells on.
+        let far = m.transition(m.transition(s0, ActionId(2)).0, ActionId(2)).0;
+        assert_ne!(far, s0);
+        assert!(m.picture(far).unwrap() != p0);
         let why = make_model(&spec(&[("id", text("minigrid:MiniGrid-DoorKey-5x5-v0"))]))
             .err()
             .unwrap()
