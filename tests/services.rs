@@ -494,19 +494,23 @@ fn a_recorded_session_replays_into_another_interpretation_and_a_missing_one_is_r
     // A TAMER session of the same experiment, replayed from the file into its own learner: its
     // rewards credited over the delay window by the delays the file kept, so the recorded test.
     for t in 0..4 {
-        let run = format!("rep.tamer.t00{t}.r0");
-        let out = std::process::Command::new(bin())
-            .args(["replay", &run, "--db", db])
-            .output()
-            .unwrap();
-        let text = stdout_of_success(&out);
-        let line = text
-            .lines()
-            .find(|l| l.contains("test: recorded learner (tamer, tamer)"))
-            .unwrap_or_else(|| panic!("{text}"));
-        let recorded = line.split(") ").nth(1).and_then(|t| t.split(' ').next());
-        let replayed = line.rsplit(' ').next();
-        assert_eq!(recorded, replayed, "{run}: {line}");
+        assert_replays_to_its_test(&format!("rep.tamer.t00{t}.r0"), db, "tamer");
+    }
+    // A Q-learner crediting by a delay window of its file's (1–9 s, on the lockstep clock),
+    // replayed into its own learner: the window is the run's, read from the file, so the test is
+    // the recorded one (with the rule's default window, some are not).
+    let windowed = small_experiment("win", 4, "").replacen(
+        "[session]\n",
+        "[session]\ncredit = \"delay-window\"\ncredit_params = { min_s = 1.0, max_s = 9.0 }\n",
+        1,
+    );
+    let (mut w, wdb) = experiment_alone(&scratch("replay-window"), "win", &windowed);
+    assert!(w.wait(Duration::from_secs(120)).success(), "{}", w.log());
+    for t in 0..4 {
+        for condition in ["baseline", "undo"] {
+            let run = format!("win.{condition}.t00{t}.r0");
+            assert_replays_to_its_test(&run, wdb.to_str().unwrap(), "q-learning");
+        }
     }
     let out = std::process::Command::new(bin())
         .args(["replay", "rep.baseline.t999.r0", "--db", db])
@@ -514,6 +518,22 @@ fn a_recorded_session_replays_into_another_interpretation_and_a_missing_one_is_r
         .unwrap();
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("has no run rep.baseline.t999.r0"));
+}
+
+/// `tutelage replay RUN --db DB` into the run's own learner (`learner`) gives the recorded test.
+fn assert_replays_to_its_test(run: &str, db: &str, learner: &str) {
+    let out = std::process::Command::new(bin())
+        .args(["replay", run, "--db", db])
+        .output()
+        .unwrap();
+    let text = stdout_of_success(&out);
+    let line = text
+        .lines()
+        .find(|l| l.contains(&format!("test: recorded learner ({learner}, ")))
+        .unwrap_or_else(|| panic!("{text}"));
+    let recorded = line.split(") ").nth(1).and_then(|t| t.split(' ').next());
+    let replayed = line.rsplit(' ').next();
+    assert_eq!(recorded, replayed, "{run}: {line}");
 }
 
 /// Workers (`tutelage up --workers 2`) play whole runs in their processes; the record of every

@@ -223,12 +223,14 @@ pub struct RunHead {
     pub pacing: String,
     pub wait_ms: Option<i64>,
     pub credit_rule: String,
+    /// The rule's parameters (JSON).
+    pub credit_params: String,
 }
 
 pub async fn run_head(c: &mut SqliteConnection, run: &str) -> Result<Option<RunHead>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT experiment, condition, strategy, strategy_params, teacher_model, status, test_success, test_actions, \
-         environment, environment_params, learner, learner_params, seed, max_test_actions, pacing, wait_ms, credit_rule \
+         environment, environment_params, learner, learner_params, seed, max_test_actions, pacing, wait_ms, credit_rule, credit_params \
          FROM runs WHERE run_id = ?",
     )
     .bind(run)

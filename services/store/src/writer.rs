@@ -493,9 +493,9 @@ pub(crate) async fn write_run(
             sqlx::query(
                 "INSERT INTO runs (run_id, experiment, condition, strategy, strategy_params, environment, \
                  environment_params, learner, learner_params, teacher_model, teacher_params, teacher_index, seed, \
-                 pacing, wait_ms, credit_rule, max_training_actions, max_test_actions, status, started_us, \
+                 pacing, wait_ms, credit_rule, credit_params, max_training_actions, max_test_actions, status, started_us, \
                  environment_instance, learner_instance, teacher_instance, recorder_instance, goal, attempt) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?, ?, ?)",
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?, ?, ?)",
             )
             .bind(&run)
             .bind(&s.experiment)
@@ -513,6 +513,7 @@ pub(crate) async fn write_run(
             .bind(pacing)
             .bind(wait)
             .bind(&s.protocol.credit.name)
+            .bind(json(&s.protocol.credit.params))
             .bind(i64::from(s.protocol.max_training_actions))
             .bind(i64::from(s.protocol.max_test_actions))
             .bind(*started_us as i64)

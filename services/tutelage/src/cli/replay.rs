@@ -92,7 +92,7 @@ impl Execute for Replay {
                         ("realtime", Some(w)) => Pacing::RealTime { wait_ms: w as u32 },
                         _ => Pacing::Lockstep,
                     },
-                    credit: PluginSpec::named(&head.credit_rule),
+                    credit: plugin(head.credit_rule.clone(), &head.credit_params)?,
                     ..SessionProtocol::default()
                 },
                 ..RunSpec::lone(
