@@ -1489,6 +1489,21 @@ async fn a_participant_teaches_a_gymnasium_task_in_a_real_browser_on_a_desktop_a
         .await
         .unwrap();
         assert_eq!(rewards.len(), 2, "{device}: Good and Bad: {rewards:?}");
+        // Each press carries the person's reaction time: how long after the step it answers
+        // appeared on the page (the script presses within seconds of each step).
+        let delays: Vec<Option<i64>> = sqlx::query_scalar(
+            "SELECT delay_us FROM feedback WHERE run_id = ? AND source = 'human' AND reward IS NOT NULL ORDER BY seq",
+        )
+        .bind(&run)
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+        assert!(
+            delays
+                .iter()
+                .all(|d| d.is_some_and(|d| (0..60_000_000).contains(&d))),
+            "{device}: reaction times recorded: {delays:?}"
+        );
         // Pointing is offered only where the world declares objects: a Gymnasium task has none.
         assert_eq!(seen["pointed_text"], "", "{device}: {seen}");
         let pointed: i64 = sqlx::query_scalar(

@@ -180,9 +180,11 @@ pub struct Feedback {
     /// Wall-clock time of sending, microseconds since the Unix epoch (0 when not known).
     pub sent_at_us: u64,
     /// How long after the observation it answers the teacher reacted, µs, when known: a
-    /// simulated teacher's delay, drawn by its model (a person's is not known). In real time the
-    /// teacher's service waits it before sending; in lockstep it is the only time the answer
-    /// has, and the learner's lockstep clock credits by it.
+    /// simulated teacher's delay, drawn by its model, or a person's reaction time as the
+    /// teaching page measured it (from the step appearing to the press). In real time a
+    /// simulated teacher's service waits it before sending; in lockstep it is the only time the
+    /// answer has, and the learner's lockstep clock credits by it. A person's is a record only
+    /// (their feedback is credited by when it came, or by the step shown).
     pub delay_us: Option<u64>,
 }
 

@@ -116,6 +116,26 @@ pub const MAX_SOCKETS: usize = 4;
 pub const JOIN_RATE: f64 = 1.0;
 pub const JOIN_BURST: f64 = 5.0;
 
+/// What a person says through a page (or the study, for them: the time limit ends training).
+#[derive(Debug, Clone, Copy, Default, Deserialize)]
+pub(crate) struct Said {
+    #[serde(default)]
+    pub reward: Option<f64>,
+    #[serde(default)]
+    pub guidance: Option<u8>,
+    /// "Test Sophie": training ends (the page sends `test`).
+    #[serde(default, rename = "test")]
+    pub end_training: bool,
+    /// The observation the page showed when the person pressed (the latest the gateway has when
+    /// the page does not say).
+    #[serde(default)]
+    pub step: Option<u64>,
+    /// How long after that observation appeared on the page the person pressed (ms): their
+    /// reaction time, recorded in `feedback.delay_us`.
+    #[serde(default)]
+    pub delay_ms: Option<u32>,
+}
+
 /// How long a person's session waits for a fresh environment or learner after its own died
 /// (`tutelage up` starts one again within a second).
 const RESUME_WAIT: Duration = Duration::from_secs(20);
@@ -234,14 +254,7 @@ impl Gateway {
 
     /// Feedback from a page: `step` is the observation the page showed (the latest one the
     /// gateway has when the page does not say).
-    async fn send(
-        &self,
-        token: &str,
-        reward: Option<f64>,
-        guidance: Option<u8>,
-        end_training: bool,
-        step: Option<u64>,
-    ) -> Result<(), (StatusCode, String)> {
+    async fn send(&self, token: &str, said: Said) -> Result<(), (StatusCode, String)> {
         let run = self
             .view(token)
             .ok_or((StatusCode::NOT_FOUND, "unknown token".to_owned()))?
@@ -249,18 +262,18 @@ impl Gateway {
             .unwrap()
             .run
             .clone();
-        self.send_from(&run, reward, guidance, end_training, step)
-            .await
+        self.send_from(&run, said).await
     }
 
-    async fn send_from(
-        &self,
-        run: &RunId,
-        reward: Option<f64>,
-        guidance: Option<u8>,
-        end_training: bool,
-        step: Option<u64>,
-    ) -> Result<(), (StatusCode, String)> {
+    /// What a person said about `run` as feedback on the bus, numbered on from the run's last.
+    async fn send_from(&self, run: &RunId, said: Said) -> Result<(), (StatusCode, String)> {
+        let Said {
+            reward,
+            guidance,
+            end_training,
+            step,
+            delay_ms,
+        } = said;
         let view = self
             .view_of(run)
             .ok_or((StatusCode::NOT_FOUND, "unknown run".to_owned()))?;
@@ -310,9 +323,14 @@ impl Gateway {
                 end_training,
                 source: FeedbackSource::Human,
                 sent_at_us: tutelage_bus::now_us(),
-                delay_us: None,
+                // A page idle on one step for more than an hour says nothing of a reaction.
+                delay_us: delay_ms
+                    .map(|d| u64::from(d) * 1000)
+                    .filter(|d| *d <= tutelage_schemas::validate::MAX_DELAY_US),
             }
         };
+        tutelage_schemas::validate::Validate::validate(&f)
+            .map_err(|e| (StatusCode::BAD_REQUEST, e.to_string()))?;
         self.bus
             .put(&keys::run(&f.run, Topic::Person), &f)
             .map_err(|e| (StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;

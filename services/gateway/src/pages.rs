@@ -172,49 +172,36 @@ pub(super) async fn alive(State(g): State<Arc<Gateway>>, Query(q): Query<TokenQu
     }
 }
 
+/// What a page posts when its WebSocket is down: its token and what the person said.
 #[derive(Deserialize)]
-pub(super) struct FeedbackBody {
+pub(super) struct Posted {
     token: String,
-    reward: Option<f64>,
-    guidance: Option<u8>,
-    /// The observation the page showed when the person pressed.
-    step: Option<u64>,
+    #[serde(flatten)]
+    said: Said,
 }
 
-pub(super) async fn feedback(
-    State(g): State<Arc<Gateway>>,
-    Json(b): Json<FeedbackBody>,
-) -> Response {
-    match g.send(&b.token, b.reward, b.guidance, false, b.step).await {
+pub(super) async fn feedback(State(g): State<Arc<Gateway>>, Json(b): Json<Posted>) -> Response {
+    let said = Said {
+        end_training: false,
+        ..b.said
+    };
+    match g.send(&b.token, said).await {
         Ok(()) => StatusCode::NO_CONTENT.into_response(),
         Err((code, e)) => (code, e).into_response(),
     }
 }
 
-#[derive(Deserialize)]
-pub(super) struct TestBody {
-    token: String,
-    step: Option<u64>,
-}
-
-pub(super) async fn test(State(g): State<Arc<Gateway>>, Json(b): Json<TestBody>) -> Response {
-    match g.send(&b.token, None, None, true, b.step).await {
+pub(super) async fn test(State(g): State<Arc<Gateway>>, Json(b): Json<Posted>) -> Response {
+    let said = Said {
+        end_training: true,
+        reward: None,
+        guidance: None,
+        ..b.said
+    };
+    match g.send(&b.token, said).await {
         Ok(()) => StatusCode::NO_CONTENT.into_response(),
         Err((code, e)) => (code, e).into_response(),
     }
-}
-
-/// What a page sends over its WebSocket.
-#[derive(Deserialize)]
-pub(super) struct FromPage {
-    #[serde(default)]
-    reward: Option<f64>,
-    #[serde(default)]
-    guidance: Option<u8>,
-    #[serde(default)]
-    test: bool,
-    #[serde(default)]
-    step: Option<u64>,
 }
 
 pub(super) async fn ws(
@@ -288,13 +275,13 @@ async fn push(g: Arc<Gateway>, token: String, view: Arc<Mutex<RunView>>, mut soc
                     _ => break,
                 };
                 view.lock().unwrap().seen = Instant::now();
-                let Ok(m) = serde_json::from_str::<FromPage>(&text) else {
+                let Ok(m) = serde_json::from_str::<Said>(&text) else {
                     continue;
                 };
-                if m.reward.is_none() && m.guidance.is_none() && !m.test {
+                if m.reward.is_none() && m.guidance.is_none() && !m.end_training {
                     continue;
                 }
-                if let Err((_, e)) = g.send(&token, m.reward, m.guidance, m.test, m.step).await {
+                if let Err((_, e)) = g.send(&token, m).await {
                     let refusal = serde_json::json!({ "refused": e }).to_string();
                     if socket.send(Message::Text(refusal.into())).await.is_err() {
                         break;

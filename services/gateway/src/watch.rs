@@ -84,8 +84,16 @@ impl Gateway {
                     }
                     Due::TimeUp(run, step) => {
                         tracing::info!(run = %run, step, "the study's time limit: training ends");
-                        if let Err((_, e)) =
-                            self.send_from(&run, None, None, true, Some(step)).await
+                        if let Err((_, e)) = self
+                            .send_from(
+                                &run,
+                                Said {
+                                    end_training: true,
+                                    step: Some(step),
+                                    ..Said::default()
+                                },
+                            )
+                            .await
                         {
                             tracing::error!(run = %run, "ending training at the time limit: {e}");
                         }
