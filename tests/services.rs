@@ -1624,6 +1624,20 @@ fn on_a_slippery_lake_the_oracle_calls_right_what_raises_the_chance_of_the_goal(
     );
 }
 
+/// A scratch directory holding a lab's modules from `tests/data`, on the embedded interpreter's
+/// path too (the in-memory runner of a test imports them as the services do).
+fn lab_dir(name: &str, modules: &[&str]) -> std::path::PathBuf {
+    let dir = scratch(name);
+    for module in modules {
+        let from = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/data")
+            .join(module);
+        std::fs::copy(from, dir.join(module)).unwrap();
+    }
+    tutelage_python::interpreter::add_to_path(&dir).unwrap();
+    dir
+}
+
 /// A Python environment that raises at the 17th step of some runs (`tests/data/collapsing.py`):
 /// each such run ends `aborted` with the exception's last line as the reason, after the fault
 /// policy's three attempts, and the experiment says so and exits non-zero; every other run is
@@ -1631,15 +1645,7 @@ fn on_a_slippery_lake_the_oracle_calls_right_what_raises_the_chance_of_the_goal(
 #[tokio::test(flavor = "multi_thread")]
 async fn a_python_environment_that_raises_aborts_its_run_with_the_reason_and_the_rest_complete() {
     tutelage_python::register();
-    let dir = scratch("raising");
-    for module in ["corridor.py", "collapsing.py"] {
-        let from = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../tests/data")
-            .join(module);
-        std::fs::copy(from, dir.join(module)).unwrap();
-    }
-    // The in-memory runner of this test imports the module too.
-    tutelage_python::interpreter::add_to_path(&dir).unwrap();
+    let dir = lab_dir("raising", &["corridor.py", "collapsing.py"]);
     let text = small_experiment("raising", 4, "").replace(
         "[environment]\nname = \"kitchen\"",
         "[environment]\nname = \"gymnasium\"\nparams = { id = \"collapsing:Collapsing-v0\", length = 8, actions = \"back, forward\", undo = \"back:forward\" }",
@@ -1653,14 +1659,7 @@ async fn a_python_environment_that_raises_aborts_its_run_with_the_reason_and_the
 #[tokio::test(flavor = "multi_thread")]
 async fn a_python_environment_that_hangs_is_interrupted_and_its_run_aborted() {
     tutelage_python::register();
-    let dir = scratch("stuck");
-    for module in ["corridor.py", "collapsing.py", "stuck.py"] {
-        let from = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../tests/data")
-            .join(module);
-        std::fs::copy(from, dir.join(module)).unwrap();
-    }
-    tutelage_python::interpreter::add_to_path(&dir).unwrap();
+    let dir = lab_dir("stuck", &["corridor.py", "collapsing.py", "stuck.py"]);
     let text = small_experiment("stuck", 4, "").replace(
         "[environment]\nname = \"kitchen\"",
         "[environment]\nname = \"gymnasium\"\nparams = { id = \"stuck:Stuck-v0\", length = 8, actions = \"back, forward\", undo = \"back:forward\", time_limit_s = 0.5 }",

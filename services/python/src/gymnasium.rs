@@ -71,6 +71,9 @@ pub struct GymModel {
 struct Pictures {
     /// The task just reset (seed 1: the start every seed shares, or it would not be explored).
     start: Py<PyAny>,
+    /// `draw(start, path)`, defined beside the exploration: a state's frame as
+    /// (width, height, channels, bytes).
+    draw: Py<PyAny>,
     /// Each state's parent and the action from it, by the exploration's first way there.
     parent: Vec<Option<(u32, u16)>>,
     drawn: Mutex<HashMap<u32, Option<Arc<Vec<u8>>>>>,
@@ -89,28 +92,12 @@ impl Pictures {
         }
         path.reverse();
         let picture = with_python(|py| -> Option<Vec<u8>> {
-            let code = c"
-def draw(start, path):
-    import copy
-    e = copy.deepcopy(start)
-    for a in path:
-        e.step(a)
-    u = e.unwrapped
-    if hasattr(u, 'get_frame'):
-        f = u.get_frame()
-    else:
-        u.render_mode = 'rgb_array'
-        f = e.render()
-    f = f.astype('uint8')
-    return f.shape[1], f.shape[0], f.shape[2], f.tobytes()
-";
-            let module = PyModule::from_code(py, code, c"draw.py", c"draw").ok()?;
             let limit =
                 std::time::Duration::from_secs_f64(crate::interpreter::DEFAULT_CALL_LIMIT_S);
             let (w, h, channels, bytes): (u32, u32, usize, Vec<u8>) = limited(py, limit, || {
-                module
-                    .getattr("draw")
-                    .and_then(|f| f.call1((self.start.bind(py), path)))
+                self.draw
+                    .bind(py)
+                    .call1((self.start.bind(py), path))
                     .and_then(|t| t.extract())
             })
             .ok()?;
@@ -532,7 +519,21 @@ def explore(env, n_actions, limit):
                     queue.append((j, c))
             row.append((j, float(r), bool(term)))
         rows[i] = row
-    return keys, [rows.get(i) for i in range(len(keys))], parent, start
+    return keys, [rows.get(i) for i in range(len(keys))], parent, start, draw
+
+def draw(start, path):
+    import copy
+    e = copy.deepcopy(start)
+    for a in path:
+        e.step(a)
+    u = e.unwrapped
+    if hasattr(u, 'get_frame'):
+        f = u.get_frame()
+    else:
+        u.render_mode = 'rgb_array'
+        f = e.render()
+    f = f.astype('uint8')
+    return f.shape[1], f.shape[0], f.shape[2], f.tobytes()
 ";
     let module =
         PyModule::from_code(py, code, c"explore.py", c"explore").map_err(|e| last_line(&e))?;
@@ -541,8 +542,9 @@ def explore(env, n_actions, limit):
         Vec<Option<Vec<(i64, f64, bool)>>>,
         Vec<Option<(u32, u16)>>,
         Py<PyAny>,
+        Py<PyAny>,
     );
-    let (keys, rows, parent, start): Found = module
+    let (keys, rows, parent, start, draw): Found = module
         .getattr("explore")
         .and_then(|f| f.call1((env, n_actions, MAX_EXPLORED)))
         .and_then(|out| out.extract())
@@ -575,6 +577,7 @@ def explore(env, n_actions, limit):
         frames: None,
         pictures: Some(Pictures {
             start,
+            draw,
             parent,
             drawn: Mutex::default(),
         }),
@@ -670,52 +673,33 @@ impl Model for GymModel {
     }
 }
 
-/// Seconds for `steps` steps of the environment `spec` names in a bare Python loop — `step`
-/// with actions in turn, `reset` when an episode ends, nothing else — in this process's
-/// interpreter: what Python alone costs, for `bench python` to compare Tutelage's steps with.
-pub fn bare_loop_seconds(spec: &PluginSpec, steps: u32) -> Result<f64, ParamError> {
-    let m = GymModel::read(spec)?;
-    let reader = spec.params.reader(NAME);
-    with_python(|py| -> Result<f64, ParamError> {
-        let env = make_env(py, &m.id, &m.kwargs).map_err(|e| reader.refuse(last_line(&e)))?;
-        let code = c"
-def bare(env, steps, actions):
-    import time
-    env.reset(seed=1)
-    t = time.perf_counter()
-    for n in range(steps):
-        obs, reward, terminated, truncated, info = env.step(n % actions)
-        if terminated or truncated:
-            env.reset()
-    return time.perf_counter() - t
-";
-        let module = PyModule::from_code(py, code, c"bare.py", c"bare")
-            .map_err(|e| reader.refuse(last_line(&e)))?;
-        module
-            .getattr("bare")
-            .and_then(|f| f.call1((env, steps, m.names.len())))
-            .and_then(|t| t.extract())
-            .map_err(|e| reader.refuse(last_line(&e)))
-    })
-}
-
-/// `steps` steps of `spec`'s environment in a bare Python loop *with a learner*, the class
-/// `class` ("file.py:Class", whose `act` and `learn` take what a Tutelage learner's do), and
-/// nothing else: no teacher, no record. Its seconds, for `bench python`'s in-memory figure.
-pub fn bare_learning_loop_seconds(
+/// Seconds for `steps` steps of the environment `spec` names in a bare Python loop, in this
+/// process's interpreter: what Python alone costs, for `bench python` to compare Tutelage's steps
+/// with. Without a learner, `step` with actions in turn and `reset` when an episode ends, nothing
+/// else; with `learner` ("file.py:Class", whose `act` and `learn` take what a Tutelage learner's
+/// do), its `act` and `learn` around each step too; never a teacher or a record.
+pub fn bare_loop_seconds(
     spec: &PluginSpec,
     steps: u32,
-    class: &str,
+    learner: Option<&str>,
 ) -> Result<f64, ParamError> {
     let m = GymModel::read(spec)?;
     let reader = spec.params.reader(NAME);
     with_python(|py| -> Result<f64, ParamError> {
         let refuse = |e: &PyErr| reader.refuse(last_line(e));
         let env = make_env(py, &m.id, &m.kwargs).map_err(|e| refuse(&e))?;
-        let learner = crate::class::load(py, class, &["act", "learn"], "learner")
-            .map_err(|why| reader.refuse(why))?;
         let code = c"
-def bare(env, steps, n, Learner):
+def stepping(env, steps, n):
+    import time
+    env.reset(seed=1)
+    t = time.perf_counter()
+    for k in range(steps):
+        obs, reward, terminated, truncated, info = env.step(k % n)
+        if terminated or truncated:
+            env.reset()
+    return time.perf_counter() - t
+
+def learning(env, steps, n, Learner):
     import time
     learner = Learner(seed=1)
     learner.set_strategy('undo', {'threshold': -0.25})
@@ -735,13 +719,21 @@ def bare(env, steps, n, Learner):
             state, episode = int(obs), episode + 1
     return time.perf_counter() - t
 ";
-        let module = PyModule::from_code(py, code, c"bare_learning.py", c"bare_learning")
-            .map_err(|e| refuse(&e))?;
-        module
-            .getattr("bare")
-            .and_then(|f| f.call1((env, steps, m.names.len(), learner)))
-            .and_then(|t| t.extract())
-            .map_err(|e| refuse(&e))
+        let module = PyModule::from_code(py, code, c"bare.py", c"bare").map_err(|e| refuse(&e))?;
+        let n = m.names.len();
+        let seconds = match learner {
+            None => module
+                .getattr("stepping")
+                .and_then(|f| f.call1((env, steps, n))),
+            Some(class) => {
+                let class = crate::class::load(py, class, &["act", "learn"], "learner")
+                    .map_err(|why| reader.refuse(why))?;
+                module
+                    .getattr("learning")
+                    .and_then(|f| f.call1((env, steps, n, class)))
+            }
+        };
+        seconds.and_then(|t| t.extract()).map_err(|e| refuse(&e))
     })
 }
 

@@ -49,7 +49,7 @@ pub async fn python(actions: u32, rounds: u32) -> Result<()> {
         .with("actions", Param::Text("left, down, right, up".into()));
     let bare_step = median(
         (0..rounds)
-            .map(|_| tutelage_python::gymnasium::bare_loop_seconds(&spec, steps))
+            .map(|_| tutelage_python::gymnasium::bare_loop_seconds(&spec, steps, None))
             .collect::<Result<Vec<f64>, _>>()?,
     ) / f64::from(steps)
         * 1e6;
@@ -66,7 +66,7 @@ pub async fn python(actions: u32, rounds: u32) -> Result<()> {
     let bare_learner = median(
         (0..rounds)
             .map(|_| {
-                tutelage_python::gymnasium::bare_learning_loop_seconds(&spec, learned_steps, &class)
+                tutelage_python::gymnasium::bare_loop_seconds(&spec, learned_steps, Some(&class))
             })
             .collect::<Result<Vec<f64>, _>>()?,
     ) / f64::from(learned_steps)
