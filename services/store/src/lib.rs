@@ -8,20 +8,23 @@
 //! A module a job: `open` (the connect options, the migrations, the analysis's read-only
 //! connection with this binary's views, the one-writer lock), `reads` (what the services and
 //! the commands read, as named rows), `participants` (a study's records and the seats a study
-//! opened again gives back), `removal` (`experiment --replace`), `writer` (the batches). SQL
-//! lives here and in the analysis only (`tests/layout`).
+//! opened again gives back), `removal` (`experiment --replace`), `writer` (the batches), `row`
+//! (a named row read by its columns' names). SQL lives here and in the analysis only
+//! (`tests/layout`).
 
 pub mod merge;
 mod open;
 mod participants;
 mod reads;
 mod removal;
+mod row;
 mod writer;
 
 use open::*;
 pub use open::{no_other_writer, open_read_only, options, reader, writable};
 pub use participants::{condition_counts, open_seats, OpenSeat};
 pub use reads::*;
+use row::row;
 use writer::*;
 pub use writer::{outcome, source, Conflict, Store, Written, NOT_WHOLE};
 
@@ -70,7 +73,7 @@ impl SqliteStore {
         // needs them off, and SQLite cannot turn them off inside a migration's transaction),
         // then checked and turned on.
         let mut conn = writable(path).foreign_keys(false).connect().await?;
-        MIGRATOR.run(&mut conn).await?;
+        migrator().await?.run(&mut conn).await?;
         let broken: Vec<(String,)> =
             sqlx::query_as("SELECT \"table\" FROM pragma_foreign_key_check")
                 .fetch_all(&mut conn)

@@ -2,12 +2,47 @@
 //! read-only connection with this binary's own views, and the one-writer lock.
 
 use crate::*;
+use futures_util::future::BoxFuture;
+use sqlx::error::BoxDynError;
+use sqlx::migrate::{Migration, MigrationSource, MigrationType, Migrator};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqliteSynchronous};
 use sqlx::{ConnectOptions, Connection, SqliteConnection};
+use std::borrow::Cow;
 use std::path::Path;
 
-/// The schema, embedded at build time.
-pub(crate) static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../../migrations");
+/// The schema's migrations in order, `(version, description, SQL)`, embedded at build time
+/// (`build.rs` lists `migrations/`).
+const MIGRATIONS: &[(i64, &str, &str)] = include!(concat!(env!("OUT_DIR"), "/migrations.rs"));
+
+/// The embedded migrations as sqlx's migrator takes them: the description and the `-- no-transaction`
+/// opt-out read as sqlx reads a migrations directory, so a database migrated by an earlier build
+/// (sqlx's `migrate!`) has the same versions and checksums.
+#[derive(Debug)]
+struct Embedded;
+
+impl<'s> MigrationSource<'s> for Embedded {
+    fn resolve(self) -> BoxFuture<'s, Result<Vec<Migration>, BoxDynError>> {
+        Box::pin(async {
+            Ok(MIGRATIONS
+                .iter()
+                .map(|&(version, description, sql)| {
+                    Migration::new(
+                        version,
+                        Cow::Borrowed(description),
+                        MigrationType::Simple,
+                        Cow::Borrowed(sql),
+                        sql.starts_with("-- no-transaction"),
+                    )
+                })
+                .collect())
+        })
+    }
+}
+
+/// The schema's migrator.
+pub(crate) async fn migrator() -> Result<Migrator, StoreError> {
+    Ok(Migrator::new(Embedded).await?)
+}
 
 /// The options every connection to a Tutelage database starts from: the file, a wait of up to
 /// 10 s for another connection's write lock instead of failing at once, and no statement logs
@@ -56,7 +91,8 @@ pub async fn open_read_only(path: &Path) -> Result<SqliteConnection, StoreError>
         // A damaged or truncated file says so, rather than being called another program's.
         _ => not_ours(format!("it cannot be read: {e}")),
     })?;
-    for m in MIGRATOR.iter() {
+    let migrator = migrator().await?;
+    for m in migrator.iter() {
         match applied.iter().find(|(v, _)| *v == m.version) {
             Some((_, sum)) if *sum == *m.checksum => {}
             Some(_) => {
@@ -75,7 +111,7 @@ pub async fn open_read_only(path: &Path) -> Result<SqliteConnection, StoreError>
     }
     if let Some((v, _)) = applied
         .iter()
-        .find(|(v, _)| MIGRATOR.iter().all(|m| m.version != *v))
+        .find(|(v, _)| migrator.iter().all(|m| m.version != *v))
     {
         return Err(not_ours(format!(
             "its migration {v} is unknown to this Tutelage: it was written by a newer version; read it with that one"
@@ -100,7 +136,10 @@ pub(crate) async fn own_views(conn: &mut SqliteConnection) -> Result<(), StoreEr
         .await?;
     // Every migration's text in one script (no await in a loop: sqlx's executor bounds then
     // keep the caller's future from being `Send` for every lifetime, which the gateway needs).
-    let script: String = MIGRATOR.iter().map(|m| format!("{};\n", m.sql)).collect();
+    let script: String = MIGRATIONS
+        .iter()
+        .map(|(_, _, sql)| format!("{sql};\n"))
+        .collect();
     sqlx::Executor::execute(&mut scratch, script.as_str()).await?;
     let views: Vec<(String,)> =
         sqlx::query_as("SELECT sql FROM sqlite_master WHERE type = 'view' ORDER BY rowid")

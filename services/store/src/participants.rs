@@ -96,23 +96,25 @@ pub async fn condition_counts(
     .await?)
 }
 
-/// A participant of `study` whose part is not over: what a study opened again needs to give
-/// them their seat back.
-#[derive(Debug, sqlx::FromRow)]
-pub struct OpenSeat {
-    pub run_id: String,
-    /// The hash of their link's secret.
-    pub token_sha256: String,
-    /// Their run's state (`None`: not begun).
-    pub status: Option<String>,
-    pub environment_instance: Option<String>,
-    pub learner_instance: Option<String>,
-    pub recorder_instance: Option<String>,
-    pub attempt: Option<i64>,
-    /// The last of their messages recorded (their next is numbered on from it).
-    pub last_seq: Option<i64>,
-    /// How many of the questionnaire's answers are recorded.
-    pub answers: i64,
+row! {
+    /// A participant of `study` whose part is not over: what a study opened again needs to give
+    /// them their seat back.
+    #[derive(Debug)]
+    pub struct OpenSeat {
+        pub run_id: String,
+        /// The hash of their link's secret.
+        pub token_sha256: String,
+        /// Their run's state (`None`: not begun).
+        pub status: Option<String>,
+        pub environment_instance: Option<String>,
+        pub learner_instance: Option<String>,
+        pub recorder_instance: Option<String>,
+        pub attempt: Option<i64>,
+        /// The last of their messages recorded (their next is numbered on from it).
+        pub last_seq: Option<i64>,
+        /// How many of the questionnaire's answers are recorded.
+        pub answers: i64,
+    }
 }
 
 pub async fn open_seats(

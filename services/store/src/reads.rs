@@ -62,32 +62,34 @@ impl Recorded {
     }
 }
 
-/// A run's row as [`in_file`] reads it.
-#[derive(sqlx::FromRow)]
-struct FileHead {
-    plan: String,
-    attempt: i64,
-    status: String,
-    reason: Option<String>,
-    gap: Option<String>,
-    teacher_model: String,
-    steps: i64,
-    experiment: String,
+row! {
+    /// A run's row as [`in_file`] reads it.
+    struct FileHead {
+        plan: String,
+        attempt: i64,
+        status: String,
+        reason: Option<String>,
+        gap: Option<String>,
+        teacher_model: String,
+        steps: i64,
+        experiment: String,
+    }
 }
 
-/// A complete run's measures as the recorder stored them (`sessions`).
-#[derive(sqlx::FromRow)]
-struct SessionRow {
-    unique_states: i64,
-    failures: i64,
-    failures_before_goal: i64,
-    actions_to_goal: Option<i64>,
-    actions: i64,
-    goals: i64,
-    test_success: bool,
-    test_actions: i64,
-    positive_share_q1: Option<f64>,
-    positive_share: Option<f64>,
+row! {
+    /// A complete run's measures as the recorder stored them (`sessions`).
+    struct SessionRow {
+        unique_states: i64,
+        failures: i64,
+        failures_before_goal: i64,
+        actions_to_goal: Option<i64>,
+        actions: i64,
+        goals: i64,
+        test_success: bool,
+        test_actions: i64,
+        positive_share_q1: Option<f64>,
+        positive_share: Option<f64>,
+    }
 }
 
 /// What the file holds of `run`, whatever its state (`running`: an attempt that is being
@@ -174,17 +176,19 @@ pub async fn experiment_names(c: &mut SqliteConnection) -> Result<Vec<String>, S
     )
 }
 
-/// One line of the experimenter's list of recorded sessions.
-#[derive(Debug, sqlx::FromRow)]
-pub struct RunSummary {
-    pub run_id: String,
-    pub experiment: String,
-    pub condition: String,
-    pub teacher_model: String,
-    pub status: String,
-    pub test_success: Option<i64>,
-    pub test_actions: Option<i64>,
-    pub steps: i64,
+row! {
+    /// One line of the experimenter's list of recorded sessions.
+    #[derive(Debug)]
+    pub struct RunSummary {
+        pub run_id: String,
+        pub experiment: String,
+        pub condition: String,
+        pub teacher_model: String,
+        pub status: String,
+        pub test_success: Option<i64>,
+        pub test_actions: Option<i64>,
+        pub steps: i64,
+    }
 }
 
 /// The `limit` sessions started last, newest first.
@@ -202,29 +206,31 @@ pub async fn recorded_runs(
     .await?)
 }
 
-/// A recorded run's row, as its replay heads it.
-#[derive(Debug, sqlx::FromRow)]
-pub struct RunHead {
-    pub experiment: String,
-    pub condition: String,
-    pub strategy: String,
-    pub strategy_params: String,
-    pub teacher_model: String,
-    pub status: String,
-    pub test_success: Option<i64>,
-    pub test_actions: Option<i64>,
-    pub environment: String,
-    pub environment_params: String,
-    pub learner: String,
-    pub learner_params: String,
-    pub seed: i64,
-    pub max_test_actions: i64,
-    /// `lockstep` or `realtime`, and the real-time wait.
-    pub pacing: String,
-    pub wait_ms: Option<i64>,
-    pub credit_rule: String,
-    /// The rule's parameters (JSON).
-    pub credit_params: String,
+row! {
+    /// A recorded run's row, as its replay heads it.
+    #[derive(Debug)]
+    pub struct RunHead {
+        pub experiment: String,
+        pub condition: String,
+        pub strategy: String,
+        pub strategy_params: String,
+        pub teacher_model: String,
+        pub status: String,
+        pub test_success: Option<i64>,
+        pub test_actions: Option<i64>,
+        pub environment: String,
+        pub environment_params: String,
+        pub learner: String,
+        pub learner_params: String,
+        pub seed: i64,
+        pub max_test_actions: i64,
+        /// `lockstep` or `realtime`, and the real-time wait.
+        pub pacing: String,
+        pub wait_ms: Option<i64>,
+        pub credit_rule: String,
+        /// The rule's parameters (JSON).
+        pub credit_params: String,
+    }
 }
 
 pub async fn run_head(c: &mut SqliteConnection, run: &str) -> Result<Option<RunHead>, StoreError> {
@@ -238,20 +244,22 @@ pub async fn run_head(c: &mut SqliteConnection, run: &str) -> Result<Option<RunH
     .await?)
 }
 
-/// One recorded step, as the replay shows and `tutelage replay` feeds it.
-#[derive(Debug, sqlx::FromRow)]
-pub struct StepRow {
-    pub step: i64,
-    pub phase: String,
-    pub episode: i64,
-    pub state: i64,
-    pub action: Option<i64>,
-    pub action_name: Option<String>,
-    pub next_state: Option<i64>,
-    pub outcome: Option<String>,
-    pub env_reward: Option<f64>,
-    pub chosen_by: Option<String>,
-    pub decided_us: i64,
+row! {
+    /// One recorded step, as the replay shows and `tutelage replay` feeds it.
+    #[derive(Debug)]
+    pub struct StepRow {
+        pub step: i64,
+        pub phase: String,
+        pub episode: i64,
+        pub state: i64,
+        pub action: Option<i64>,
+        pub action_name: Option<String>,
+        pub next_state: Option<i64>,
+        pub outcome: Option<String>,
+        pub env_reward: Option<f64>,
+        pub chosen_by: Option<String>,
+        pub decided_us: i64,
+    }
 }
 
 /// Every step of `run`, in order.
@@ -265,19 +273,21 @@ pub async fn steps(c: &mut SqliteConnection, run: &str) -> Result<Vec<StepRow>, 
     .await?)
 }
 
-/// A feedback message of the teacher's: when it came, what it said, the teacher's delay, the
-/// step it was credited to (the first, if several) and the step its teacher was shown.
-#[derive(Debug, sqlx::FromRow)]
-pub struct TeachingRow {
-    pub source: String,
-    pub seq: i64,
-    pub reward: Option<f64>,
-    pub guidance: Option<i64>,
-    pub received_us: i64,
-    /// The step the teacher was shown when they sent it.
-    pub shown: Option<i64>,
-    pub delay_us: Option<i64>,
-    pub credited_step: Option<i64>,
+row! {
+    /// A feedback message of the teacher's: when it came, what it said, the teacher's delay, the
+    /// step it was credited to (the first, if several) and the step its teacher was shown.
+    #[derive(Debug)]
+    pub struct TeachingRow {
+        pub source: String,
+        pub seq: i64,
+        pub reward: Option<f64>,
+        pub guidance: Option<i64>,
+        pub received_us: i64,
+        /// The step the teacher was shown when they sent it.
+        pub shown: Option<i64>,
+        pub delay_us: Option<i64>,
+        pub credited_step: Option<i64>,
+    }
 }
 
 /// Every feedback message of `run` (silences too: in lockstep each answer's delay times the
@@ -293,15 +303,17 @@ pub async fn teaching(c: &mut SqliteConnection, run: &str) -> Result<Vec<Teachin
     .await?)
 }
 
-/// A reward credited to a step (a reward may be credited to several), with the step its
-/// teacher was shown.
-#[derive(Debug, sqlx::FromRow)]
-pub struct CreditRow {
-    pub step: i64,
-    pub reward: f64,
-    pub shown: i64,
-    pub source: String,
-    pub feedback_seq: i64,
+row! {
+    /// A reward credited to a step (a reward may be credited to several), with the step its
+    /// teacher was shown.
+    #[derive(Debug)]
+    pub struct CreditRow {
+        pub step: i64,
+        pub reward: f64,
+        pub shown: i64,
+        pub source: String,
+        pub feedback_seq: i64,
+    }
 }
 
 pub async fn credits(c: &mut SqliteConnection, run: &str) -> Result<Vec<CreditRow>, StoreError> {
