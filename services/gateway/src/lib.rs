@@ -26,16 +26,16 @@
 //!   behalf, the routes, and the server;
 //! - `study.rs`: a study's participants — balanced randomization, joining, beginning, their
 //!   records, their seats given back when the study opens again, the end of their part;
-//! - `watch.rs`: the watches of the seats (heartbeats and time limits; the players' liveliness
-//!   and a session carried on by a fresh instance);
+//! - `watch.rs`: the seats' driver (the moment, what was heard of each run and who is live,
+//!   handed to each seat; what it decides, done);
 //! - `pages.rs`: the HTTP handlers and the WebSocket push;
 //! - [`flow`] the study's texts and pages; [`view`] what a page is shown of a run; [`lab`] the
 //!   experimenter's view; [`listen`] the pages' server loop.
 //!
 //! What is decided for a seat (when its run starts, when the participant has left or their time
 //! is up, what a dead player means, how a session is carried on or given back) is
-//! `tutelage_orchestrate::seats`, with no I/O and tested on made-up moments; the files here do
-//! what it says.
+//! `tutelage_orchestrate::seats`, a state machine with no I/O tested on a virtual clock; the
+//! files here hand it what happens and do what it says.
 
 pub mod flow;
 pub mod lab;
@@ -135,10 +135,6 @@ pub(crate) struct Said {
     #[serde(default)]
     pub delay_ms: Option<u32>,
 }
-
-/// How long a person's session waits for a fresh environment or learner after its own died
-/// (`tutelage up` starts one again within a second).
-const RESUME_WAIT: Duration = Duration::from_secs(20);
 
 /// How long the gateway waits for the recorder to commit a participant's record.
 const RECORD_WAIT: Duration = Duration::from_secs(5);
@@ -390,8 +386,8 @@ impl Gateway {
                 let mut v = view.lock().unwrap();
                 v.observe(&o);
                 if v.is_over() {
-                    if let Some(seat) = v.seat.as_mut().filter(|s| s.stage == Stage::Teaching) {
-                        seat.stage = Stage::After;
+                    if let Some(seat) = v.seat.as_mut() {
+                        seat.handle_finished();
                     }
                 }
             }
@@ -477,7 +473,6 @@ pub async fn serve(
     tracing::info!(%listen, "teaching page served");
     tokio::spawn(gateway.clone().follow());
     tokio::spawn(gateway.clone().watch_seats());
-    tokio::spawn(gateway.clone().watch_players());
     let mut app = gateway.router();
     if let Some(lab) = lab {
         app = app.merge(lab.router());

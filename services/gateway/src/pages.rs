@@ -154,7 +154,7 @@ pub(super) async fn state(State(g): State<Arc<Gateway>>, Query(q): Query<TokenQu
     match g.view(&q.token) {
         Some(v) => {
             let mut v = v.lock().unwrap();
-            v.seen = Instant::now();
+            v.heard_from_page(g.now_us());
             Json(v.json()).into_response()
         }
         None => (StatusCode::NOT_FOUND, "unknown token").into_response(),
@@ -165,7 +165,7 @@ pub(super) async fn state(State(g): State<Arc<Gateway>>, Query(q): Query<TokenQu
 pub(super) async fn alive(State(g): State<Arc<Gateway>>, Query(q): Query<TokenQuery>) -> Response {
     match g.view(&q.token) {
         Some(v) => {
-            v.lock().unwrap().seen = Instant::now();
+            v.lock().unwrap().heard_from_page(g.now_us());
             StatusCode::NO_CONTENT.into_response()
         }
         None => (StatusCode::NOT_FOUND, "unknown token").into_response(),
@@ -274,7 +274,7 @@ async fn push(g: Arc<Gateway>, token: String, view: Arc<Mutex<RunView>>, mut soc
                     Some(Ok(Message::Ping(_) | Message::Pong(_) | Message::Binary(_))) => continue,
                     _ => break,
                 };
-                view.lock().unwrap().seen = Instant::now();
+                view.lock().unwrap().heard_from_page(g.now_us());
                 let Ok(m) = serde_json::from_str::<Said>(&text) else {
                     continue;
                 };

@@ -62,7 +62,7 @@ impl Gateway {
     /// `Ok` once it is committed. When that recorder is gone (it died; a study opened again
     /// finds another), the event goes to a live recorder, which becomes the seat's; one that
     /// writes another database refuses it (it holds no consent of the run), so nothing is
-    /// recorded in the wrong file. It waits up to [`RESUME_WAIT`] for a recorder to come
+    /// recorded in the wrong file. It waits up to [`seats::RESUME_WAIT`] for a recorder to come
     /// (`tutelage up` starts one again within a second).
     pub(crate) async fn record(&self, run: &RunId, event: ParticipantEvent) -> Result<(), String> {
         let view = self.view_of(run).ok_or("no such participant")?;
@@ -82,7 +82,7 @@ impl Gateway {
             event,
             at_us: tutelage_bus::now_us(),
         };
-        let deadline = Instant::now() + RESUME_WAIT;
+        let deadline = Instant::now() + seats::RESUME_WAIT;
         let mut gone = Vec::new();
         loop {
             match self.ask_recorder(&recorder, &record).await {
@@ -227,7 +227,7 @@ impl Gateway {
         let run = spec.run.clone();
         let wait_ms = spec.protocol.pacing.wait_ms();
         let environment = spec.environment.clone();
-        let seat = Seat::new(spec, assignment);
+        let seat = Seat::new(spec, assignment, self.now_us());
         let t = self
             .serve_run(run.clone(), &environment, wait_ms, Some(seat))
             .map_err(|e| unavailable(e.to_string()))?;

@@ -18,8 +18,6 @@ pub struct RunView {
     pub run: RunId,
     /// The study participant's seat (`None` for a remote teacher's page).
     pub seat: Option<super::Seat>,
-    /// The study's time limit ended training.
-    pub time_up: bool,
     /// The wait after each action (ms): when the next one comes.
     wait_ms: u32,
     /// Bumped at every change the page should see.
@@ -111,7 +109,6 @@ impl RunView {
         Ok(RunView {
             run,
             seat: None,
-            time_up: false,
             wait_ms,
             version: tokio::sync::watch::channel(0).0,
             model: make_model(environment)?,
@@ -132,6 +129,31 @@ impl RunView {
             bucket: Bucket::new(FEEDBACK_RATE, FEEDBACK_BURST),
             refused: 0,
         })
+    }
+
+    /// The study's time limit ended training.
+    pub fn time_up(&self) -> bool {
+        self.seat.as_ref().is_some_and(|s| s.time_up())
+    }
+
+    /// The page asked for the session (its heartbeat), at `now_us` on the gateway's clock.
+    pub fn heard_from_page(&mut self, now_us: u64) {
+        self.seen = std::time::Instant::now();
+        if let Some(seat) = self.seat.as_mut() {
+            seat.handle_heartbeat(now_us);
+        }
+    }
+
+    /// The run as its seat is told it.
+    pub fn heard(&self) -> tutelage_orchestrate::seats::Heard {
+        let finished = self.ended.is_none() && self.is_over();
+        tutelage_orchestrate::seats::Heard {
+            step: self.step(),
+            training: self.in_training(),
+            finished,
+            stopped: self.ended.is_some(),
+            reconnecting: self.reconnecting,
+        }
     }
 
     /// Whether the session is over: the test finished, or it was ended.
@@ -299,7 +321,7 @@ impl RunView {
             "refused": self.refused,
             "updated_us": self.updated_us,
             "wait_ms": self.wait_ms,
-            "time_up": self.time_up,
+            "time_up": self.time_up(),
             "next": next,
             "render": render,
         }).as_object().expect("an object").clone());
@@ -334,7 +356,7 @@ impl RunView {
             "connected": seen < 3.0,
             "ended": self.ended,
             "reconnecting": self.reconnecting,
-            "time_up": self.time_up,
+            "time_up": self.time_up(),
         })
     }
 }

@@ -1,18 +1,21 @@
-//! A study's seats and what is decided for them, without I/O: a participant's place in the flow
-//! and the run they teach ([`Seat`]); the start of their run, once, when they begin
-//! ([`Seat::begin`]); when they have left (their page sent no heartbeat for the abandon time)
-//! and when their time is up (the study's time limit ends training: [`Watch::judge`]); what to
-//! do when an instance that plays their run dies ([`Seat::lost`]) and how their session is
-//! carried on by a fresh one ([`Seat::carry_on`]); a seat given back when the study is opened
-//! again on its database ([`Seat::restore`]); and balanced randomization's rule
-//! ([`least_filled`]). Times are microseconds on the caller's clock. The gateway reads the
-//! clock, the bus and the database, asks here, and does what the answer says (the control
-//! messages are built here, with the rest of the orchestration's); so every rule is tested here
-//! on made-up moments, apart from the processes and pages that the tests of the whole study
-//! drive.
+//! A study's seats as state machines, without I/O: a participant's place in the flow and the
+//! run they teach ([`Seat`]). Like [`crate::submission::Submission`] (and quinn-proto's
+//! connection), a seat is driven from outside: the gateway hands it what happened, with the
+//! moment on its clock — the page's heartbeat ([`Seat::handle_heartbeat`]), the participant
+//! beginning ([`Seat::begin`]), the session played to its end ([`Seat::handle_finished`]), a
+//! player of the run gone ([`Seat::handle_lost`]), time passing ([`Seat::handle_timeout`], with
+//! what the gateway heard of the run and who is live) — and takes what it decided: the control
+//! messages to send ([`Seat::poll_transmit`]), what to do and show ([`Seat::poll_event`]: the
+//! participant left, their time is up, the page is reconnecting, the session was carried on or
+//! stopped), and when to come back ([`Seat::poll_timeout`]). So the study's rules of time — the
+//! heartbeat's abandonment, the time limit, the wait for a fresh player and for the session
+//! carried on to come back — are unit tests on a virtual clock here, apart from the processes
+//! and pages that the tests of the whole study drive. A seat given back when the study is
+//! opened again on its database ([`Seat::restore`]) and balanced randomization's rule
+//! ([`least_filled`]) are here too.
 
 use crate::{abort, resume, start};
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::time::Duration;
 use tutelage_schemas::{ControlMsg, Resume, RunSpec, Service};
 
@@ -39,72 +42,78 @@ pub struct Watch {
     pub time_limit: Option<Duration>,
 }
 
-/// One seat as the watch sees it at one moment.
-#[derive(Debug, Clone, Copy)]
-pub struct SeatNow {
-    pub stage: Stage,
-    /// Since the page's last heartbeat.
-    pub since_heartbeat: Duration,
-    /// Since the participant began teaching, if they did.
-    pub teaching_for: Option<Duration>,
-    /// The session is over (the run ended).
-    pub session_over: bool,
+/// How long a person's session waits for a fresh instance of a player that died, and then for
+/// the session carried on by it to come back to where the person is (`tutelage up` starts a
+/// service again within a second).
+pub const RESUME_WAIT: Duration = Duration::from_secs(20);
+
+/// What the gateway heard of a seat's run, when it hands the seat a moment.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Heard {
+    /// The step of the latest observation.
+    pub step: u64,
     /// The session is in its training phase.
     pub training: bool,
-    /// The time limit already ended training.
-    pub time_up: bool,
-    /// The attempt that plays the run, and the step it is at.
-    pub attempt: u32,
-    pub step: u64,
+    /// The session was played to its end (its test finished).
+    pub finished: bool,
+    /// The session was ended before its end (the participant left, a fault).
+    pub stopped: bool,
+    /// The page says it is reconnecting: the session carried on has not yet come past the
+    /// step the page showed.
+    pub reconnecting: bool,
 }
 
-/// What is to be done for a seat.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Verdict {
-    /// The participant left: their part is over, recorded `abandoned` with `reason`; the
-    /// attempt that still plays (if one does) is to be aborted.
-    Abandoned {
-        playing: Option<u32>,
-        reason: String,
-    },
-    /// Training ends now, at `step`.
-    TimeUp { step: u64 },
-}
-
-impl Watch {
-    /// The verdict on `seat` now, if there is one. Leaving comes first: a participant gone at
-    /// their time limit has left.
-    pub fn judge(&self, seat: &SeatNow) -> Option<Verdict> {
-        if seat.stage == Stage::Done {
-            return None;
-        }
-        if let Some(limit) = self.abandon_after.filter(|l| seat.since_heartbeat >= *l) {
-            let playing =
-                (seat.stage == Stage::Teaching && !seat.session_over).then_some(seat.attempt);
-            return Some(Verdict::Abandoned {
-                playing,
-                reason: format!(
-                    "the participant's page sent no heartbeat for {} s (at step {})",
-                    limit.as_secs(),
-                    seat.step
-                ),
-            });
-        }
-        match (self.time_limit, seat.teaching_for) {
-            (Some(limit), Some(teaching))
-                if seat.stage == Stage::Teaching
-                    && seat.training
-                    && !seat.time_up
-                    && teaching >= limit =>
-            {
-                Some(Verdict::TimeUp { step: seat.step })
-            }
-            _ => None,
-        }
+impl Heard {
+    fn over(&self) -> bool {
+        self.finished || self.stopped
     }
 }
 
-/// A study participant's seat: their run, who plays it, where they are in the flow.
+/// What a seat asks the gateway to do, besides sending its control messages.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SeatEvent {
+    /// The participant left (their page fell silent): their part is over, to be recorded
+    /// `abandoned`; the page shows `reason`.
+    Abandoned { reason: String },
+    /// The study's time limit ends training now, at `step`: the gateway ends it on the
+    /// person's behalf and records it.
+    TimeUp { step: u64 },
+    /// A player of the run died (`reason`); its attempt is aborted. `reconnecting`: the session
+    /// was still playing, and the page says it is reconnecting while it is carried on.
+    Lost { reason: String, reconnecting: bool },
+    /// The session was carried on by a fresh `instance` of `service`, as attempt `attempt`.
+    CarriedOn {
+        service: Service,
+        instance: String,
+        attempt: u32,
+    },
+    /// The session cannot go on (`reason`): the page says so, and the participant goes on to
+    /// the questionnaire and their code.
+    Stopped { reason: String },
+}
+
+/// A session being carried on after a player died.
+#[derive(Debug, Clone)]
+enum Carry {
+    /// Waiting for a fresh instance of `service` (not `dead`), until `until_us`.
+    Waiting {
+        service: Service,
+        dead: String,
+        reason: String,
+        until_us: u64,
+    },
+    /// Attempt `attempt` was started on a fresh instance; it must come back to where the
+    /// person is by `until_us`.
+    Returning {
+        service: Service,
+        reason: String,
+        attempt: u32,
+        until_us: u64,
+    },
+}
+
+/// A study participant's seat: their run, who plays it, where they are in the flow, and what
+/// is due for them.
 #[derive(Debug, Clone)]
 pub struct Seat {
     pub spec: RunSpec,
@@ -117,6 +126,15 @@ pub struct Seat {
     pub attempt: u32,
     /// The questionnaire's answers are recorded: only then is the end page (and its code) given.
     pub answered: bool,
+    /// The page's last heartbeat.
+    heartbeat_us: u64,
+    /// The time limit ended training.
+    time_up: bool,
+    /// The latest moment handed to [`Seat::handle_timeout`]: what was due by then was dealt with.
+    now_us: u64,
+    carry: Option<Carry>,
+    transmit: VecDeque<ControlMsg>,
+    events: VecDeque<SeatEvent>,
 }
 
 /// The control sequence numbers the seats' messages use, one per kind, so that a service tells
@@ -128,18 +146,6 @@ const CARRY_ON_SEQ: u64 = 4;
 const NOT_BACK_SEQ: u64 = 5;
 const RESTORE_SEQ: u64 = 6;
 
-/// A player of a seat's run died: what the gateway does.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Lost {
-    /// The attempt's end, to send at once.
-    pub abort: ControlMsg,
-    pub reason: String,
-    /// The session was still playing: the page says it is reconnecting, and the session is to
-    /// be carried on ([`Seat::carry_on`]). Otherwise only its record may be missing, and the
-    /// fresh recorder gets it whole from the replayed attempt.
-    pub reconnecting: bool,
-}
-
 /// A seat given back by [`Seat::restore`].
 #[derive(Debug, Clone)]
 pub struct Restored {
@@ -149,9 +155,13 @@ pub struct Restored {
     pub aborted: Option<(ControlMsg, String)>,
 }
 
+fn micros(d: Duration) -> u64 {
+    d.as_micros() as u64
+}
+
 impl Seat {
-    /// A participant who has just consented, to teach `spec` on `assignment`.
-    pub fn new(spec: RunSpec, assignment: HashMap<Service, String>) -> Seat {
+    /// A participant who has just consented, at `now_us`, to teach `spec` on `assignment`.
+    pub fn new(spec: RunSpec, assignment: HashMap<Service, String>, now_us: u64) -> Seat {
         Seat {
             spec,
             assignment,
@@ -159,6 +169,12 @@ impl Seat {
             began_us: None,
             attempt: 1,
             answered: false,
+            heartbeat_us: now_us,
+            time_up: false,
+            now_us,
+            carry: None,
+            transmit: VecDeque::new(),
+            events: VecDeque::new(),
         }
     }
 
@@ -167,98 +183,259 @@ impl Seat {
         &self.assignment[&Service::Recorder]
     }
 
+    /// The study's time limit ended training.
+    pub fn time_up(&self) -> bool {
+        self.time_up
+    }
+
     /// The participant has read the instructions, at `now_us`: the message that starts their
-    /// run, the first time only (a page pressed twice starts nothing more).
+    /// run, the first time only (a page pressed twice starts nothing more). Returned rather
+    /// than queued: the gateway keeps the seat as it was when the bus refuses it, so that the
+    /// participant can press again.
     pub fn begin(&mut self, now_us: u64) -> Option<ControlMsg> {
         if self.stage != Stage::Instructions {
             return None;
         }
         self.stage = Stage::Teaching;
         self.began_us = Some(now_us);
+        self.heartbeat_us = self.heartbeat_us.max(now_us);
         let assignment = &self.assignment;
         Some(start(&self.spec, BEGIN_SEQ, self.attempt, |s| {
             assignment.get(&s).cloned().unwrap_or_default()
         }))
     }
 
-    /// How long the participant has taught, at `now_us`, if they began.
-    pub fn teaching_for(&self, now_us: u64) -> Option<Duration> {
-        self.began_us
-            .map(|b| Duration::from_micros(now_us.saturating_sub(b)))
+    /// The page asked for the session at `now_us`: the participant is there.
+    pub fn handle_heartbeat(&mut self, now_us: u64) {
+        self.heartbeat_us = self.heartbeat_us.max(now_us);
     }
 
-    /// The abort of the attempt that plays, when the participant has left ([`Verdict`]).
-    pub fn abandon(&self, attempt: u32, reason: String) -> ControlMsg {
-        abort(&self.spec.run, ABANDON_SEQ, attempt, reason, true)
+    /// The session was played to its end: the questionnaire comes next.
+    pub fn handle_finished(&mut self) {
+        if self.stage == Stage::Teaching {
+            self.stage = Stage::After;
+        }
     }
 
-    /// `service`'s `instance` died. `finished`: the session was played to its end (only its
-    /// record may still be missing, which only the recorder holds); `stopped`: it was ended
-    /// already. Whether that concerns this seat, and what to do.
-    pub fn lost(
-        &self,
-        service: Service,
-        instance: &str,
-        finished: bool,
-        stopped: bool,
-    ) -> Option<Lost> {
-        if self.stage != Stage::Teaching
-            || stopped
-            || (finished && service != Service::Recorder)
+    /// `service`'s `instance` died at `now_us`. When it played this seat's run (and the run
+    /// still needs it: once the session was played to its end, only its recorder, which may
+    /// not have committed the record yet), the attempt is aborted and the session is to be
+    /// carried on by a fresh instance ([`Seat::handle_timeout`] waits for one).
+    pub fn handle_lost(&mut self, now_us: u64, service: Service, instance: &str, heard: &Heard) {
+        if self.stage != Stage::Teaching && !(self.stage == Stage::After && heard.finished)
+            || heard.stopped
+            || (heard.finished && service != Service::Recorder)
             || self.assignment.get(&service).map(String::as_str) != Some(instance)
         {
-            return None;
+            return;
         }
         let reason = format!("its {} ({instance}) stopped", service.as_str());
-        Some(Lost {
-            abort: abort(
-                &self.spec.run,
-                LOST_SEQ,
-                self.attempt,
-                reason.clone(),
-                false,
-            ),
+        self.transmit.push_back(abort(
+            &self.spec.run,
+            LOST_SEQ,
+            self.attempt,
+            reason.clone(),
+            false,
+        ));
+        self.events.push_back(SeatEvent::Lost {
+            reason: reason.clone(),
+            reconnecting: !heard.finished,
+        });
+        self.carry = Some(Carry::Waiting {
+            service,
+            dead: instance.to_owned(),
             reason,
-            reconnecting: !finished,
-        })
+            until_us: now_us + micros(RESUME_WAIT),
+        });
     }
 
-    /// The session is carried on after `service` died (`reason`): with a `fresh` instance and
-    /// what the earlier attempt's learner took (`resume`), the next attempt's start; without
-    /// either, why it cannot be (the run stays aborted, the participant goes on).
-    pub fn carry_on(
+    /// Time passes: at `now_us`, with the run as `heard`, the instances `live` now, and what
+    /// the run's learner took so far (`taken`, asked for only when a session is carried on).
+    /// The participant who left is let go, a time limit ends training, a fresh instance carries
+    /// the session on, and a session not carried on in time is stopped.
+    pub fn handle_timeout(
         &mut self,
-        service: Service,
-        fresh: Option<String>,
-        taken: Option<Resume>,
-        reason: &str,
-    ) -> Result<ControlMsg, String> {
-        let (Some(instance), Some(taken)) = (fresh, taken) else {
-            return Err(format!("{reason}, and no fresh {} came", service.as_str()));
+        now_us: u64,
+        watch: &Watch,
+        heard: &Heard,
+        live: &HashMap<Service, Vec<String>>,
+        taken: impl FnOnce() -> Option<Resume>,
+    ) {
+        self.now_us = self.now_us.max(now_us);
+        if self.stage == Stage::Done {
+            return;
+        }
+        let silent = now_us.saturating_sub(self.heartbeat_us);
+        if let Some(limit) = watch.abandon_after.filter(|l| silent >= micros(*l)) {
+            if self.stage == Stage::Teaching && !heard.over() {
+                let reason = self.left(limit, heard.step);
+                self.transmit.push_back(abort(
+                    &self.spec.run,
+                    ABANDON_SEQ,
+                    self.attempt,
+                    reason,
+                    true,
+                ));
+            }
+            self.stage = Stage::Done;
+            self.carry = None;
+            let reason = self.left(limit, heard.step);
+            self.events.push_back(SeatEvent::Abandoned { reason });
+            return;
+        }
+        if let (Some(limit), Some(began)) = (watch.time_limit, self.began_us) {
+            if self.stage == Stage::Teaching
+                && heard.training
+                && !heard.over()
+                && !self.time_up
+                && now_us.saturating_sub(began) >= micros(limit)
+            {
+                self.time_up = true;
+                self.events
+                    .push_back(SeatEvent::TimeUp { step: heard.step });
+            }
+        }
+        match self.carry.take() {
+            None => {}
+            Some(Carry::Waiting {
+                service,
+                dead,
+                reason,
+                until_us,
+            }) => {
+                let fresh = live
+                    .get(&service)
+                    .and_then(|all| all.iter().find(|i| **i != dead))
+                    .cloned();
+                match fresh {
+                    Some(instance) => match taken() {
+                        Some(taken) => self.carry_on(now_us, service, instance, taken, reason),
+                        None => self.stop(format!(
+                            "{reason}, and not every decision of the session was heard"
+                        )),
+                    },
+                    None if now_us >= until_us => {
+                        self.stop(format!("{reason}, and no fresh {} came", service.as_str()))
+                    }
+                    None => {
+                        self.carry = Some(Carry::Waiting {
+                            service,
+                            dead,
+                            reason,
+                            until_us,
+                        })
+                    }
+                }
+            }
+            Some(Carry::Returning {
+                service,
+                reason,
+                attempt,
+                until_us,
+            }) => {
+                if !heard.reconnecting || heard.over() {
+                    return;
+                }
+                if now_us < until_us {
+                    self.carry = Some(Carry::Returning {
+                        service,
+                        reason,
+                        attempt,
+                        until_us,
+                    });
+                    return;
+                }
+                let why = format!(
+                    "{reason}, and the session rebuilt on a fresh {} did not come back",
+                    service.as_str()
+                );
+                self.transmit.push_back(abort(
+                    &self.spec.run,
+                    NOT_BACK_SEQ,
+                    attempt,
+                    why.clone(),
+                    false,
+                ));
+                self.stop(why);
+            }
+        }
+    }
+
+    /// The next control message to send.
+    pub fn poll_transmit(&mut self) -> Option<ControlMsg> {
+        self.transmit.pop_front()
+    }
+
+    /// The next thing to do or show.
+    pub fn poll_event(&mut self) -> Option<SeatEvent> {
+        self.events.pop_front()
+    }
+
+    /// The next moment something may be due ([`Seat::handle_timeout`]); `None`: nothing until
+    /// something happens. A moment already handed over is not due again (a time limit that
+    /// passed in the test phase ends nothing).
+    pub fn poll_timeout(&self, watch: &Watch) -> Option<u64> {
+        if self.stage == Stage::Done {
+            return None;
+        }
+        let left = watch.abandon_after.map(|l| self.heartbeat_us + micros(l));
+        let time_up = match (watch.time_limit, self.began_us) {
+            (Some(limit), Some(began)) if self.stage == Stage::Teaching && !self.time_up => {
+                Some(began + micros(limit))
+            }
+            _ => None,
         };
-        self.assignment.insert(service, instance);
+        let carry = self.carry.as_ref().map(|c| match c {
+            Carry::Waiting { until_us, .. } | Carry::Returning { until_us, .. } => *until_us,
+        });
+        [left, time_up, carry]
+            .into_iter()
+            .flatten()
+            .filter(|at| *at > self.now_us)
+            .min()
+    }
+
+    fn left(&self, limit: Duration, step: u64) -> String {
+        format!(
+            "the participant's page sent no heartbeat for {} s (at step {step})",
+            limit.as_secs()
+        )
+    }
+
+    /// The next attempt, on the fresh `instance` of `service`, replaying what was `taken`.
+    fn carry_on(
+        &mut self,
+        now_us: u64,
+        service: Service,
+        instance: String,
+        taken: Resume,
+        reason: String,
+    ) {
+        self.assignment.insert(service, instance.clone());
         self.attempt += 1;
         let assignment = &self.assignment;
-        Ok(resume(&self.spec, CARRY_ON_SEQ, self.attempt, taken, |s| {
-            assignment.get(&s).cloned().unwrap_or_default()
-        }))
+        self.transmit
+            .push_back(resume(&self.spec, CARRY_ON_SEQ, self.attempt, taken, |s| {
+                assignment.get(&s).cloned().unwrap_or_default()
+            }));
+        self.events.push_back(SeatEvent::CarriedOn {
+            service,
+            instance,
+            attempt: self.attempt,
+        });
+        self.carry = Some(Carry::Returning {
+            service,
+            reason,
+            attempt: self.attempt,
+            until_us: now_us + micros(RESUME_WAIT),
+        });
     }
 
-    /// The attempt carried on did not come back to where the person is in time: its end, and
-    /// why.
-    pub fn not_back(&self, service: Service, reason: &str) -> (ControlMsg, String) {
-        let why = format!(
-            "{reason}, and the session rebuilt on a fresh {} did not come back",
-            service.as_str()
-        );
-        let msg = abort(
-            &self.spec.run,
-            NOT_BACK_SEQ,
-            self.attempt,
-            why.clone(),
-            false,
-        );
-        (msg, why)
+    /// The session cannot go on: the participant goes on to the questionnaire.
+    fn stop(&mut self, reason: String) {
+        self.stage = Stage::After;
+        self.carry = None;
+        self.events.push_back(SeatEvent::Stopped { reason });
     }
 
     /// A seat given back when the study is opened again, at `now_us`: `status` is the run's in
@@ -307,17 +484,14 @@ impl Seat {
                 reason,
             )
         });
-        Ok(Restored {
-            seat: Seat {
-                spec,
-                assignment,
-                stage,
-                began_us: (stage == Stage::Teaching).then_some(now_us),
-                attempt,
-                answered,
-            },
-            aborted,
-        })
+        let seat = Seat {
+            stage,
+            began_us: (stage == Stage::Teaching).then_some(now_us),
+            attempt,
+            answered,
+            ..Seat::new(spec, assignment, now_us)
+        };
+        Ok(Restored { seat, aborted })
     }
 }
 
@@ -336,99 +510,16 @@ pub fn least_filled<'c>(conditions: &'c [String], counts: &HashMap<String, u32>)
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::cell::Cell;
+    use tutelage_schemas::spec::{PluginSpec, HUMAN};
+    use tutelage_schemas::Control;
+
+    const S: u64 = 1_000_000;
 
     const WATCH: Watch = Watch {
         abandon_after: Some(Duration::from_secs(60)),
         time_limit: Some(Duration::from_secs(600)),
     };
-
-    fn teaching(since_heartbeat: u64, teaching_for: u64) -> SeatNow {
-        SeatNow {
-            stage: Stage::Teaching,
-            since_heartbeat: Duration::from_secs(since_heartbeat),
-            teaching_for: Some(Duration::from_secs(teaching_for)),
-            session_over: false,
-            training: true,
-            time_up: false,
-            attempt: 2,
-            step: 41,
-        }
-    }
-
-    #[test]
-    fn a_participant_whose_page_falls_silent_has_left_and_their_attempt_is_stopped() {
-        assert_eq!(WATCH.judge(&teaching(59, 100)), None);
-        assert_eq!(
-            WATCH.judge(&teaching(60, 100)),
-            Some(Verdict::Abandoned {
-                playing: Some(2),
-                reason: "the participant's page sent no heartbeat for 60 s (at step 41)".into()
-            })
-        );
-        // Gone after the run ended (on the questionnaire): nothing plays to stop.
-        let after = SeatNow {
-            stage: Stage::After,
-            session_over: true,
-            ..teaching(90, 100)
-        };
-        assert!(matches!(
-            WATCH.judge(&after),
-            Some(Verdict::Abandoned { playing: None, .. })
-        ));
-        // Still reading the instructions: left, no run.
-        let reading = SeatNow {
-            stage: Stage::Instructions,
-            teaching_for: None,
-            ..teaching(61, 0)
-        };
-        assert!(matches!(
-            WATCH.judge(&reading),
-            Some(Verdict::Abandoned { playing: None, .. })
-        ));
-        // Done is done; a remote teacher's page is never abandoned.
-        let done = SeatNow {
-            stage: Stage::Done,
-            ..teaching(999, 999)
-        };
-        assert_eq!(WATCH.judge(&done), None);
-        let remote = Watch {
-            abandon_after: None,
-            ..WATCH
-        };
-        assert_eq!(remote.judge(&teaching(999, 100)), None);
-    }
-
-    #[test]
-    fn the_time_limit_ends_training_once_and_only_in_training() {
-        assert_eq!(WATCH.judge(&teaching(1, 599)), None);
-        assert_eq!(
-            WATCH.judge(&teaching(1, 600)),
-            Some(Verdict::TimeUp { step: 41 })
-        );
-        let ended = SeatNow {
-            time_up: true,
-            ..teaching(1, 700)
-        };
-        assert_eq!(WATCH.judge(&ended), None, "ended twice");
-        let testing = SeatNow {
-            training: false,
-            ..teaching(1, 700)
-        };
-        assert_eq!(WATCH.judge(&testing), None, "ended in the test");
-        let no_limit = Watch {
-            time_limit: None,
-            ..WATCH
-        };
-        assert_eq!(no_limit.judge(&teaching(1, 100_000)), None);
-        // Gone at the limit: left, first.
-        assert!(matches!(
-            WATCH.judge(&teaching(60, 600)),
-            Some(Verdict::Abandoned { .. })
-        ));
-    }
-
-    use tutelage_schemas::spec::{PluginSpec, HUMAN};
-    use tutelage_schemas::{Control, Resume};
 
     fn person(run: &str) -> RunSpec {
         let mut spec = RunSpec::lone(
@@ -453,21 +544,63 @@ mod tests {
         .collect()
     }
 
-    fn attempt_of(msg: &ControlMsg) -> u32 {
+    fn live(of: &[(Service, &str)]) -> HashMap<Service, Vec<String>> {
+        let mut m: HashMap<Service, Vec<String>> = HashMap::new();
+        for (s, i) in of {
+            m.entry(*s).or_default().push((*i).to_owned());
+        }
+        m
+    }
+
+    /// Training at step 41, playing.
+    const PLAYING: Heard = Heard {
+        step: 41,
+        training: true,
+        finished: false,
+        stopped: false,
+        reconnecting: false,
+    };
+
+    fn taken() -> Resume {
+        Resume {
+            decided_us: vec![0, S],
+            feedback: Vec::new(),
+        }
+    }
+
+    /// A seat begun at `began` s, its page heard every second since.
+    fn teaching(run: &str, began: u64) -> Seat {
+        let mut seat = Seat::new(person(run), players(), 0);
+        seat.begin(began * S).expect("begun");
+        seat
+    }
+
+    fn tick(seat: &mut Seat, at: u64, heard: &Heard) {
+        seat.handle_timeout(at, &WATCH, heard, &HashMap::new(), || {
+            panic!("nothing to carry on")
+        });
+    }
+
+    fn sent(seat: &mut Seat) -> Vec<ControlMsg> {
+        std::iter::from_fn(|| seat.poll_transmit()).collect()
+    }
+
+    fn events(seat: &mut Seat) -> Vec<SeatEvent> {
+        std::iter::from_fn(|| seat.poll_event()).collect()
+    }
+
+    fn attempt_of(msg: &ControlMsg) -> (u64, u32) {
         match &msg.control {
-            Control::Start { assignment, .. } => assignment.attempt,
-            Control::Abort { attempt, .. } => *attempt,
+            Control::Start { assignment, .. } => (msg.seq, assignment.attempt),
+            Control::Abort { attempt, .. } => (msg.seq, *attempt),
             other => panic!("{other:?}"),
         }
     }
 
     #[test]
     fn a_run_starts_once_when_its_participant_begins_and_times_from_then() {
-        let mut seat = Seat::new(person("s.undo.p000"), players());
-        assert_eq!(seat.teaching_for(5), None);
-        let msg = seat
-            .begin(1_000_000)
-            .expect("the first press starts the run");
+        let mut seat = Seat::new(person("s.undo.p000"), players(), 0);
+        let msg = seat.begin(S).expect("the first press starts the run");
         let Control::Start { assignment, spec } = &msg.control else {
             panic!("{msg:?}")
         };
@@ -481,82 +614,311 @@ mod tests {
             ("env.a", "s.undo.p000")
         );
         assert_eq!(seat.stage, Stage::Teaching);
-        assert_eq!(seat.begin(2_000_000), None, "a second press starts nothing");
-        assert_eq!(seat.teaching_for(61_000_000), Some(Duration::from_secs(60)));
+        assert_eq!(seat.begin(2 * S), None, "a second press starts nothing");
+        // Due next: the page's silence at 61 s (begun at 1 s), then the time limit at 601 s.
+        assert_eq!(seat.poll_timeout(&WATCH), Some(61 * S));
+        seat.handle_heartbeat(590 * S);
+        assert_eq!(seat.poll_timeout(&WATCH), Some(601 * S));
     }
 
     #[test]
-    fn a_dead_player_of_a_seats_run_aborts_its_attempt_and_others_change_nothing() {
-        let mut seat = Seat::new(person("s.undo.p001"), players());
-        // Not begun: nothing plays.
-        assert_eq!(seat.lost(Service::Learner, "learner.a", false, false), None);
-        seat.begin(0);
-        // Another instance, or a service that does not play it.
-        assert_eq!(seat.lost(Service::Learner, "learner.b", false, false), None);
-        assert_eq!(seat.lost(Service::Teacher, "teacher.a", false, false), None);
-        let lost = seat
-            .lost(Service::Learner, "learner.a", false, false)
-            .expect("its learner");
-        assert!(lost.reconnecting);
-        assert_eq!(lost.reason, "its learner (learner.a) stopped");
-        assert_eq!(attempt_of(&lost.abort), 1);
-        // Played to its end: only the recorder matters (the record may not be committed).
-        assert_eq!(seat.lost(Service::Learner, "learner.a", true, false), None);
-        let late = seat
-            .lost(Service::Recorder, "recorder.a", true, false)
-            .expect("its recorder after the end");
+    fn a_participant_whose_page_falls_silent_has_left_and_their_attempt_is_stopped() {
+        let mut seat = teaching("s.undo.p001", 0);
+        seat.handle_heartbeat(10 * S);
+        tick(&mut seat, 69 * S, &PLAYING);
+        assert!(sent(&mut seat).is_empty() && events(&mut seat).is_empty());
+        tick(&mut seat, 70 * S, &PLAYING);
+        let stop = sent(&mut seat);
+        assert_eq!(
+            stop.iter().map(attempt_of).collect::<Vec<_>>(),
+            [(ABANDON_SEQ, 1)]
+        );
+        assert!(matches!(
+            stop[0].control,
+            Control::Abort {
+                abandoned: true,
+                ..
+            }
+        ));
+        assert_eq!(
+            events(&mut seat),
+            [SeatEvent::Abandoned {
+                reason: "the participant's page sent no heartbeat for 60 s (at step 41)".into()
+            }]
+        );
+        assert_eq!(seat.stage, Stage::Done);
+        assert_eq!(seat.poll_timeout(&WATCH), None, "nothing more is due");
+        tick(&mut seat, 900 * S, &PLAYING);
+        assert!(sent(&mut seat).is_empty() && events(&mut seat).is_empty());
+
+        // Gone on the questionnaire: nothing plays to stop.
+        let mut after = teaching("s.undo.p002", 0);
+        after.handle_finished();
+        let over = Heard {
+            finished: true,
+            ..PLAYING
+        };
+        tick(&mut after, 60 * S, &over);
+        assert!(sent(&mut after).is_empty());
+        assert!(matches!(
+            events(&mut after)[..],
+            [SeatEvent::Abandoned { .. }]
+        ));
+        // Still reading the instructions: left, and no run to stop.
+        let mut reading = Seat::new(person("s.undo.p003"), players(), 5 * S);
+        tick(&mut reading, 65 * S, &Heard::default());
+        assert!(sent(&mut reading).is_empty());
+        assert_eq!(reading.stage, Stage::Done);
+        // A remote teacher's page is never abandoned.
+        let remote = Watch {
+            abandon_after: None,
+            time_limit: None,
+        };
+        let mut seat = teaching("s.undo.p004", 0);
+        seat.handle_timeout(99_999 * S, &remote, &PLAYING, &HashMap::new(), || None);
+        assert!(events(&mut seat).is_empty());
+        assert_eq!(seat.poll_timeout(&remote), None);
+    }
+
+    #[test]
+    fn the_time_limit_ends_training_once_and_only_in_training() {
+        let mut seat = teaching("s.undo.p005", 5);
+        seat.handle_heartbeat(604 * S);
+        tick(&mut seat, 604 * S, &PLAYING);
+        assert!(events(&mut seat).is_empty());
+        tick(&mut seat, 605 * S, &PLAYING);
+        assert_eq!(events(&mut seat), [SeatEvent::TimeUp { step: 41 }]);
+        assert!(seat.time_up() && sent(&mut seat).is_empty());
+        tick(&mut seat, 606 * S, &PLAYING);
+        assert!(events(&mut seat).is_empty(), "ended twice");
+        // In the test phase training is over already.
+        let mut testing = teaching("s.undo.p006", 0);
+        testing.handle_heartbeat(700 * S);
+        let test = Heard {
+            training: false,
+            ..PLAYING
+        };
+        tick(&mut testing, 700 * S, &test);
+        assert!(events(&mut testing).is_empty(), "ended in the test");
+        assert_eq!(
+            testing.poll_timeout(&WATCH),
+            Some(760 * S),
+            "a limit passed is not due again: only the heartbeat's silence is"
+        );
+        // Gone at the limit: left, first.
+        let mut gone = teaching("s.undo.p007", 0);
+        gone.handle_heartbeat(540 * S);
+        tick(&mut gone, 600 * S, &PLAYING);
+        assert!(matches!(
+            events(&mut gone)[..],
+            [SeatEvent::Abandoned { .. }]
+        ));
+    }
+
+    #[test]
+    fn a_dead_player_aborts_its_attempt_and_a_fresh_one_carries_the_session_on() {
+        let mut seat = teaching("s.undo.p010", 0);
+        // Another instance, or a service that does not play it: nothing.
+        seat.handle_lost(10 * S, Service::Learner, "learner.b", &PLAYING);
+        seat.handle_lost(10 * S, Service::Teacher, "teacher.a", &PLAYING);
+        assert!(sent(&mut seat).is_empty() && events(&mut seat).is_empty());
+        seat.handle_lost(10 * S, Service::Learner, "learner.a", &PLAYING);
+        assert_eq!(
+            sent(&mut seat).iter().map(attempt_of).collect::<Vec<_>>(),
+            [(LOST_SEQ, 1)]
+        );
+        assert_eq!(
+            events(&mut seat),
+            [SeatEvent::Lost {
+                reason: "its learner (learner.a) stopped".into(),
+                reconnecting: true
+            }]
+        );
+        assert_eq!(
+            seat.poll_timeout(&WATCH),
+            Some(30 * S),
+            "the wait for a fresh learner"
+        );
+        let back = Heard {
+            reconnecting: true,
+            ..PLAYING
+        };
+        seat.handle_heartbeat(11 * S);
+        // Only the dead one is live: waiting, and what the learner took is not asked for.
+        let asked = Cell::new(0);
+        let ask = || {
+            asked.set(asked.get() + 1);
+            Some(taken())
+        };
+        seat.handle_timeout(
+            11 * S,
+            &WATCH,
+            &back,
+            &live(&[(Service::Learner, "learner.a")]),
+            ask,
+        );
+        assert_eq!(asked.get(), 0);
+        assert!(sent(&mut seat).is_empty());
+        // A fresh one: the next attempt on it, replaying what the first one's learner took.
+        let ask = || {
+            asked.set(asked.get() + 1);
+            Some(taken())
+        };
+        let fresh = live(&[
+            (Service::Learner, "learner.a"),
+            (Service::Learner, "learner.b"),
+        ]);
+        seat.handle_timeout(12 * S, &WATCH, &back, &fresh, ask);
+        assert_eq!(asked.get(), 1);
+        let start = sent(&mut seat);
+        let Control::Start { assignment, .. } = &start[0].control else {
+            panic!("{start:?}")
+        };
+        assert_eq!(
+            (
+                start[0].seq,
+                assignment.attempt,
+                assignment.learner.as_str()
+            ),
+            (CARRY_ON_SEQ, 2, "learner.b")
+        );
+        assert_eq!(assignment.resume.as_deref(), Some(&taken()));
+        assert_eq!(
+            events(&mut seat),
+            [SeatEvent::CarriedOn {
+                service: Service::Learner,
+                instance: "learner.b".into(),
+                attempt: 2
+            }]
+        );
+        assert_eq!(
+            seat.poll_timeout(&WATCH),
+            Some(32 * S),
+            "the wait for it to come back"
+        );
+        // Back where the person is: nothing more is due for it.
+        seat.handle_heartbeat(13 * S);
+        tick(&mut seat, 13 * S, &PLAYING);
+        assert!(sent(&mut seat).is_empty() && events(&mut seat).is_empty());
+        assert_eq!(
+            seat.poll_timeout(&WATCH),
+            Some(73 * S),
+            "only the heartbeat's"
+        );
+        assert_eq!((seat.stage, seat.attempt), (Stage::Teaching, 2));
+    }
+
+    #[test]
+    fn a_session_not_carried_on_in_time_is_stopped_with_why() {
+        let back = Heard {
+            reconnecting: true,
+            ..PLAYING
+        };
+        let keep_alive = |seat: &mut Seat, at: u64| seat.handle_heartbeat(at);
+        // No fresh instance within the wait.
+        let mut seat = teaching("s.undo.p011", 0);
+        seat.handle_lost(10 * S, Service::Environment, "env.a", &PLAYING);
+        sent(&mut seat);
+        events(&mut seat);
+        keep_alive(&mut seat, 29 * S);
+        seat.handle_timeout(29 * S, &WATCH, &back, &HashMap::new(), || Some(taken()));
+        assert!(events(&mut seat).is_empty());
+        seat.handle_timeout(30 * S, &WATCH, &back, &HashMap::new(), || Some(taken()));
+        assert_eq!(
+            events(&mut seat),
+            [SeatEvent::Stopped {
+                reason: "its environment (env.a) stopped, and no fresh environment came".into()
+            }]
+        );
+        assert_eq!(seat.stage, Stage::After, "on to the questionnaire");
         assert!(
-            !late.reconnecting,
-            "nothing plays any more: the page does not reconnect"
+            sent(&mut seat).is_empty(),
+            "the attempt was aborted already"
         );
-        // Ended already (a fault, the participant left): nothing more.
+        // A fresh one, but not every decision heard: it cannot be rebuilt.
+        let mut seat = teaching("s.undo.p012", 0);
+        seat.handle_lost(10 * S, Service::Learner, "learner.a", &PLAYING);
+        events(&mut seat);
+        let fresh = live(&[(Service::Learner, "learner.b")]);
+        seat.handle_timeout(11 * S, &WATCH, &back, &fresh, || None);
         assert_eq!(
-            seat.lost(Service::Recorder, "recorder.a", false, true),
-            None
+            events(&mut seat),
+            [SeatEvent::Stopped {
+                reason: "its learner (learner.a) stopped, and not every decision of the session was heard".into()
+            }]
         );
+        // Carried on, and never back where the person is: its attempt ended too.
+        let mut seat = teaching("s.undo.p013", 0);
+        seat.handle_lost(10 * S, Service::Learner, "learner.a", &PLAYING);
+        seat.handle_timeout(11 * S, &WATCH, &back, &fresh, || Some(taken()));
+        sent(&mut seat);
+        events(&mut seat);
+        keep_alive(&mut seat, 31 * S);
+        seat.handle_timeout(31 * S, &WATCH, &back, &fresh, || Some(taken()));
+        let end = sent(&mut seat);
+        assert_eq!(
+            end.iter().map(attempt_of).collect::<Vec<_>>(),
+            [(NOT_BACK_SEQ, 2)]
+        );
+        let [SeatEvent::Stopped { reason }] = &events(&mut seat)[..] else {
+            panic!()
+        };
+        assert!(reason.ends_with("the session rebuilt on a fresh learner did not come back"));
+        // A participant who left meanwhile is not carried on.
+        let mut seat = teaching("s.undo.p014", 0);
+        seat.handle_lost(10 * S, Service::Learner, "learner.a", &PLAYING);
+        sent(&mut seat);
+        events(&mut seat);
+        seat.handle_timeout(61 * S, &WATCH, &back, &fresh, || Some(taken()));
+        assert!(matches!(
+            events(&mut seat)[..],
+            [SeatEvent::Abandoned { .. }]
+        ));
+        assert_eq!(seat.attempt, 1);
     }
 
     #[test]
-    fn a_session_is_carried_on_by_a_fresh_instance_as_the_next_attempt_or_said_why_not() {
-        let mut seat = Seat::new(person("s.undo.p002"), players());
-        seat.begin(0);
-        let taken = Resume {
-            decided_us: vec![0, 1_000_000],
-            feedback: Vec::new(),
+    fn a_recorder_gone_after_the_session_ended_is_replaced_and_nothing_else_matters_then() {
+        let mut seat = teaching("s.undo.p015", 0);
+        seat.handle_finished();
+        let over = Heard {
+            finished: true,
+            ..PLAYING
         };
-        let why = seat
-            .carry_on(
-                Service::Learner,
-                None,
-                Some(taken.clone()),
-                "its learner stopped",
-            )
-            .unwrap_err();
-        assert_eq!(why, "its learner stopped, and no fresh learner came");
-        assert_eq!(seat.attempt, 1, "nothing carried on");
-        let msg = seat
-            .carry_on(
-                Service::Learner,
-                Some("learner.b".into()),
-                Some(taken.clone()),
-                "its learner stopped",
-            )
-            .unwrap();
-        let Control::Start { assignment, .. } = &msg.control else {
-            panic!("{msg:?}")
-        };
+        // Played to its end: the learner and environment are not needed any more.
+        seat.handle_lost(10 * S, Service::Learner, "learner.a", &over);
+        assert!(sent(&mut seat).is_empty() && events(&mut seat).is_empty());
+        // Its recorder may not have committed the last rows: replaced, the page not reconnecting.
+        seat.handle_lost(10 * S, Service::Recorder, "recorder.a", &over);
         assert_eq!(
-            (assignment.attempt, assignment.learner.as_str()),
-            (2, "learner.b")
+            sent(&mut seat).iter().map(attempt_of).collect::<Vec<_>>(),
+            [(LOST_SEQ, 1)]
         );
-        assert_eq!(assignment.resume.as_deref(), Some(&taken));
-        assert_eq!(seat.assignment[&Service::Learner], "learner.b");
-        // A second death is carried on as the third attempt; one that does not come back ends it.
-        seat.carry_on(Service::Environment, Some("env.b".into()), Some(taken), "x")
-            .unwrap();
-        let (end, why) = seat.not_back(Service::Environment, "its environment stopped");
-        assert_eq!(attempt_of(&end), 3);
-        assert!(why.ends_with("the session rebuilt on a fresh environment did not come back"));
+        assert!(matches!(
+            events(&mut seat)[..],
+            [SeatEvent::Lost {
+                reconnecting: false,
+                ..
+            }]
+        ));
+        seat.handle_heartbeat(11 * S);
+        let fresh = live(&[(Service::Recorder, "recorder.b")]);
+        seat.handle_timeout(11 * S, &WATCH, &over, &fresh, || Some(taken()));
+        let start = sent(&mut seat);
+        assert_eq!(
+            start.iter().map(attempt_of).collect::<Vec<_>>(),
+            [(CARRY_ON_SEQ, 2)]
+        );
+        assert_eq!(seat.recorder(), "recorder.b");
+        assert_eq!(seat.stage, Stage::After);
+        // Ended already (a fault, the participant left): nothing more.
+        let stopped = Heard {
+            stopped: true,
+            ..PLAYING
+        };
+        let mut seat = teaching("s.undo.p016", 0);
+        seat.handle_lost(10 * S, Service::Recorder, "recorder.a", &stopped);
+        assert!(sent(&mut seat).is_empty() && events(&mut seat).is_empty());
     }
 
     #[test]
@@ -588,7 +950,10 @@ mod tests {
         let (msg, why) = r.aborted.expect("aborted");
         assert_eq!(
             (attempt_of(&msg), why.as_str()),
-            (2, "its learner stopped while the study was closed")
+            (
+                (RESTORE_SEQ, 2),
+                "its learner stopped while the study was closed"
+            )
         );
         // Playing, every player live: teaching again, timed from now.
         let all = |s: Service| players().get(&s).cloned().into_iter().collect();
