@@ -1,7 +1,8 @@
 //! The architecture's invariants that can be checked by reading the tree (ARCHITECTURE.md,
 //! "Invariants"): which crate may depend on what, where clap and axum live, that no core reads a
 //! clock, that key expressions are only built in `schemas::keys`, messages decoded only through
-//! the bus, and SQL written only in the store and the analysis. A package of its own with no
+//! the bus, SQL written only in the store and the analysis, and no procedural macro of sqlx's
+//! (which builds sqlx a second time). A package of its own with no
 //! dependencies: `cargo test -p tutelage-layout` checks all of it in seconds.
 #![cfg(test)]
 
@@ -282,5 +283,39 @@ fn plugins_do_not_import_their_registry() {
             !code.contains("crate::registry"),
             "{rel} imports its crate's registry"
         );
+    }
+}
+
+/// No procedural macro of sqlx's (`migrate!`, `query!`, `derive(FromRow)`): building one builds
+/// sqlx, tokio and SQLite's C a second time, for the compiler, a fifth of a clean build. The
+/// store embeds the migrations with its build script and reads named rows with its `row!`.
+#[test]
+fn sqlx_is_built_once_without_its_macros() {
+    let manifest = std::fs::read_to_string(root().join("Cargo.toml")).unwrap();
+    let sqlx = manifest
+        .lines()
+        .find(|l| l.starts_with("sqlx = "))
+        .expect("sqlx pinned in the workspace");
+    for feature in ["\"macros\"", "\"derive\""] {
+        assert!(!sqlx.contains(feature), "sqlx with {feature}: {sqlx}");
+    }
+    for (f, code) in product_code() {
+        // Code, not the comments that say why it is not used.
+        let code: Vec<&str> = code
+            .lines()
+            .filter(|l| !l.trim_start().starts_with("//"))
+            .collect();
+        for m in [
+            "sqlx::migrate!",
+            "sqlx::query!",
+            "sqlx::query_as!",
+            "sqlx::FromRow)",
+        ] {
+            assert!(
+                !code.iter().any(|l| l.contains(m)),
+                "{} uses {m}",
+                f.display()
+            );
+        }
     }
 }

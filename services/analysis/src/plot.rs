@@ -509,14 +509,36 @@ fn write_figure(dir: &Path, name: &str, f: &impl Figure) -> Result<Vec<PathBuf>,
     }
     let path = dir.join(format!("{name}.svg"));
     std::fs::write(&path, svg).map_err(|e| PlotError::Io(path.clone(), e))?;
-    let png = dir.join(format!("{name}.png"));
+    let (pw, ph) = size(PNG_SCALE);
+    let mut rgb = vec![0u8; pw as usize * ph as usize * 3];
     {
-        let root = BitMapBackend::new(&png, size(PNG_SCALE)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut rgb, (pw, ph)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| drawn(err(e)))?;
         f.draw(&root, PNG_SCALE).map_err(drawn)?;
         root.present().map_err(|e| drawn(err(e)))?;
     }
+    let png = dir.join(format!("{name}.png"));
+    let encoded = png_of(pw, ph, &rgb).map_err(|e| drawn(e.to_string()))?;
+    std::fs::write(&png, encoded).map_err(|e| PlotError::Io(png.clone(), e))?;
     Ok(vec![path, png])
+}
+
+/// An RGB drawing as a PNG that says its resolution (`PX_PER_IN × PNG_SCALE` dots an inch),
+/// so that a journal's page takes it at the figure's size. The `png` crate directly: plotters'
+/// own encoder brings the `image` crate (JPEG, BMP and more) for this one call.
+fn png_of(w: u32, h: u32, rgb: &[u8]) -> Result<Vec<u8>, png::EncodingError> {
+    let mut out = Vec::new();
+    let mut e = png::Encoder::new(&mut out, w, h);
+    e.set_color(png::ColorType::Rgb);
+    e.set_depth(png::BitDepth::Eight);
+    let per_metre = (PX_PER_IN * PNG_SCALE / 0.0254).round() as u32;
+    e.set_pixel_dims(Some(png::PixelDimensions {
+        xppu: per_metre,
+        yppu: per_metre,
+        unit: png::Unit::Meter,
+    }));
+    e.write_header()?.write_image_data(rgb)?;
+    Ok(out)
 }
 
 /// Writes the three figures of `experiment` into `dir`, each as SVG and PNG.

@@ -54,7 +54,8 @@ pub trait Agent: Send {
     /// received for it. Only a plugin that can fail ([`LearnerError::Failed`]) returns an error.
     fn learn(&mut self, obs: &Observation, feedback: &[Inbound]) -> Result<Learned, LearnerError>;
     /// Chooses the next command of a running session, given the teacher's latest guidance.
-    /// Ending training is the shell's (the teacher said so); the agent acts or asks.
+    /// Ending training is the shell's (the teacher said so), and so is refusing an observation
+    /// with no action on offer ([`LearnerError::NoAction`]); the agent acts or asks.
     fn choose(
         &mut self,
         obs: &Observation,
@@ -188,6 +189,9 @@ impl<A: Agent + ?Sized> Learner<A> {
         let end = feedback.iter().any(|f| f.feedback.end_training);
         let command = if end && obs.phase == Phase::Training {
             Command::EndTraining
+        } else if obs.actions.is_empty() {
+            // Checked here, once, for every learner: a learner chooses among actions on offer.
+            return Err(LearnerError::NoAction(obs.step));
         } else {
             let guidance = feedback.iter().rev().find_map(|f| f.feedback.guidance);
             self.agent.choose(obs, guidance, now_us)?

@@ -144,7 +144,7 @@ impl Agent for CoachLearner {
         now_us: u64,
     ) -> Result<Command, LearnerError> {
         let s = obs.state;
-        let (among, chosen_by) = candidates(obs, guidance)?;
+        let (among, chosen_by) = candidates(obs, guidance);
         let action = if obs.phase == Phase::Test {
             let th = &self.theta;
             argmax(

@@ -10,7 +10,7 @@
 //! the one interpretation each has, its own: its strategy has the learner's name, and the
 //! Q-learner's strategies are refused (they share no value function).
 
-use crate::agent::{Inbound, LearnerError};
+use crate::agent::Inbound;
 use rand::Rng;
 use std::collections::VecDeque;
 use tutelage_schemas::spec::{ParamError, PluginSpec};
@@ -58,17 +58,15 @@ impl Recent {
 }
 
 /// The candidates for the next action and what chose it: in the test, all of them (greedy);
-/// in training, those on the object pointed at, if any (guidance), else all (the policy).
+/// in training, those on the object pointed at, if any (guidance), else all (the policy). The
+/// shell never asks a learner to choose among none.
 pub(crate) fn candidates(
     obs: &Observation,
     guidance: Option<ObjectId>,
-) -> Result<(Vec<ActionId>, ChosenBy), LearnerError> {
-    if obs.actions.is_empty() {
-        return Err(LearnerError::NoAction(obs.step));
-    }
+) -> (Vec<ActionId>, ChosenBy) {
     let all = || obs.actions.iter().map(|a| a.id).collect();
     if obs.phase == Phase::Test {
-        return Ok((all(), ChosenBy::Greedy));
+        return (all(), ChosenBy::Greedy);
     }
     if let Some(o) = guidance {
         let on: Vec<ActionId> = obs
@@ -78,10 +76,10 @@ pub(crate) fn candidates(
             .map(|a| a.id)
             .collect();
         if !on.is_empty() {
-            return Ok((on, ChosenBy::Guidance));
+            return (on, ChosenBy::Guidance);
         }
     }
-    Ok((all(), ChosenBy::Policy))
+    (all(), ChosenBy::Policy)
 }
 
 /// The action of highest `value` among `among`, ties broken at random.

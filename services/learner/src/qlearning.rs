@@ -123,9 +123,6 @@ impl Agent for QLearner {
         guidance: Option<ObjectId>,
         now_us: u64,
     ) -> Result<Command, LearnerError> {
-        if obs.actions.is_empty() {
-            return Err(LearnerError::NoAction(obs.step));
-        }
         let ids = &mut self.ids;
         ids.clear();
         let choice = if obs.phase == Phase::Test {

@@ -195,7 +195,7 @@ impl Agent for SablLearner {
         now_us: u64,
     ) -> Result<Command, LearnerError> {
         let s = obs.state;
-        let (among, chosen_by) = candidates(obs, guidance)?;
+        let (among, chosen_by) = candidates(obs, guidance);
         let post = self.posterior(s, &among);
         let action = argmax(
             &among,

@@ -144,7 +144,7 @@ impl Agent for Tamer {
         guidance: Option<ObjectId>,
         now_us: u64,
     ) -> Result<Command, LearnerError> {
-        let (among, chosen_by) = candidates(obs, guidance)?;
+        let (among, chosen_by) = candidates(obs, guidance);
         let h = &self.h;
         let s = obs.state;
         let action = argmax(

@@ -235,9 +235,6 @@ impl Agent for PyLearner {
         guidance: Option<ObjectId>,
         now_us: u64,
     ) -> Result<Command, LearnerError> {
-        if obs.actions.is_empty() {
-            return Err(LearnerError::NoAction(obs.step));
-        }
         let pointed: Vec<ActionId> = match guidance {
             Some(o) if obs.phase == Phase::Training => obs
                 .actions

@@ -296,13 +296,12 @@ impl RecorderCore {
     }
 
     pub fn observation(&mut self, o: &Observation, now_us: u64) -> Vec<Row> {
-        let Some(live) = self.live.get_mut(&o.run) else {
-            return Vec::new();
+        let live = match Self::take_in(&mut self.live, &o.run, Topic::Obs, o.seq, now_us, |r| {
+            r.observation(o)
+        }) {
+            Ok(live) => live,
+            Err(rows) => return rows,
         };
-        let seen = live.record.observation(o);
-        if let Some(refused) = Self::not_new(live, seen, &o.run, Topic::Obs, o.seq, now_us) {
-            return refused;
-        }
         if live.record.finished.is_some() && live.finished_seen_us.is_none() {
             live.finished_seen_us = Some(now_us);
         }
@@ -310,13 +309,12 @@ impl RecorderCore {
     }
 
     pub fn decision(&mut self, d: &Decision) -> Vec<Row> {
-        let Some(live) = self.live.get_mut(&d.run) else {
-            return Vec::new();
+        let live = match Self::take_in(&mut self.live, &d.run, Topic::Decision, d.seq, 0, |r| {
+            r.decision(d)
+        }) {
+            Ok(live) => live,
+            Err(rows) => return rows,
         };
-        let seen = live.record.decision(d);
-        if let Some(refused) = Self::not_new(live, seen, &d.run, Topic::Decision, d.seq, 0) {
-            return refused;
-        }
         let mut rows: Vec<Row> = d
             .credits
             .iter()
@@ -331,13 +329,17 @@ impl RecorderCore {
     }
 
     pub fn feedback(&mut self, f: &Feedback, now_us: u64) -> Vec<Row> {
-        let Some(live) = self.live.get_mut(&f.run) else {
-            return Vec::new();
+        let live = match Self::take_in(
+            &mut self.live,
+            &f.run,
+            Topic::Feedback,
+            f.seq,
+            now_us,
+            |r| r.feedback(f),
+        ) {
+            Ok(live) => live,
+            Err(rows) => return rows,
         };
-        let seen = live.record.feedback(f);
-        if let Some(refused) = Self::not_new(live, seen, &f.run, Topic::Feedback, f.seq, now_us) {
-            return refused;
-        }
         let row = live.record.feedback.last().expect("just pushed").clone();
         vec![Row::Feedback {
             run: f.run.clone(),
@@ -347,18 +349,37 @@ impl RecorderCore {
     }
 
     pub fn strategy_changed(&mut self, s: &StrategyChanged, now_us: u64) -> Vec<Row> {
-        let Some(live) = self.live.get_mut(&s.run) else {
-            return Vec::new();
-        };
-        let seen = live.record.strategy_changed(s);
-        if let Some(refused) = Self::not_new(live, seen, &s.run, Topic::Event, s.seq, now_us) {
-            return refused;
+        if let Err(rows) = Self::take_in(&mut self.live, &s.run, Topic::Event, s.seq, now_us, |r| {
+            r.strategy_changed(s)
+        }) {
+            return rows;
         }
         vec![Row::StrategyChange {
             run: s.run.clone(),
             change: s.clone(),
             received_us: now_us,
         }]
+    }
+
+    /// A message of `run` taken into its record (`take`): the run's live state when the message
+    /// is new; else what it yields — nothing for a run not recorded here, [`Self::not_new`]'s
+    /// rows for one the record did not take.
+    fn take_in<'a>(
+        live: &'a mut HashMap<RunId, Live>,
+        run: &RunId,
+        topic: Topic,
+        seq: u64,
+        now_us: u64,
+        take: impl FnOnce(&mut RunRecord) -> Seen,
+    ) -> Result<&'a mut Live, Vec<Row>> {
+        let Some(live) = live.get_mut(run) else {
+            return Err(Vec::new());
+        };
+        let seen = take(&mut live.record);
+        match Self::not_new(live, seen, run, topic, seq, now_us) {
+            Some(rows) => Err(rows),
+            None => Ok(live),
+        }
     }
 
     /// The rows for a message the record did not take: none for a duplicate (counted), a

@@ -7,7 +7,7 @@
 //! `Start` (they all receive it independently): such early words are kept until the run
 //! starts here.
 
-use super::{ControlEvent, Runs};
+use super::{ControlEvent, Plays, Runs};
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use tracing::{error, info, info_span, warn, Instrument};
@@ -31,6 +31,21 @@ struct State {
     runs: Runs,
 }
 
+impl super::Plays for State {
+    fn runs_mut(&mut self) -> &mut Runs {
+        &mut self.runs
+    }
+
+    fn playing(&self) -> Vec<(RunId, u32)> {
+        self.runs.playing(&self.live)
+    }
+
+    fn forget(&mut self, run: &RunId) {
+        self.live.remove(run);
+        self.early.remove(run);
+    }
+}
+
 /// Serves until `shutdown` completes; then what was received is handled and logged, and the
 /// logs are flushed to the recorder.
 pub async fn run(
@@ -50,34 +65,21 @@ pub async fn run(
                 }
             })
             .await?;
-        let _token = bus.announce(Service::Environment).await?;
-        let mut ends = bus.ends();
-        let looking = super::look_for_missed_ends(&bus, state.clone(), |st: &State| {
-            st.live
-                .keys()
-                .filter_map(|r| st.runs.attempt(r).map(|a| (r.clone(), a)))
-                .collect()
-        });
-        info!("ready");
+        let mut player = super::Player::start(&bus, Service::Environment, state.clone()).await?;
         let stop = shutdown;
         tokio::pin!(stop);
         loop {
             tokio::select! {
                 _ = &mut stop => break,
-                Some((run, attempt)) = ends.recv() => {
-                    let mut st = state.lock().unwrap();
-                    if st.runs.abort(&run, attempt) {
-                        st.live.remove(&run);
-                        st.early.remove(&run);
-                    }
+                Some((run, attempt)) = player.ends.recv() => {
+                    super::ended(&mut *state.lock().unwrap(), &run, attempt);
                 }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
                     let (spec, attempt, assignment) = match st.runs.take_control(&bus, &raw, Service::Environment) {
                         ControlEvent::Begin(spec, a) => (spec, a.attempt, a),
                         ControlEvent::Abort(run) => {
-                            st.live.remove(&run);
-                            st.early.remove(&run);
+                            st.forget(&run);
                             continue;
                         }
                         ControlEvent::SetStrategy(..) | ControlEvent::Nothing => {
@@ -161,8 +163,7 @@ pub async fn run(
         // finishes before the lock is taken.
         drop(_d);
         let live = state.lock().unwrap().live.len();
-        looking.abort();
-        super::stop(&bus, live)
+        player.stop(&bus, live)
     }
     .instrument(span)
     .await

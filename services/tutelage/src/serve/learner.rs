@@ -7,8 +7,7 @@
 //! the session emits, and sleeps until the earliest deadline of its runs. Strategy changes
 //! (per run, or per condition) are queued in the session and take effect at the next decision.
 
-use super::{ControlEvent, Runs};
-use std::collections::HashMap;
+use super::ControlEvent;
 use std::sync::{Arc, Mutex};
 use tokio::sync::Notify;
 use tokio::time::{Duration, Instant};
@@ -26,11 +25,7 @@ struct Live {
 }
 
 /// What the callbacks and the task share.
-#[derive(Default)]
-struct State {
-    live: HashMap<RunId, Live>,
-    runs: Runs,
-}
+type State = super::Held<Live>;
 
 /// Serves until `shutdown` completes; then what was received is handled and logged, and the
 /// logs are flushed to the recorder.
@@ -59,15 +54,7 @@ pub async fn run(
                 .await?,
             );
         }
-        let _token = bus.announce(Service::Learner).await?;
-        let mut ends = bus.ends();
-        let looking = super::look_for_missed_ends(&bus, state.clone(), |st: &State| {
-            st.live
-                .keys()
-                .filter_map(|r| st.runs.attempt(r).map(|a| (r.clone(), a)))
-                .collect()
-        });
-        info!("ready");
+        let mut player = super::Player::start(&bus, Service::Learner, state.clone()).await?;
         let stop = shutdown;
         tokio::pin!(stop);
         loop {
@@ -83,11 +70,8 @@ pub async fn run(
                 _ = &mut stop => break,
                 _ = tokio::time::sleep_until(wake) => {}
                 _ = timers.notified() => {}
-                Some((run, attempt)) = ends.recv() => {
-                    let mut st = state.lock().unwrap();
-                    if st.runs.abort(&run, attempt) {
-                        st.live.remove(&run);
-                    }
+                Some((run, attempt)) = player.ends.recv() => {
+                    super::ended(&mut *state.lock().unwrap(), &run, attempt);
                 }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
@@ -156,8 +140,7 @@ pub async fn run(
         // finishes before the lock is taken.
         drop(steps);
         let live = state.lock().unwrap().live.len();
-        looking.abort();
-        super::stop(&bus, live)
+        player.stop(&bus, live)
     }
     .instrument(span)
     .await

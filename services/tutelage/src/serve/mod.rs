@@ -141,6 +141,14 @@ impl Runs {
         self.attempts.get(run).copied()
     }
 
+    /// The attempts this instance plays of the runs `live` holds: what
+    /// [`look_for_missed_ends`] asks the recorders after.
+    pub fn playing<V>(&self, live: &HashMap<RunId, V>) -> Vec<(RunId, u32)> {
+        live.keys()
+            .filter_map(|r| self.attempt(r).map(|a| (r.clone(), a)))
+            .collect()
+    }
+
     /// Who plays `run`, for a run this instance plays.
     pub fn assignment(&self, run: &RunId) -> Option<&Assignment> {
         self.assigned.get(run)
@@ -254,6 +262,89 @@ pub struct ReadyAgain(tokio::task::AbortHandle);
 impl ReadyAgain {
     pub fn stop(self) {
         self.0.abort();
+    }
+}
+
+/// The state a player service (environment, learner, teacher) shares between its callbacks
+/// and its task: the runs it plays, and how it forgets one.
+pub trait Plays: Send + 'static {
+    fn runs_mut(&mut self) -> &mut Runs;
+    /// The attempts it plays now (what [`look_for_missed_ends`] asks the recorders after).
+    fn playing(&self) -> Vec<(RunId, u32)>;
+    /// Drops what it holds of `run`.
+    fn forget(&mut self, run: &RunId);
+}
+
+/// The state of a player that holds nothing beside its runs (the learner, the teacher): each
+/// live run's part, and the runs it plays.
+pub struct Held<V> {
+    pub live: HashMap<RunId, V>,
+    pub runs: Runs,
+}
+
+impl<V> Default for Held<V> {
+    fn default() -> Self {
+        Held {
+            live: HashMap::new(),
+            runs: Runs::default(),
+        }
+    }
+}
+
+impl<V: Send + 'static> Plays for Held<V> {
+    fn runs_mut(&mut self) -> &mut Runs {
+        &mut self.runs
+    }
+
+    fn playing(&self) -> Vec<(RunId, u32)> {
+        self.runs.playing(&self.live)
+    }
+
+    fn forget(&mut self, run: &RunId) {
+        self.live.remove(run);
+    }
+}
+
+/// Attempt `attempt` of `run` ended (an abort, or an end the recorder said): forgotten, if it is
+/// the attempt played here.
+pub fn ended<S: Plays>(st: &mut S, run: &RunId, attempt: u32) {
+    if st.runs_mut().abort(run, attempt) {
+        st.forget(run);
+    }
+}
+
+/// A player service once its subscriptions are in place: live on the bus (its token), told
+/// of the ends of attempts (`ends`), and asking the recorders after ends it missed.
+pub struct Player {
+    token: zenoh::liveliness::LivelinessToken,
+    pub ends: tokio::sync::mpsc::UnboundedReceiver<(RunId, u32)>,
+    looking: tokio::task::AbortHandle,
+}
+
+impl Player {
+    pub async fn start<S: Plays>(
+        bus: &Bus,
+        service: Service,
+        state: std::sync::Arc<std::sync::Mutex<S>>,
+    ) -> Result<Player, BusError> {
+        let token = bus.announce(service).await?;
+        let ends = bus.ends();
+        let looking = look_for_missed_ends(bus, state, S::playing);
+        info!("ready");
+        Ok(Player {
+            token,
+            ends,
+            looking,
+        })
+    }
+
+    /// The end of the service's life, once its step callbacks are gone ([`stop`]); it is live
+    /// until its last logs are sent.
+    pub fn stop(self, bus: &Bus, live: usize) -> Result<(), BusError> {
+        self.looking.abort();
+        let stopped = stop(bus, live);
+        drop(self.token);
+        stopped
     }
 }
 

@@ -4,22 +4,17 @@
 //! [`super`]); the `Start` of a run is taken in the service's task. In lockstep each answer is
 //! published at once; in real time after the teacher model's delay, as a person's would arrive.
 
-use super::{ControlEvent, Runs};
-use std::collections::HashMap;
+use super::{ControlEvent, Plays};
 use std::sync::{Arc, Mutex};
-use tracing::{error, info, info_span, Instrument};
+use tracing::{error, info_span, Instrument};
 use tutelage_bus::{Bus, BusError, Raw};
 use tutelage_schemas::keys::{self, Topic};
 use tutelage_schemas::validate::Invalid;
-use tutelage_schemas::{Observation, Pacing, RunId, Service, SessionStatus};
+use tutelage_schemas::{Observation, Pacing, Service, SessionStatus};
 use tutelage_teacher::TeacherCore;
 
 /// What the callback and the task share.
-#[derive(Default)]
-struct State {
-    live: HashMap<RunId, (TeacherCore, Pacing)>,
-    runs: Runs,
-}
+type State = super::Held<(TeacherCore, Pacing)>;
 
 /// Serves until `shutdown` completes; then what was received is handled and logged, and the
 /// logs are flushed to the recorder.
@@ -43,32 +38,21 @@ pub async fn run(
                 }
             })
             .await?;
-        let _token = bus.announce(Service::Teacher).await?;
-        let mut ends = bus.ends();
-        let looking = super::look_for_missed_ends(&bus, state.clone(), |st: &State| {
-            st.live
-                .keys()
-                .filter_map(|r| st.runs.attempt(r).map(|a| (r.clone(), a)))
-                .collect()
-        });
-        info!("ready");
+        let mut player = super::Player::start(&bus, Service::Teacher, state.clone()).await?;
         let stop = shutdown;
         tokio::pin!(stop);
         loop {
             tokio::select! {
                 _ = &mut stop => break,
-                Some((run, attempt)) = ends.recv() => {
-                    let mut st = state.lock().unwrap();
-                    if st.runs.abort(&run, attempt) {
-                        st.live.remove(&run);
-                    }
+                Some((run, attempt)) = player.ends.recv() => {
+                    super::ended(&mut *state.lock().unwrap(), &run, attempt);
                 }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
                     let (spec, assignment) = match st.runs.take_control(&bus, &raw, Service::Teacher) {
                         ControlEvent::Begin(spec, assignment) => (spec, assignment),
                         ControlEvent::Abort(run) => {
-                            st.live.remove(&run);
+                            st.forget(&run);
                             continue;
                         }
                         ControlEvent::SetStrategy(..) | ControlEvent::Nothing => continue,
@@ -88,8 +72,7 @@ pub async fn run(
         // finishes before the lock is taken.
         drop(_o);
         let live = state.lock().unwrap().live.len();
-        looking.abort();
-        super::stop(&bus, live)
+        player.stop(&bus, live)
     }
     .instrument(span)
     .await
