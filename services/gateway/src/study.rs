@@ -346,10 +346,7 @@ impl Gateway {
                 self.bus
                     .put(&keys::run(&run_id, Topic::Control), &msg)
                     .map_err(|e| e.to_string())?;
-                v.ended = Some(format!(
-                    "Sophie's program stopped ({reason}), so this session cannot go on. Thank you: please continue."
-                ));
-                v.stopped_by_fault = true;
+                v.stop_for_fault(&reason);
             }
             v.seat = Some(seat);
             self.seat_view(&token_sha256, v);

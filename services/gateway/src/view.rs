@@ -144,6 +144,16 @@ impl RunView {
         }
     }
 
+    /// The session was ended by a fault (`reason`): the page says so, and the participant goes
+    /// on to the questionnaire and their code.
+    pub fn stop_for_fault(&mut self, reason: &str) {
+        self.ended = Some(format!(
+            "Sophie's program stopped ({reason}), so this session cannot go on. Thank you: please continue."
+        ));
+        self.stopped_by_fault = true;
+        self.reconnecting = false;
+    }
+
     /// The run as its seat is told it.
     pub fn heard(&self) -> tutelage_orchestrate::seats::Heard {
         let finished = self.ended.is_none() && self.is_over();

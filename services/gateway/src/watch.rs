@@ -159,11 +159,7 @@ fn shown(v: &mut RunView, event: SeatEvent) -> Option<Due> {
         }
         SeatEvent::Stopped { reason } => {
             tracing::error!(run = %run, "a participant's session stopped: {reason}");
-            v.ended = Some(format!(
-                "Sophie's program stopped ({reason}), so this session cannot go on. Thank you: please continue."
-            ));
-            v.stopped_by_fault = true;
-            v.reconnecting = false;
+            v.stop_for_fault(&reason);
             None
         }
     }
