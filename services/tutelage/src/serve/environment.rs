@@ -7,8 +7,8 @@
 //! `Start` (they all receive it independently): such early words are kept until the run
 //! starts here.
 
-use super::{ControlEvent, Plays, Runs};
-use std::collections::{HashMap, HashSet};
+use super::{Beside, ControlEvent, Held};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use tracing::{error, info, info_span, warn, Instrument};
 use tutelage_bus::{Bus, BusError, Raw};
@@ -21,28 +21,52 @@ use tutelage_schemas::{Decision, Ready, RunId, Service, SessionStatus};
 const MAX_EARLY: usize = 1024;
 
 /// What the callback and the task share.
+type State = Held<EnvironmentCore, Early>;
+
+/// Services ready for an attempt this instance has not seen start yet (a `Ready` normally
+/// precedes its `Start` by microseconds), at most [`MAX_EARLY`] runs, the oldest dropped.
 #[derive(Default)]
-struct State {
-    live: HashMap<RunId, EnvironmentCore>,
-    /// Services ready for an attempt this instance has not seen start yet (a `Ready` normally
-    /// precedes its `Start` by microseconds), at most [`MAX_EARLY`] runs, the oldest dropped.
-    early: HashMap<RunId, (u32, HashSet<(Service, String)>)>,
-    early_order: std::collections::VecDeque<RunId>,
-    runs: Runs,
+struct Early {
+    said: HashMap<RunId, (u32, HashSet<(Service, String)>)>,
+    order: VecDeque<RunId>,
 }
 
-impl super::Plays for State {
-    fn runs_mut(&mut self) -> &mut Runs {
-        &mut self.runs
+impl Early {
+    /// Keeps `r` until its attempt starts here.
+    fn note(&mut self, r: &Ready) {
+        if !self.said.contains_key(&r.run) {
+            // A flood of `Ready`s for runs nobody starts costs a bounded map.
+            if self.order.len() >= MAX_EARLY {
+                if let Some(old) = self.order.pop_front() {
+                    self.said.remove(&old);
+                }
+            }
+            self.order.push_back(r.run.clone());
+        }
+        let e = self
+            .said
+            .entry(r.run.clone())
+            .or_insert_with(|| (r.attempt, HashSet::new()));
+        if e.0 < r.attempt {
+            *e = (r.attempt, HashSet::new());
+        }
+        if e.0 == r.attempt {
+            e.1.insert((r.service, r.instance.clone()));
+        }
     }
 
-    fn playing(&self) -> Vec<(RunId, u32)> {
-        self.runs.playing(&self.live)
+    /// The services (and their instances) that said they were ready for `attempt` of `run`.
+    fn take(&mut self, run: &RunId, attempt: u32) -> HashSet<(Service, String)> {
+        match self.said.remove(run) {
+            Some((a, said)) if a == attempt => said,
+            _ => HashSet::new(),
+        }
     }
+}
 
+impl Beside for Early {
     fn forget(&mut self, run: &RunId) {
-        self.live.remove(run);
-        self.early.remove(run);
+        self.said.remove(run);
     }
 }
 
@@ -72,7 +96,7 @@ pub async fn run(
             tokio::select! {
                 _ = &mut stop => break,
                 Some((run, attempt)) = player.ends.recv() => {
-                    super::ended(&mut *state.lock().unwrap(), &run, attempt);
+                    state.lock().unwrap().ended(&run, attempt);
                 }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
@@ -90,9 +114,8 @@ pub async fn run(
                         Ok(mut core) => {
                             info!(run = %spec.run, "run started");
                             bus.follow(&spec.run, &[(Topic::Decision, &assignment.learner)])?;
-                            let early = st.early.remove(&spec.run).filter(|(a, _)| *a == attempt);
                             // Only the `Ready`s of the instances the assignment names.
-                            let said = early.map(|(_, s)| s).unwrap_or_default();
+                            let said = st.beside.take(&spec.run, attempt);
                             let mut failed = None;
                             for (s, _) in said.into_iter().filter(|(s, i)| assignment.instance_of(*s) == i) {
                                 match core.handle_ready(s) {
@@ -114,28 +137,13 @@ pub async fn run(
                 Some(raw) = ready.recv() => {
                     let Some(r) = bus.decode::<Ready>(&raw) else { continue };
                     let mut st = state.lock().unwrap();
-                    let State { live, early, early_order, runs } = &mut *st;
+                    let State { live, beside, runs } = &mut *st;
                     let playing = runs.attempt(&r.run);
                     let l = match live.get_mut(&r.run) {
                         Some(l) if playing == Some(r.attempt) => l,
                         // An attempt this instance has not seen start yet: kept until it does.
                         _ if !runs.is_other(&r.run) && playing.is_none_or(|a| a < r.attempt) => {
-                            if !early.contains_key(&r.run) {
-                                // A flood of `Ready`s for runs nobody starts costs a bounded map.
-                                if early_order.len() >= MAX_EARLY {
-                                    if let Some(old) = early_order.pop_front() {
-                                        early.remove(&old);
-                                    }
-                                }
-                                early_order.push_back(r.run.clone());
-                            }
-                            let e = early.entry(r.run.clone()).or_insert_with(|| (r.attempt, HashSet::new()));
-                            if e.0 < r.attempt {
-                                *e = (r.attempt, HashSet::new());
-                            }
-                            if e.0 == r.attempt {
-                                e.1.insert((r.service, r.instance.clone()));
-                            }
+                            beside.note(&r);
                             continue;
                         }
                         _ => continue,

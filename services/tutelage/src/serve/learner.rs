@@ -71,11 +71,11 @@ pub async fn run(
                 _ = tokio::time::sleep_until(wake) => {}
                 _ = timers.notified() => {}
                 Some((run, attempt)) = player.ends.recv() => {
-                    super::ended(&mut *state.lock().unwrap(), &run, attempt);
+                    state.lock().unwrap().ended(&run, attempt);
                 }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
-                    let State { live, runs } = &mut *st;
+                    let State { live, runs, .. } = &mut *st;
                     match runs.take_control(&bus, &raw, Service::Learner) {
                         ControlEvent::Begin(spec, assignment) => match LearnerSession::resume(&spec, assignment.resume.as_deref()) {
                             Ok(session) => {
@@ -194,7 +194,7 @@ fn on_step_message(bus: &Bus, st: &mut State, raw: &Raw, topic: Topic) -> Result
 
 /// Publishes what `run`'s session emitted; ends the run when its session is over.
 fn publish(bus: &Bus, st: &mut State, run: &RunId) -> Result<(), BusError> {
-    let State { live, runs } = st;
+    let State { live, runs, .. } = st;
     let Some(l) = live.get_mut(run) else {
         return Ok(());
     };

@@ -265,51 +265,52 @@ impl ReadyAgain {
     }
 }
 
-/// The state a player service (environment, learner, teacher) shares between its callbacks
-/// and its task: the runs it plays, and how it forgets one.
-pub trait Plays: Send + 'static {
-    fn runs_mut(&mut self) -> &mut Runs;
-    /// The attempts it plays now (what [`look_for_missed_ends`] asks the recorders after).
-    fn playing(&self) -> Vec<(RunId, u32)>;
-    /// Drops what it holds of `run`.
+/// What a player keeps of a run beside its live part, forgotten with it: the environment's
+/// `Ready`s heard before the run's `Start`; nothing for the learner and the teacher.
+pub trait Beside: Default + Send + 'static {
     fn forget(&mut self, run: &RunId);
 }
 
-/// The state of a player that holds nothing beside its runs (the learner, the teacher): each
-/// live run's part, and the runs it plays.
-pub struct Held<V> {
-    pub live: HashMap<RunId, V>,
-    pub runs: Runs,
+impl Beside for () {
+    fn forget(&mut self, _run: &RunId) {}
 }
 
-impl<V> Default for Held<V> {
+/// The state a player service (environment, learner, teacher) shares between its callbacks
+/// and its task: each live run's part, the runs it plays, and what it keeps beside them.
+pub struct Held<V, B = ()> {
+    pub live: HashMap<RunId, V>,
+    pub runs: Runs,
+    pub beside: B,
+}
+
+impl<V, B: Default> Default for Held<V, B> {
     fn default() -> Self {
         Held {
             live: HashMap::new(),
             runs: Runs::default(),
+            beside: B::default(),
         }
     }
 }
 
-impl<V: Send + 'static> Plays for Held<V> {
-    fn runs_mut(&mut self) -> &mut Runs {
-        &mut self.runs
-    }
-
-    fn playing(&self) -> Vec<(RunId, u32)> {
+impl<V: Send + 'static, B: Beside> Held<V, B> {
+    /// The attempts it plays now (what [`look_for_missed_ends`] asks the recorders after).
+    pub fn playing(&self) -> Vec<(RunId, u32)> {
         self.runs.playing(&self.live)
     }
 
-    fn forget(&mut self, run: &RunId) {
+    /// Drops what it holds of `run`.
+    pub fn forget(&mut self, run: &RunId) {
         self.live.remove(run);
+        self.beside.forget(run);
     }
-}
 
-/// Attempt `attempt` of `run` ended (an abort, or an end the recorder said): forgotten, if it is
-/// the attempt played here.
-pub fn ended<S: Plays>(st: &mut S, run: &RunId, attempt: u32) {
-    if st.runs_mut().abort(run, attempt) {
-        st.forget(run);
+    /// Attempt `attempt` of `run` ended (an abort, or an end the recorder said): forgotten, if
+    /// it is the attempt played here.
+    pub fn ended(&mut self, run: &RunId, attempt: u32) {
+        if self.runs.abort(run, attempt) {
+            self.forget(run);
+        }
     }
 }
 
@@ -322,14 +323,14 @@ pub struct Player {
 }
 
 impl Player {
-    pub async fn start<S: Plays>(
+    pub async fn start<V: Send + 'static, B: Beside>(
         bus: &Bus,
         service: Service,
-        state: std::sync::Arc<std::sync::Mutex<S>>,
+        state: std::sync::Arc<std::sync::Mutex<Held<V, B>>>,
     ) -> Result<Player, BusError> {
         let token = bus.announce(service).await?;
         let ends = bus.ends();
-        let looking = look_for_missed_ends(bus, state, S::playing);
+        let looking = look_for_missed_ends(bus, state, Held::playing);
         info!("ready");
         Ok(Player {
             token,

@@ -4,7 +4,7 @@
 //! [`super`]); the `Start` of a run is taken in the service's task. In lockstep each answer is
 //! published at once; in real time after the teacher model's delay, as a person's would arrive.
 
-use super::{ControlEvent, Plays};
+use super::ControlEvent;
 use std::sync::{Arc, Mutex};
 use tracing::{error, info_span, Instrument};
 use tutelage_bus::{Bus, BusError, Raw};
@@ -45,7 +45,7 @@ pub async fn run(
             tokio::select! {
                 _ = &mut stop => break,
                 Some((run, attempt)) = player.ends.recv() => {
-                    super::ended(&mut *state.lock().unwrap(), &run, attempt);
+                    state.lock().unwrap().ended(&run, attempt);
                 }
                 Some(raw) = control.recv() => {
                     let mut st = state.lock().unwrap();
