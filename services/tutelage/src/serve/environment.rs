@@ -79,7 +79,6 @@ pub async fn run(
     let span = info_span!("environment", instance = %bus.instance);
     async move {
         let state: Arc<Mutex<State>> = Arc::default();
-        let (_c, mut control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
         let (_r, mut ready) = bus.subscribe(&keys::all_runs(Topic::Ready)).await?;
         let (b, st) = (bus.clone(), state.clone());
         let _d = bus
@@ -95,20 +94,11 @@ pub async fn run(
         loop {
             tokio::select! {
                 _ = &mut stop => break,
-                Some((run, attempt)) = player.ends.recv() => {
-                    state.lock().unwrap().ended(&run, attempt);
-                }
-                Some(raw) = control.recv() => {
+                Some(raw) = player.control.recv() => {
                     let mut st = state.lock().unwrap();
-                    let (spec, attempt, assignment) = match st.runs.take_control(&bus, &raw, Service::Environment) {
+                    let (spec, attempt, assignment) = match st.take_control(&bus, &raw, Service::Environment) {
                         ControlEvent::Begin(spec, a) => (spec, a.attempt, a),
-                        ControlEvent::Abort(run) => {
-                            st.forget(&run);
-                            continue;
-                        }
-                        ControlEvent::SetStrategy(..) | ControlEvent::Nothing => {
-                            continue;
-                        }
+                        _ => continue,
                     };
                     match EnvironmentCore::new(&spec) {
                         Ok(mut core) => {

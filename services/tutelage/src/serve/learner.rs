@@ -38,7 +38,6 @@ pub async fn run(
         let state: Arc<Mutex<State>> = Arc::default();
         // Woken when a callback has set a real-time run's next decision time.
         let timers = Arc::new(Notify::new());
-        let (_c, mut control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
         let (_cc, mut condition_control) = bus.subscribe(&keys::all_condition_control()).await?;
         let mut steps = Vec::new();
         for topic in [Topic::Obs, Topic::Feedback, Topic::Person] {
@@ -70,13 +69,11 @@ pub async fn run(
                 _ = &mut stop => break,
                 _ = tokio::time::sleep_until(wake) => {}
                 _ = timers.notified() => {}
-                Some((run, attempt)) = player.ends.recv() => {
-                    state.lock().unwrap().ended(&run, attempt);
-                }
-                Some(raw) = control.recv() => {
+                Some(raw) = player.control.recv() => {
                     let mut st = state.lock().unwrap();
-                    let State { live, runs, .. } = &mut *st;
-                    match runs.take_control(&bus, &raw, Service::Learner) {
+                    let event = st.take_control(&bus, &raw, Service::Learner);
+                    let live = &mut st.live;
+                    match event {
                         ControlEvent::Begin(spec, assignment) => match LearnerSession::resume(&spec, assignment.resume.as_deref()) {
                             Ok(session) => {
                                 bus.follow(&spec.run, &[
@@ -93,9 +90,6 @@ pub async fn run(
                             }
                             Err(e) => bus.reject(&raw.key, &Invalid::Refused(e.to_string())),
                         },
-                        ControlEvent::Abort(run) => {
-                            live.remove(&run);
-                        }
                         ControlEvent::SetStrategy(run, strategy) => {
                             if let Some(l) = live.get_mut(&run) {
                                 match l.session.set_strategy(&strategy) {
@@ -104,7 +98,7 @@ pub async fn run(
                                 }
                             }
                         }
-                        ControlEvent::Nothing => {}
+                        ControlEvent::Abort(_) | ControlEvent::Nothing => {}
                     }
                 }
                 Some(raw) = condition_control.recv() => {

@@ -305,6 +305,16 @@ impl<V: Send + 'static, B: Beside> Held<V, B> {
         self.beside.forget(run);
     }
 
+    /// A message on a run's control key, as [`Runs::take_control`] takes it; the part of a run
+    /// whose attempt is aborted is forgotten here.
+    pub fn take_control(&mut self, bus: &Bus, raw: &Raw, service: Service) -> ControlEvent {
+        let event = self.runs.take_control(bus, raw, service);
+        if let ControlEvent::Abort(run) = &event {
+            self.forget(run);
+        }
+        event
+    }
+
     /// Attempt `attempt` of `run` ended (an abort, or an end the recorder said): forgotten, if
     /// it is the attempt played here.
     pub fn ended(&mut self, run: &RunId, attempt: u32) {
@@ -314,11 +324,14 @@ impl<V: Send + 'static, B: Beside> Held<V, B> {
     }
 }
 
-/// A player service once its subscriptions are in place: live on the bus (its token), told
-/// of the ends of attempts (`ends`), and asking the recorders after ends it missed.
+/// A player service once its step subscriptions are in place: the messages on every run's
+/// control key (`control`, for its task), live on the bus (its token), the ends of attempts
+/// applied to its state as they are told, and asking the recorders after ends it missed.
 pub struct Player {
+    _control: zenoh::pubsub::Subscriber<()>,
+    pub control: tokio::sync::mpsc::UnboundedReceiver<Raw>,
     token: zenoh::liveliness::LivelinessToken,
-    pub ends: tokio::sync::mpsc::UnboundedReceiver<(RunId, u32)>,
+    ending: tokio::task::AbortHandle,
     looking: tokio::task::AbortHandle,
 }
 
@@ -328,13 +341,24 @@ impl Player {
         service: Service,
         state: std::sync::Arc<std::sync::Mutex<Held<V, B>>>,
     ) -> Result<Player, BusError> {
+        // Subscribed before the token: whoever starts a run here waits for the token.
+        let (_control, control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
         let token = bus.announce(service).await?;
-        let ends = bus.ends();
+        let mut ends = bus.ends();
+        let st = state.clone();
+        let ending = tokio::spawn(async move {
+            while let Some((run, attempt)) = ends.recv().await {
+                st.lock().unwrap().ended(&run, attempt);
+            }
+        })
+        .abort_handle();
         let looking = look_for_missed_ends(bus, state, Held::playing);
         info!("ready");
         Ok(Player {
+            _control,
+            control,
             token,
-            ends,
+            ending,
             looking,
         })
     }
@@ -343,6 +367,7 @@ impl Player {
     /// until its last logs are sent.
     pub fn stop(self, bus: &Bus, live: usize) -> Result<(), BusError> {
         self.looking.abort();
+        self.ending.abort();
         let stopped = stop(bus, live);
         drop(self.token);
         stopped

@@ -25,7 +25,6 @@ pub async fn run(
     let span = info_span!("teacher", instance = %bus.instance);
     async move {
         let state: Arc<Mutex<State>> = Arc::default();
-        let (_c, mut control) = bus.subscribe(&keys::all_runs(Topic::Control)).await?;
         let (b, st, rt) = (
             bus.clone(),
             state.clone(),
@@ -44,18 +43,11 @@ pub async fn run(
         loop {
             tokio::select! {
                 _ = &mut stop => break,
-                Some((run, attempt)) = player.ends.recv() => {
-                    state.lock().unwrap().ended(&run, attempt);
-                }
-                Some(raw) = control.recv() => {
+                Some(raw) = player.control.recv() => {
                     let mut st = state.lock().unwrap();
-                    let (spec, assignment) = match st.runs.take_control(&bus, &raw, Service::Teacher) {
+                    let (spec, assignment) = match st.take_control(&bus, &raw, Service::Teacher) {
                         ControlEvent::Begin(spec, assignment) => (spec, assignment),
-                        ControlEvent::Abort(run) => {
-                            st.forget(&run);
-                            continue;
-                        }
-                        ControlEvent::SetStrategy(..) | ControlEvent::Nothing => continue,
+                        _ => continue,
                     };
                     match TeacherCore::new(&spec) {
                         Ok(core) => {
