@@ -440,30 +440,12 @@ impl RecorderCore {
     /// Completes the runs that can be completed and reports gaps; returns the rows to write
     /// and the statuses to announce.
     pub fn poll(&mut self, now_us: u64) -> (Vec<Row>, Vec<RunStatus>) {
-        let mut rows = Vec::new();
-        let mut statuses = Vec::new();
-        let mut completed = Vec::new();
-        // How an attempt ends here: its final row (after its other rows), and the status
-        // announced once committed.
-        let end = |rows: &mut Vec<Row>,
-                   statuses: &mut Vec<RunStatus>,
-                   run: &RunId,
-                   attempt: u32,
-                   state: RunState,
-                   steps: u64| {
-            rows.push(Row::Finished {
-                run: run.clone(),
-                attempt,
-                state: state.clone(),
-                finished_us: now_us,
-            });
-            statuses.push(RunStatus {
-                run: run.clone(),
-                attempt,
-                state,
-                steps,
-            });
+        let mut out = Polled {
+            rows: Vec::new(),
+            statuses: Vec::new(),
+            now_us,
         };
+        let mut completed = Vec::new();
         for (run, live) in self.live.iter_mut() {
             if let Some(reason) = &live.record.failed {
                 // A player's plugin failed: the attempt ends here, its rows so far kept (as
@@ -471,14 +453,7 @@ impl RecorderCore {
                 let state = RunState::Aborted {
                     reason: reason.clone(),
                 };
-                end(
-                    &mut rows,
-                    &mut statuses,
-                    run,
-                    live.attempt,
-                    state,
-                    live.written,
-                );
+                out.end(run, live.attempt, state, live.written);
                 completed.push(run.clone());
                 continue;
             }
@@ -494,36 +469,30 @@ impl RecorderCore {
                     .record
                     .final_step()
                     .expect("complete runs are finished");
-                rows.extend(Self::step_rows(run, live, live.written, last));
+                out.rows
+                    .extend(Self::step_rows(run, live, live.written, last));
                 live.written = last;
-                rows.extend(episodes(run, &live.record));
+                out.rows.extend(episodes(run, &live.record));
                 let m = measures(&live.record).expect("complete runs are finished");
                 let state = RunState::Complete { measures: m };
-                end(&mut rows, &mut statuses, run, live.attempt, state, last);
+                out.end(run, live.attempt, state, last);
                 completed.push(run.clone());
             } else if !live.gap_reported && graced {
                 live.gap_reported = true;
                 let state = RunState::Gap {
                     missing: missing(live),
                 };
-                end(
-                    &mut rows,
-                    &mut statuses,
-                    run,
-                    live.attempt,
-                    state,
-                    live.written,
-                );
+                out.end(run, live.attempt, state, live.written);
             }
         }
         for run in completed {
             self.live.remove(&run);
         }
-        for s in &statuses {
+        for s in &out.statuses {
             self.done.insert(s.run.clone(), s.clone());
             self.uncommitted.insert(s.run.clone());
         }
-        (rows, statuses)
+        (out.rows, out.statuses)
     }
 
     /// The attempt of `run` being recorded here, if it is live.
@@ -709,6 +678,33 @@ fn episodes(run: &RunId, record: &RunRecord) -> Vec<Row> {
         i = j;
     }
     rows
+}
+
+/// What a [`RecorderCore::poll`] gives: the rows to write, and the statuses to announce once
+/// they are committed.
+struct Polled {
+    rows: Vec<Row>,
+    statuses: Vec<RunStatus>,
+    now_us: u64,
+}
+
+impl Polled {
+    /// How an attempt ends here: its final row (after its other rows), and the status
+    /// announced once committed.
+    fn end(&mut self, run: &RunId, attempt: u32, state: RunState, steps: u64) {
+        self.rows.push(Row::Finished {
+            run: run.clone(),
+            attempt,
+            state: state.clone(),
+            finished_us: self.now_us,
+        });
+        self.statuses.push(RunStatus {
+            run: run.clone(),
+            attempt,
+            state,
+            steps,
+        });
+    }
 }
 
 #[cfg(test)]

@@ -146,16 +146,18 @@ async fn wait_tokens(bus: &Bus, key: &str, n: usize) -> Result<()> {
         );
     }
 }
-/// CPU time (ns) used so far by every thread of every `tutelage` process, from the
+/// CPU time (ns) used so far by every thread of every process of this program (the processes
+/// whose name is this one's: `tutelage`, or what a copy of the binary is called), from the
 /// scheduler's own accounting (`/proc/PID/task/TID/schedstat`); 0 where there is no `/proc`.
 fn cpu_ns() -> u64 {
     let Ok(procs) = std::fs::read_dir("/proc") else {
         return 0;
     };
+    let ours = std::fs::read_to_string("/proc/self/comm").unwrap_or_default();
     let mut total = 0;
     for p in procs.flatten() {
         let comm = std::fs::read_to_string(p.path().join("comm")).unwrap_or_default();
-        if comm.trim() != "tutelage" {
+        if comm.trim() != ours.trim() {
             continue;
         }
         let Ok(tasks) = std::fs::read_dir(p.path().join("task")) else {
