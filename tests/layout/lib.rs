@@ -296,6 +296,11 @@ fn sqlx_is_built_once_without_its_macros() {
         .lines()
         .find(|l| l.starts_with("sqlx = "))
         .expect("sqlx pinned in the workspace");
+    // Its default features include the macros.
+    assert!(
+        sqlx.contains("default-features = false"),
+        "sqlx with its default features: {sqlx}"
+    );
     for feature in ["\"macros\"", "\"derive\""] {
         assert!(!sqlx.contains(feature), "sqlx with {feature}: {sqlx}");
     }

@@ -146,16 +146,12 @@ impl Agent for GoalAgent {
                 chosen_by: ChosenBy::Guidance,
             });
         }
-        let first = || {
-            obs.actions
-                .first()
-                .map(|a| a.id)
-                .ok_or(LearnerError::NoAction(obs.step))
-        };
+        // The shell never asks a learner to choose among no action.
+        let first = obs.actions[0].id;
         Ok(match self.learner.best() {
             None if obs.phase == Phase::Training => Command::AskGuidance,
             None => Command::Act {
-                action: first()?,
+                action: first,
                 chosen_by: ChosenBy::Greedy,
             },
             Some((h, _)) => {
@@ -172,7 +168,7 @@ impl Agent for GoalAgent {
                     },
                     None if obs.phase == Phase::Training => Command::AskGuidance,
                     None => Command::Act {
-                        action: first()?,
+                        action: first,
                         chosen_by: by,
                     },
                 }

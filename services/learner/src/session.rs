@@ -543,6 +543,33 @@ mod tests {
         assert_eq!(s.poll_timeout(), Some(2_005_000));
     }
 
+    /// An observation with no action on offer is refused by the shell, with its step, whatever
+    /// the learner: no learner is asked to choose among none, and the session goes on waiting.
+    #[test]
+    fn an_observation_offering_no_action_is_refused_for_every_learner() {
+        for (learner, strategy) in [
+            ("q-learning", "symmetric"),
+            ("tamer", "tamer"),
+            ("sabl", "sabl"),
+            ("coach", "coach"),
+            ("goal-hypothesis", "refine"),
+        ] {
+            let mut spec = spec(Pacing::RealTime { wait_ms: 1000 });
+            spec.learner = PluginSpec::named(learner);
+            spec.strategy = PluginSpec::named(strategy);
+            let mut s = LearnerSession::new(&spec).unwrap();
+            let mut o = obs(0);
+            o.actions.clear();
+            s.handle_observation(o, 5_000).unwrap();
+            let out: Vec<Output> = std::iter::from_fn(|| s.poll_output()).collect();
+            assert!(
+                matches!(&out[..], [Output::Refused(LearnerError::NoAction(0))]),
+                "{learner}: {out:?}"
+            );
+            assert!(!s.is_finished(), "{learner}");
+        }
+    }
+
     /// A person watches the test episode: in real time its actions come at most
     /// [`TEST_WAIT_MS`] apart (not all at once); a simulated teacher's test plays at once.
     #[test]

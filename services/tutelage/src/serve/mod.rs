@@ -141,14 +141,6 @@ impl Runs {
         self.attempts.get(run).copied()
     }
 
-    /// The attempts this instance plays of the runs `live` holds: what
-    /// [`look_for_missed_ends`] asks the recorders after.
-    pub fn playing<V>(&self, live: &HashMap<RunId, V>) -> Vec<(RunId, u32)> {
-        live.keys()
-            .filter_map(|r| self.attempt(r).map(|a| (r.clone(), a)))
-            .collect()
-    }
-
     /// Who plays `run`, for a run this instance plays.
     pub fn assignment(&self, run: &RunId) -> Option<&Assignment> {
         self.assigned.get(run)
@@ -296,7 +288,10 @@ impl<V, B: Default> Default for Held<V, B> {
 impl<V: Send + 'static, B: Beside> Held<V, B> {
     /// The attempts it plays now (what [`look_for_missed_ends`] asks the recorders after).
     pub fn playing(&self) -> Vec<(RunId, u32)> {
-        self.runs.playing(&self.live)
+        self.live
+            .keys()
+            .filter_map(|r| self.runs.attempt(r).map(|a| (r.clone(), a)))
+            .collect()
     }
 
     /// Drops what it holds of `run`.
